@@ -1,0 +1,299 @@
+"""The Dataset: logged steps stored column by column and grouped into contiguous episodes.
+
+A step is (observation, action, reward, terminal, timeout). The observation that follows a step
+is the next row of its episode; only the observation after each episode's last step is stored
+apart (``final_observations``), so observations live once in memory.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from tether.data.spaces import ActionSpace, Box, Discrete
+from tether.errors import DatasetError
+
+METADATA_KEYS = ("source", "env_id", "gamma", "description")
+
+
+@dataclass(eq=False)
+class Dataset:
+    """Logged interaction, one row per step; episodes are contiguous runs of rows.
+
+    ``terminals[i]``: the episode really ended after step i (no bootstrap from what follows).
+    ``timeouts[i]``: the episode was cut after step i by a time limit or the end of a log window
+    (the return would have continued: bootstrap from the next observation). Never merged.
+    """
+
+    observations: np.ndarray  # float32 [N, obs_dim]
+    actions: np.ndarray  # int64 [N] (Discrete) or float32 [N, act_dim] (Box)
+    rewards: np.ndarray  # float32 [N]
+    terminals: np.ndarray  # bool [N]
+    timeouts: np.ndarray  # bool [N]
+    episode_starts: np.ndarray  # int64 [E], first row of each episode, episode_starts[0] == 0
+    final_observations: np.ndarray  # float32 [E, obs_dim], what followed each episode's last step
+    action_space: ActionSpace
+    behavior_probs: np.ndarray | None = None  # float32 [N], probability of the logged action
+    metadata: dict = field(default_factory=dict)  # source, env_id, gamma, description, ...
+    origin: str = "dataset"  # where it came from, for error messages; not stored
+
+    # ------------------------------------------------------------------ construction
+
+    @classmethod
+    def from_transitions(
+        cls,
+        observations,
+        actions,
+        rewards,
+        next_observations,
+        terminals,
+        timeouts,
+        action_space: ActionSpace,
+        behavior_probs=None,
+        metadata: dict | None = None,
+        origin: str = "dataset",
+    ) -> Dataset:
+        """Build from per-step arrays as an environment loop records them.
+
+        An episode ends at every step flagged terminal or timeout; the rows after the last such
+        flag form a final episode that the log cut short. Inside an episode, next_observations[i]
+        must equal observations[i + 1].
+        """
+        obs = np.asarray(observations)
+        nxt = np.asarray(next_observations)
+        term = np.asarray(terminals, dtype=bool)
+        tout = np.asarray(timeouts, dtype=bool)
+        n = len(obs)
+        if len(nxt) != n or len(term) != n or len(tout) != n:
+            raise DatasetError(
+                f"observations has {n} rows but next_observations has {len(nxt)}, terminals "
+                f"{len(term)}, timeouts {len(tout)} in {origin}"
+            )
+        ends = np.flatnonzero(term | tout)
+        if n and (len(ends) == 0 or ends[-1] != n - 1):
+            ends = np.append(ends, n - 1)
+        starts = np.concatenate([[0], ends[:-1] + 1]).astype(np.int64) if n else np.zeros(0, np.int64)
+        inner = np.ones(n, dtype=bool)
+        inner[ends] = False
+        if n > 1:
+            inside = np.flatnonzero(inner[:-1])
+            differ = inside[np.any(nxt[inside] != obs[inside + 1], axis=tuple(range(1, obs.ndim)))]
+            if len(differ):
+                r = int(differ[0])
+                raise DatasetError(
+                    f"next_observations[{r}] differs from observations[{r + 1}] although row {r} "
+                    f"ends no episode ({len(differ)} such rows) in {origin}"
+                )
+        ds = cls(
+            observations=_as_float32(obs),
+            actions=_actions_as(np.asarray(actions), action_space),
+            rewards=_as_float32(np.asarray(rewards)),
+            terminals=term,
+            timeouts=tout,
+            episode_starts=starts,
+            final_observations=_as_float32(nxt[ends]) if n else _as_float32(nxt[:0]),
+            action_space=action_space,
+            behavior_probs=None if behavior_probs is None else _as_float32(np.asarray(behavior_probs)),
+            metadata=dict(metadata or {}),
+            origin=origin,
+        )
+        ds.validate()
+        return ds
+
+    # ------------------------------------------------------------------ shape
+
+    @property
+    def num_steps(self) -> int:
+        return int(len(self.observations))
+
+    @property
+    def num_episodes(self) -> int:
+        return int(len(self.episode_starts))
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.observations.shape[1])
+
+    @property
+    def discrete(self) -> bool:
+        return isinstance(self.action_space, Discrete)
+
+    @property
+    def episode_ends(self) -> np.ndarray:
+        """One past the last row of each episode."""
+        return np.append(self.episode_starts[1:], self.num_steps).astype(np.int64)
+
+    @property
+    def episode_lengths(self) -> np.ndarray:
+        return self.episode_ends - self.episode_starts
+
+    @property
+    def episode_index(self) -> np.ndarray:
+        """The episode each row belongs to."""
+        return np.repeat(np.arange(self.num_episodes), self.episode_lengths)
+
+    @property
+    def next_index(self) -> np.ndarray:
+        """Row of each step's next observation in concat(observations, final_observations)."""
+        nxt = np.arange(1, self.num_steps + 1, dtype=np.int64)
+        nxt[self.episode_ends - 1] = self.num_steps + np.arange(self.num_episodes)
+        return nxt
+
+    @property
+    def next_observations(self) -> np.ndarray:
+        """A materialised copy of each step's next observation (for users; training indexes)."""
+        return np.concatenate([self.observations, self.final_observations])[self.next_index]
+
+    @property
+    def episode_returns(self) -> np.ndarray:
+        """Undiscounted return of each episode."""
+        sums = np.add.reduceat(self.rewards.astype(np.float64), self.episode_starts)
+        return sums if self.num_steps else np.zeros(0)
+
+    def discounted_returns(self, gamma: float) -> np.ndarray:
+        """Discounted return from the first step of each episode (no bootstrap at the cut)."""
+        out = np.zeros(self.num_episodes)
+        for e, (s, t) in enumerate(zip(self.episode_starts, self.episode_ends, strict=True)):
+            r = self.rewards[s:t].astype(np.float64)
+            out[e] = float(np.sum(r * gamma ** np.arange(len(r))))
+        return out
+
+    def with_metadata(self, **updates) -> Dataset:
+        return replace(self, metadata={**self.metadata, **updates})
+
+    # ------------------------------------------------------------------ validation
+
+    def validate(self) -> Dataset:
+        """Raise DatasetError naming the field and first bad row; return self when sound."""
+        where = self.origin
+        n = len(self.observations) if hasattr(self.observations, "__len__") else 0
+
+        def fail(msg: str):
+            raise DatasetError(f"{msg} in {where}")
+
+        if n == 0:
+            fail("the dataset is empty (0 steps)")
+        for name in ("actions", "rewards", "terminals", "timeouts", "behavior_probs"):
+            arr = getattr(self, name)
+            if arr is not None and len(arr) != n:
+                fail(f"{name} has {len(arr)} rows but observations has {n}")
+
+        _check_dtype(self.observations, np.float32, 2, "observations", fail)
+        _check_dtype(self.rewards, np.float32, 1, "rewards", fail)
+        _check_dtype(self.terminals, np.bool_, 1, "terminals", fail)
+        _check_dtype(self.timeouts, np.bool_, 1, "timeouts", fail)
+        _check_dtype(self.episode_starts, np.int64, 1, "episode_starts", fail)
+        space = self.action_space
+        if isinstance(space, Discrete):
+            _check_dtype(self.actions, np.int64, 1, "actions", fail, "for a discrete action space")
+        elif isinstance(space, Box):
+            _check_dtype(self.actions, np.float32, 2, "actions", fail, "for a continuous action space")
+            if self.actions.shape[1] != space.dim:
+                fail(f"actions have {self.actions.shape[1]} columns but the action space has {space.dim}")
+        else:
+            fail(f"action_space must be Discrete or Box, not {type(space).__name__}")
+
+        _check_finite(self.observations, "observations", fail)
+        _check_finite(self.rewards, "rewards", fail)
+        if isinstance(space, Box):
+            _check_finite(self.actions, "actions", fail)
+            low = np.asarray(space.low, dtype=np.float32)
+            high = np.asarray(space.high, dtype=np.float32)
+            bad = np.flatnonzero(np.any((self.actions < low) | (self.actions > high), axis=1))
+            if len(bad):
+                r = int(bad[0])
+                fail(
+                    f"actions has {len(bad)} rows outside the action space bounds "
+                    f"(first at row {r}: {self.actions[r].tolist()}, low {list(space.low)}, "
+                    f"high {list(space.high)})"
+                )
+        else:
+            bad = np.flatnonzero((self.actions < 0) | (self.actions >= space.n))
+            if len(bad):
+                r = int(bad[0])
+                fail(
+                    f"actions has {len(bad)} values outside 0..{space.n - 1} "
+                    f"(first at row {r}: {int(self.actions[r])})"
+                )
+
+        if self.behavior_probs is not None:
+            bp = self.behavior_probs
+            _check_dtype(bp, np.float32, 1, "behavior_probs", fail)
+            _check_finite(bp, "behavior_probs", fail)
+            bad = np.flatnonzero((bp <= 0) | (bp > 1)) if isinstance(space, Discrete) else np.flatnonzero(bp <= 0)
+            if len(bad):
+                r = int(bad[0])
+                bound = "in (0, 1]" if isinstance(space, Discrete) else "positive"
+                fail(
+                    f"behavior_probs has {len(bad)} values not {bound} "
+                    f"(first at row {r}: {float(bp[r])}); a logged action cannot have probability 0"
+                )
+
+        starts = self.episode_starts
+        if len(starts) == 0 or starts[0] != 0:
+            fail("episode_starts must begin with row 0")
+        lengths = np.diff(np.append(starts, n))
+        empty = np.flatnonzero(lengths <= 0)
+        if len(empty):
+            e = int(empty[0])
+            fail(f"episode {e} has zero steps (it starts at row {int(starts[e])})")
+        e_count = len(starts)
+        if self.final_observations.shape != (e_count, self.observations.shape[1]):
+            fail(
+                f"final_observations has shape {tuple(self.final_observations.shape)}, expected "
+                f"({e_count}, {self.observations.shape[1]}): one row per episode"
+            )
+        _check_dtype(self.final_observations, np.float32, 2, "final_observations", fail)
+        _check_finite(self.final_observations, "final_observations", fail)
+
+        ends = starts + lengths - 1
+        is_end = np.zeros(n, dtype=bool)
+        is_end[ends] = True
+        for name in ("terminals", "timeouts"):
+            mid = np.flatnonzero(getattr(self, name) & ~is_end)
+            if len(mid):
+                r = int(mid[0])
+                e = int(np.searchsorted(starts, r, side="right") - 1)
+                fail(f"{name}[{r}] is set but episode {e} continues to row {int(ends[e])}")
+        open_ = np.flatnonzero(~(self.terminals[ends[:-1]] | self.timeouts[ends[:-1]]))
+        if len(open_):
+            e = int(open_[0])
+            fail(
+                f"episode {e} ends at row {int(ends[e])} with neither terminal nor timeout set, "
+                f"and it is not the last episode of the log"
+            )
+        return self
+
+
+def _as_float32(a: np.ndarray) -> np.ndarray:
+    if a.dtype.kind in "fiub":
+        return np.ascontiguousarray(a, dtype=np.float32)
+    return a
+
+
+def _actions_as(a: np.ndarray, space: ActionSpace) -> np.ndarray:
+    """Cast actions losslessly to the space's dtype; leave anything else for validate()."""
+    if isinstance(space, Discrete):
+        if a.dtype.kind in "iu" or a.dtype == bool:
+            return a.astype(np.int64)
+        return a
+    a = _as_float32(a)
+    return a.reshape(len(a), -1) if a.ndim == 1 else a
+
+
+def _check_dtype(arr, dtype, ndim, name, fail, why=""):
+    if not isinstance(arr, np.ndarray):
+        fail(f"{name} must be a NumPy array, got {type(arr).__name__}")
+    if arr.dtype != dtype:
+        fail(f"{name} must be {np.dtype(dtype).name}{' ' + why if why else ''}, got {arr.dtype}")
+    if arr.ndim != ndim:
+        fail(f"{name} must have {ndim} dimension(s), got shape {tuple(arr.shape)}")
+
+
+def _check_finite(arr: np.ndarray, name: str, fail) -> None:
+    flat = arr.reshape(len(arr), -1)
+    for kind, bad in (("NaN", np.isnan(flat).any(axis=1)), ("infinite", np.isinf(flat).any(axis=1))):
+        rows = np.flatnonzero(bad)
+        if len(rows):
+            fail(f"{name} has {len(rows)} rows with {kind} values (first at row {int(rows[0])})")
