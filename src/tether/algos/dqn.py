@@ -1,0 +1,109 @@
+"""Naive offline DQN: the lesson's "standard first try", double DQN run on a fixed dataset.
+
+Nothing here keeps the greedy max away from actions the data never takes; that is the point.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from tether.algos.core import Algorithm, Batch, Metrics, Spec, ood_q
+from tether.algos.nets import MLP
+
+
+@dataclass(frozen=True)
+class DQNConfig:  # Mnih et al. 2015 (Nature), with the double-Q target of van Hasselt et al. 2016
+    gamma: float = 0.99  # discount γ
+    learning_rate: float = 3e-4  # Adam step size
+    hidden: tuple[int, ...] = (256, 256)
+    target_update_period: int = 1000  # C: updates between copies of the online net to the target
+    huber_delta: float = 1.0  # the TD-error clipping of Mnih et al., as a Huber loss
+
+
+class DQNState(NamedTuple):
+    params: dict
+    target_params: dict
+    opt_state: optax.OptState
+    step: jax.Array
+
+
+def _net(spec: Spec, cfg: DQNConfig) -> MLP:
+    return MLP(hidden=cfg.hidden, out=spec.num_actions)
+
+
+def _optimizer(cfg: DQNConfig) -> optax.GradientTransformation:
+    return optax.adam(cfg.learning_rate)
+
+
+def init(key: jax.Array, spec: Spec, cfg: DQNConfig) -> DQNState:
+    params = _net(spec, cfg).init(key, jnp.zeros((1, spec.obs_dim)))
+    return DQNState(params, params, _optimizer(cfg).init(params), jnp.zeros((), jnp.int32))
+
+
+def double_q_target(q_next_online, q_next_target, rewards, terminals, gamma):
+    """r + γ (1 − terminal) Q_target(s', argmax_a' Q_online(s', a')): the max that extrapolates."""
+    best = jnp.argmax(q_next_online, axis=-1)
+    q_next = jnp.take_along_axis(q_next_target, best[:, None], axis=-1)[:, 0]
+    return rewards + gamma * (1.0 - terminals) * q_next
+
+
+def update(state: DQNState, batch: Batch, cfg: DQNConfig, spec: Spec) -> tuple[DQNState, Metrics]:
+    net = _net(spec, cfg)
+    target = double_q_target(
+        net.apply(state.params, batch.next_observations),
+        net.apply(state.target_params, batch.next_observations),
+        batch.rewards,
+        batch.terminals,
+        cfg.gamma,
+    )
+
+    def loss_fn(params):
+        q = net.apply(params, batch.observations)
+        q_data = jnp.take_along_axis(q, batch.actions[:, None], axis=-1)[:, 0]
+        td = q_data - target
+        return optax.huber_loss(td, delta=cfg.huber_delta).mean(), (q, q_data, td)
+
+    (loss, (q, q_data, td)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    updates, opt_state = _optimizer(cfg).update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    step = state.step + 1
+    copy = step % cfg.target_update_period == 0
+    target_params = jax.tree.map(lambda p, t: jnp.where(copy, p, t), params, state.target_params)
+    metrics = {
+        "loss": loss,
+        "q_data": q_data.mean(),
+        "q_ood": ood_q(q, batch.actions).mean(),
+        "td_error": jnp.abs(td).mean(),
+        "q_target": target.mean(),
+    }
+    return DQNState(params, target_params, opt_state, step), metrics
+
+
+def act(state: DQNState, obs: jax.Array, cfg: DQNConfig, spec: Spec) -> jax.Array:
+    return jnp.argmax(_net(spec, cfg).apply(state.params, obs), axis=-1)
+
+
+def action_probs(state: DQNState, obs: jax.Array, cfg: DQNConfig, spec: Spec) -> jax.Array:
+    return jax.nn.one_hot(act(state, obs, cfg, spec), spec.num_actions)
+
+
+def q_values(state: DQNState, obs: jax.Array, cfg: DQNConfig, spec: Spec) -> jax.Array:
+    return _net(spec, cfg).apply(state.params, obs)
+
+
+ALGORITHM = Algorithm(
+    name="dqn",
+    config=DQNConfig,
+    action_kind="discrete",
+    init=init,
+    update=update,
+    act=act,
+    action_probs=action_probs,
+    q_values=q_values,
+    summary="naive offline double DQN (no constraint: the lesson's failure case)",
+)

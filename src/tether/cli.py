@@ -1,0 +1,212 @@
+"""The `tether` command: parse, call the library, print. Errors become one line and exit code 2."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import click
+from rich.console import Console
+
+from tether.errors import TetherError
+
+console = Console()
+err = Console(stderr=True)
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="tether")
+def cli() -> None:
+    """tether: offline reinforcement learning from a fixed dataset, with the evidence."""
+
+
+# ---------------------------------------------------------------------- lesson
+
+
+@cli.command()
+@click.option("--out", default="runs/lesson", show_default=True, type=click.Path(file_okay=False),
+              help="Folder for lesson.json and the lesson's runs.")
+@click.option("--quick", is_flag=True, help="Fewer training steps (for tests).")
+@click.option("--seeds", default=5, show_default=True, type=click.IntRange(1), help="Seeds per learned method.")
+@click.option("--episodes", default=100, show_default=True, type=click.IntRange(1),
+              help="Behaviour episodes in the two-state dataset.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Seed of the dataset and the first run.")
+def lesson(out: str, quick: bool, seeds: int, episodes: int, seed: int) -> None:
+    """Reproduce the lesson's claims as exact numbers (the two-state MDP)."""
+    from tether import lesson as lesson_mod
+
+    result = lesson_mod.run(out, quick=quick, seeds=seeds, episodes=episodes, seed=seed,
+                            progress=_interactive())
+    for item in lesson_mod.render(result):
+        console.print(item)
+    console.print(f"wrote {Path(out) / 'lesson.json'}")
+
+
+# ---------------------------------------------------------------------- datasets
+
+
+@cli.group()
+def dataset() -> None:
+    """Inspect, validate and convert dataset files (.parquet, .npz)."""
+
+
+@dataset.command()
+@click.argument("path", type=click.Path())
+@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
+def info(path: str, as_json: bool) -> None:
+    """Steps, episodes, returns, episode lengths and actions of a dataset."""
+    from tether.data.formats import load
+    from tether.data.summary import describe, render
+
+    summary = describe(load(path))
+    if as_json:
+        click.echo(json.dumps(summary, indent=2))
+    else:
+        console.print(render(summary, title=Path(path).name))
+
+
+@dataset.command()
+@click.argument("path", type=click.Path())
+def validate(path: str) -> None:
+    """Check a dataset file; exit 2 with the first problem found."""
+    from tether.data.formats import load
+
+    ds = load(path)
+    console.print(f"{Path(path).name}: valid ({ds.num_steps} steps, {ds.num_episodes} episodes)")
+
+
+@dataset.command()
+@click.argument("src", type=click.Path())
+@click.argument("dst", type=click.Path())
+def convert(src: str, dst: str) -> None:
+    """Convert between formats; the format comes from each file's extension."""
+    from tether.data.formats import load, save
+
+    ds = load(src)
+    save(ds, dst)
+    console.print(f"wrote {dst} ({ds.num_steps} steps, {ds.num_episodes} episodes)")
+
+
+# ---------------------------------------------------------------------- training
+
+
+@cli.command()
+def algos() -> None:
+    """List the algorithms."""
+    from tether import algos as registry
+
+    for name in registry.names():
+        a = registry.get(name)
+        console.print(f"[bold]{name:8s}[/] {a.action_kind:10s} {a.summary}")
+
+
+def _parse_set(values: tuple[str, ...]) -> dict:
+    """`--set key=value` pairs; values are JSON where they parse, comma lists become lists."""
+    parsed = {}
+    for item in values:
+        if "=" not in item:
+            raise click.BadParameter(f"expected KEY=VALUE, got {item!r}", param_hint="--set")
+        key, raw = item.split("=", 1)
+        parsed[key.strip()] = _value(raw) if "," not in raw else [_value(v) for v in raw.split(",")]
+    return parsed
+
+
+def _value(raw: str):
+    try:
+        return json.loads(raw)
+    except json.JSONDecodeError:
+        return raw
+
+
+@cli.command()
+@click.option("--algo", required=True, help="Algorithm name (see `tether algos`).")
+@click.option("--dataset", "dataset_path", required=True, type=click.Path(), help="Dataset file.")
+@click.option("--steps", required=True, type=click.IntRange(1), help="Updates per seed.")
+@click.option("--seeds", default=1, show_default=True, type=click.IntRange(1), help="Independent seeds (vmapped).")
+@click.option("--seed", default=0, show_default=True, type=int, help="First seed.")
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Run folder.")
+@click.option("--resume", is_flag=True, help="Continue the run in --out from its latest checkpoint.")
+@click.option("--batch-size", default=256, show_default=True, type=click.IntRange(1))
+@click.option("--chunk-size", default=1000, show_default=True, type=click.IntRange(1),
+              help="Updates per compiled scan; metrics are logged per chunk.")
+@click.option("--checkpoint-every", default=10_000, show_default=True, type=click.IntRange(1),
+              help="Steps between checkpoints (rounded up to whole chunks).")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="Algorithm option, e.g. --set learning_rate=1e-3 --set hidden=128,128.")
+def train(algo, dataset_path, steps, seeds, seed, out, resume, batch_size, chunk_size,
+          checkpoint_every, overrides) -> None:
+    """Train an algorithm on a dataset into a run folder."""
+    from tether import algos as registry
+    from tether.data.formats import load
+    from tether.train import train as run_training
+
+    registry.get(algo)  # an unknown name fails before the dataset is read
+    ds = load(dataset_path)
+    run = run_training(ds, algo, _parse_set(overrides), steps=steps, seeds=seeds, seed=seed,
+                       batch_size=batch_size, chunk_size=chunk_size,
+                       checkpoint_every=checkpoint_every, out=out, resume=resume,
+                       progress=_interactive(), dataset_path=str(Path(dataset_path).resolve()))
+    last = {m["seed"]: m for m in run.metrics}
+    keys = [k for k in ("loss", "q_data", "q_ood", "td_error", "accuracy") if k in next(iter(last.values()))]
+    _print_table(f"{algo}: {run.step} steps × {len(run.seeds)} seeds → {out}", ["seed", *keys],
+                 [[s, *(f"{m[k]:.4g}" for k in keys)] for s, m in last.items()])
+
+
+@cli.command()
+@click.argument("run_dir", metavar="RUN", type=click.Path())
+@click.option("--env", "env_id", required=True, help="Gymnasium environment id, e.g. CartPole-v1.")
+@click.option("--episodes", default=10, show_default=True, type=click.IntRange(1))
+@click.option("--seed", default=0, show_default=True, type=int, help="First environment seed.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the results here.")
+def evaluate(run_dir, env_id, episodes, seed, json_path) -> None:
+    """Roll every seed's policy out and print mean ± std return per seed."""
+    from tether.evaluate import evaluate as run_eval
+    from tether.train import Run, _atomic_write
+
+    result = run_eval(Run.load(run_dir), env_id, episodes=episodes, seed=seed)
+    _print_table(f"{env_id}: {episodes} episodes per seed", ["seed", "return mean", "± std"],
+                 [[s, f"{m:.2f}", f"{d:.2f}"] for s, m, d in zip(result.seeds, result.mean, result.std, strict=True)])
+    console.print(f"over seeds: {result.mean.mean():.2f} ± {result.mean.std():.2f}")
+    if json_path:
+        _atomic_write(Path(json_path), json.dumps(result.to_dict(), indent=2).encode())
+
+
+def _print_table(title: str, columns: list[str], rows: list[list]) -> None:
+    from rich.table import Table
+
+    t = Table(title=title)
+    for c in columns:
+        t.add_column(c)
+    for r in rows:
+        t.add_row(*(str(x) for x in r))
+    console.print(t)
+
+
+def _interactive() -> bool:
+    return sys.stderr.isatty()
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point: every error a person can fix is one line on stderr and exit code 2."""
+    try:
+        cli.main(args=argv, prog_name="tether", standalone_mode=False)
+    except click.exceptions.Exit as e:
+        sys.exit(e.exit_code)
+    except click.UsageError as e:
+        hint = f" (see '{e.ctx.command_path} --help')" if e.ctx is not None else ""
+        _fail(f"{e.format_message()}{hint}")
+    except click.ClickException as e:
+        _fail(e.format_message())
+    except (TetherError, FileNotFoundError, IsADirectoryError, PermissionError) as e:
+        _fail(str(e))
+    except (KeyboardInterrupt, click.exceptions.Abort):
+        err.print("tether: interrupted")
+        sys.exit(130)
+
+
+def _fail(message: str) -> None:
+    line = " ".join(str(message).split())
+    print(f"tether: error: {line}", file=sys.stderr)
+    sys.exit(2)
+

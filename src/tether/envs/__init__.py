@@ -1,0 +1,1 @@
+"""Environments: the lesson's two-state MDP, exact tabular solvers, and data collection."""

@@ -1,0 +1,88 @@
+"""Exact solvers for small finite MDPs: policy evaluation by a linear solve, value iteration, and
+the naive offline Q-iteration of the lesson (pairs the data never shows keep their initial value)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class TabularMDP:
+    """P[s, a, s'] transition probabilities; a row summing to less than 1 ends the episode with
+    the remaining probability. R[s, a] is the expected immediate reward."""
+
+    P: np.ndarray
+    R: np.ndarray
+    gamma: float
+
+    @property
+    def num_states(self) -> int:
+        return self.P.shape[0]
+
+    @property
+    def num_actions(self) -> int:
+        return self.P.shape[1]
+
+
+def policy_evaluation(mdp: TabularMDP, pi: np.ndarray) -> np.ndarray:
+    """V^π exactly: solve (I − γ P_π) V = r_π, with pi[s, a] the probability of a in s."""
+    p_pi = np.einsum("sa,sat->st", pi, mdp.P)
+    r_pi = np.einsum("sa,sa->s", pi, mdp.R)
+    return np.linalg.solve(np.eye(mdp.num_states) - mdp.gamma * p_pi, r_pi)
+
+
+def q_from_v(mdp: TabularMDP, v: np.ndarray) -> np.ndarray:
+    return mdp.R + mdp.gamma * np.einsum("sat,t->sa", mdp.P, v)
+
+
+def greedy(q: np.ndarray) -> np.ndarray:
+    """The deterministic greedy policy of q as pi[s, a] (ties go to the lowest action)."""
+    return np.eye(q.shape[1])[np.argmax(q, axis=1)]
+
+
+def value_iteration(mdp: TabularMDP, tol: float = 1e-12, max_iter: int = 100_000):
+    """(V*, Q*) to within tol in the max norm."""
+    v = np.zeros(mdp.num_states)
+    for _ in range(max_iter):
+        q = q_from_v(mdp, v)
+        v_new = q.max(axis=1)
+        if np.max(np.abs(v_new - v)) < tol:
+            return v_new, q_from_v(mdp, v_new)
+        v = v_new
+    raise RuntimeError("value iteration did not converge")
+
+
+def offline_q_iteration(
+    states: np.ndarray,
+    actions: np.ndarray,
+    rewards: np.ndarray,
+    next_states: np.ndarray,
+    terminals: np.ndarray,
+    q_init: np.ndarray,
+    gamma: float,
+    tol: float = 1e-12,
+    max_iter: int = 100_000,
+) -> tuple[np.ndarray, int]:
+    """Q-learning run to its fixed point on a fixed dataset, one table entry per (s, a).
+
+    Each seen pair becomes the mean of r + γ max_a' Q(s', a') over its logged transitions; a pair
+    the data never contains is never updated and keeps q_init: nothing in the data contradicts
+    it, and the max in every backup is free to pick it. Returns (Q, iterations).
+    """
+    s, a = np.asarray(states), np.asarray(actions)
+    shape = q_init.shape
+    pair = s * shape[1] + a
+    counts = np.bincount(pair, minlength=q_init.size).reshape(shape)
+    seen = counts > 0
+    q = q_init.astype(np.float64).copy()
+    cont = 1.0 - np.asarray(terminals, dtype=np.float64)
+    for it in range(1, max_iter + 1):
+        target = rewards + gamma * cont * q[next_states].max(axis=1)
+        sums = np.bincount(pair, weights=target, minlength=q.size).reshape(shape)
+        q_new = np.where(seen, sums / np.maximum(counts, 1), q)
+        if np.max(np.abs(q_new - q)) < tol:
+            return q_new, it
+        q = q_new
+    raise RuntimeError("offline Q-iteration did not converge (the backup diverges)")

@@ -1,0 +1,421 @@
+"""The training engine: one dataset on the device, batches sampled inside jit, lax.scan over chunks
+of updates, vmap over seeds, atomic checkpoints and bit-identical resume. Knows no algorithm."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from functools import partial
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import flax.serialization
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tether import algos
+from tether.algos.core import Algorithm, Batch, Spec
+from tether.data.dataset import Dataset
+from tether.data.spaces import space_from_dict
+from tether.errors import ConfigError
+
+CONFIG_FILE = "config.json"
+METRICS_FILE = "metrics.jsonl"
+PARAMS_FILE = "params.msgpack"
+CHECKPOINT_DIR = "checkpoints"
+KEEP_CHECKPOINTS = 2
+
+
+class DeviceData(NamedTuple):
+    """The dataset as the device holds it: observations once, next observations by index."""
+
+    observations: jax.Array  # [N + E, obs_dim]: every step's observation, then each final one
+    actions: jax.Array
+    rewards: jax.Array
+    terminals: jax.Array  # float32
+    next_index: jax.Array  # int32 [N] into observations
+
+    @classmethod
+    def from_dataset(cls, ds: Dataset) -> DeviceData:
+        actions = ds.actions.astype(np.int32) if ds.discrete else ds.actions
+        return cls(
+            jnp.asarray(np.concatenate([ds.observations, ds.final_observations])),
+            jnp.asarray(actions),
+            jnp.asarray(ds.rewards),
+            jnp.asarray(ds.terminals.astype(np.float32)),
+            jnp.asarray(ds.next_index.astype(np.int32)),
+        )
+
+    def sample(self, key: jax.Array, batch_size: int) -> Batch:
+        idx = jax.random.randint(key, (batch_size,), 0, self.next_index.shape[0])
+        return Batch(
+            observations=self.observations[idx],
+            actions=self.actions[idx],
+            rewards=self.rewards[idx],
+            next_observations=self.observations[self.next_index[idx]],
+            terminals=self.terminals[idx],
+        )
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Engine settings; together with the algorithm config they fix a run's result exactly."""
+
+    steps: int
+    seeds: int = 1
+    seed: int = 0  # the run's seeds are seed, seed + 1, ..., seed + seeds - 1
+    batch_size: int = 256
+    chunk_size: int = 1000  # updates per lax.scan call; metrics are averaged per chunk
+    checkpoint_every: int = 10_000  # steps, rounded up to whole chunks; the end is always saved
+
+
+@dataclass
+class Run:
+    """A trained (or partly trained) run: per-seed parameters stacked on a leading axis."""
+
+    algo: Algorithm
+    config: Any
+    spec: Spec
+    settings: Settings
+    state: Any
+    step: int
+    metrics: list[dict] = field(default_factory=list)
+    path: Path | None = None
+    info: dict = field(default_factory=dict)
+
+    @property
+    def seeds(self) -> list[int]:
+        return [self.settings.seed + i for i in range(self.settings.seeds)]
+
+    def seed_state(self, i: int) -> Any:
+        return jax.tree.map(lambda x: x[i], self.state)
+
+    def _all_seeds(self, fn_name: str, obs) -> np.ndarray:
+        fn = getattr(self.algo, fn_name)
+        if fn is None:
+            raise ConfigError(f"{self.algo.name} has no {fn_name}")
+        return np.asarray(_per_seed(fn, self.config, self.spec)(self.state, jnp.asarray(obs)))
+
+    def act(self, obs) -> np.ndarray:
+        """Actions of every seed's policy: obs [B, d] -> [S, B], or obs [S, B, d] -> [S, B]."""
+        return self._all_seeds("act", obs)
+
+    def action_probs(self, obs) -> np.ndarray:
+        return self._all_seeds("action_probs", obs)
+
+    def q_values(self, obs) -> np.ndarray:
+        return self._all_seeds("q_values", obs)
+
+    @classmethod
+    def load(cls, path: str | Path) -> Run:
+        """Read a run folder; a run cut short loads from its latest checkpoint."""
+        path = Path(path)
+        cfg_path = path / CONFIG_FILE
+        if not cfg_path.is_file():
+            raise ConfigError(f"{path} is not a run folder (no {CONFIG_FILE})")
+        try:
+            saved = json.loads(cfg_path.read_text())
+            algo = algos.get(saved["algo"])
+            config = algo.make_config(saved["algo_config"])
+            spec = Spec(saved["spec"]["obs_dim"], space_from_dict(saved["spec"]["action_space"]))
+            settings = Settings(**saved["settings"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise ConfigError(f"{cfg_path} is not a tether run config ({e})") from None
+        template = _init_states(algo, spec, config, settings), _init_keys(settings)
+        params_file = path / PARAMS_FILE
+        source = params_file if params_file.is_file() else _latest_checkpoint(path)
+        if source is None:
+            raise ConfigError(f"{path} holds no parameters yet (no {PARAMS_FILE}, no checkpoint)")
+        step, (state, _) = _read_state(source, template)
+        return cls(algo, config, spec, settings, state, step, read_metrics(path), path, saved)
+
+
+@partial(jax.jit, static_argnums=(0, 1, 2))
+def _per_seed_apply(fn, config, spec, state, obs):
+    axis = 0 if obs.ndim == 3 else None
+    return jax.vmap(lambda s, o: fn(s, o, config, spec), in_axes=(0, axis))(state, obs)
+
+
+def _per_seed(fn, config, spec):
+    return partial(_per_seed_apply, fn, config, spec)
+
+
+def train(
+    dataset: Dataset,
+    algo: str,
+    config: dict | None = None,
+    *,
+    steps: int,
+    seeds: int = 1,
+    seed: int = 0,
+    batch_size: int = 256,
+    chunk_size: int = 1000,
+    checkpoint_every: int = 10_000,
+    out: str | Path | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    dataset_path: str | None = None,
+) -> Run:
+    """Train `seeds` independent runs of `algo` on `dataset` for `steps` updates each.
+
+    With `out`, the run folder gets config.json, metrics.jsonl, checkpoints/ and params.msgpack;
+    `resume=True` continues from the latest checkpoint there, with bit-identical results.
+    """
+    algorithm = algos.get(algo)
+    kind = dataset.action_space.kind
+    if algorithm.action_kind != kind:
+        raise ConfigError(
+            f"algorithm {algo} takes {algorithm.action_kind} actions but dataset "
+            f"{dataset.origin} has {kind} actions"
+        )
+    for name, value in (("steps", steps), ("seeds", seeds), ("batch_size", batch_size),
+                        ("chunk_size", chunk_size), ("checkpoint_every", checkpoint_every)):
+        if int(value) < 1:
+            raise ConfigError(f"{name} must be at least 1, got {value}")
+    overrides = dict(config or {})
+    cfg = algorithm.make_config(overrides)
+    hint = dataset.metadata.get("gamma")
+    if "gamma" not in overrides and hint is not None and hasattr(cfg, "gamma"):
+        cfg = dataclasses.replace(cfg, gamma=float(hint))  # the dataset's own discount
+    spec = Spec(dataset.obs_dim, dataset.action_space)
+    settings = Settings(int(steps), int(seeds), int(seed), int(batch_size), int(chunk_size),
+                        int(checkpoint_every))
+    record = {
+        "algo": algorithm.name,
+        "algo_config": dataclasses.asdict(cfg),
+        "settings": dataclasses.asdict(settings),
+        "spec": spec.to_dict(),
+        "dataset": {
+            "path": dataset_path,
+            "origin": dataset.origin,
+            "steps": dataset.num_steps,
+            "episodes": dataset.num_episodes,
+            "sha256": fingerprint(dataset),
+            "metadata": dataset.metadata,
+            "reward_min": float(dataset.rewards.min()),
+            "reward_max": float(dataset.rewards.max()),
+        },
+        "tether_version": _version(),
+    }
+
+    carry = _init_states(algorithm, spec, cfg, settings), _init_keys(settings)
+    done, metrics = 0, []
+    out_dir = Path(out) if out is not None else None
+    if out_dir is not None:
+        done, carry, metrics = _open_run_folder(out_dir, record, carry, resume)
+
+    data = DeviceData.from_dataset(dataset)
+    chunk_fn = _chunk_runner(algorithm, cfg, spec, settings.batch_size)
+    every = max(1, -(-settings.checkpoint_every // settings.chunk_size)) * settings.chunk_size
+    with _progress(progress, algorithm.name, settings, done) as advance:
+        while done < settings.steps:
+            length = min(settings.chunk_size, settings.steps - done)
+            carry, chunk_metrics = chunk_fn(carry, data, length)
+            done += length
+            lines = _metric_lines(chunk_metrics, done, settings)
+            metrics.extend(lines)
+            if out_dir is not None:
+                _append_lines(out_dir / METRICS_FILE, lines)
+                if done % every == 0 or done == settings.steps:
+                    _write_checkpoint(out_dir, done, carry)
+            advance(length)
+    state = carry[0]
+    if out_dir is not None:
+        _atomic_write(out_dir / PARAMS_FILE, _serialize(done, carry))
+    return Run(algorithm, cfg, spec, settings, state, done, metrics, out_dir, record)
+
+
+def _chunk_runner(algorithm: Algorithm, cfg, spec: Spec, batch_size: int):
+    """A jitted function running `length` updates for every seed at once."""
+
+    def one_seed(carry, data: DeviceData, length: int):
+        def body(c, _):
+            state, key = c
+            key, sub = jax.random.split(key)
+            state, m = algorithm.update(state, data.sample(sub, batch_size), cfg, spec)
+            return (state, key), m
+
+        carry, ms = jax.lax.scan(body, carry, None, length=length)
+        return carry, jax.tree.map(jnp.mean, ms)
+
+    run = jax.jit(jax.vmap(one_seed, in_axes=(0, None, None)), static_argnums=2, donate_argnums=0)
+    return lambda carry, data, length: run(carry, data, length)
+
+
+def _init_states(algorithm: Algorithm, spec: Spec, cfg, settings: Settings):
+    keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(s), 0) for s in _seed_values(settings)])
+    return jax.jit(jax.vmap(lambda k: algorithm.init(k, spec, cfg)))(keys)
+
+
+def _init_keys(settings: Settings) -> jax.Array:
+    return jnp.stack([jax.random.fold_in(jax.random.PRNGKey(s), 1) for s in _seed_values(settings)])
+
+
+def _seed_values(settings: Settings) -> list[int]:
+    return [settings.seed + i for i in range(settings.seeds)]
+
+
+def _metric_lines(chunk_metrics: dict, step: int, settings: Settings) -> list[dict]:
+    host = {k: np.asarray(v) for k, v in chunk_metrics.items()}
+    return [
+        {"step": step, "seed": s, **{k: float(v[i]) for k, v in host.items()}}
+        for i, s in enumerate(_seed_values(settings))
+    ]
+
+
+# ---------------------------------------------------------------------- run folder
+
+
+def _open_run_folder(out: Path, record: dict, carry, resume: bool):
+    cfg_path = out / CONFIG_FILE
+    if cfg_path.exists() and not resume:
+        raise ConfigError(f"{out} already holds a run; pass --resume to continue it, or choose another --out")
+    if resume and cfg_path.exists():
+        saved = json.loads(cfg_path.read_text())
+        for key in ("algo", "algo_config", "spec"):
+            if saved.get(key) != json.loads(json.dumps(record[key])):
+                raise ConfigError(f"cannot resume {out}: its {key} differs from this command's")
+        fixed = {k: v for k, v in record["settings"].items() if k != "steps"}
+        if {k: saved["settings"].get(k) for k in fixed} != fixed:
+            raise ConfigError(f"cannot resume {out}: its engine settings differ from this command's")
+        if saved["dataset"]["sha256"] != record["dataset"]["sha256"]:
+            raise ConfigError(f"cannot resume {out}: it was trained on a different dataset")
+        ckpt = _latest_checkpoint(out)
+        if ckpt is not None:
+            done, carry = _read_state(ckpt, carry)
+            if done > record["settings"]["steps"]:
+                raise ConfigError(f"cannot resume {out}: it already ran {done} steps, more than --steps")
+            metrics = [m for m in read_metrics(out) if m["step"] <= done]
+            _atomic_write(out / METRICS_FILE, "".join(json.dumps(m) + "\n" for m in metrics).encode())
+            (out / PARAMS_FILE).unlink(missing_ok=True)
+            _atomic_write(cfg_path, json.dumps(record, indent=2).encode())
+            return done, carry, metrics
+    out.mkdir(parents=True, exist_ok=True)
+    (out / CHECKPOINT_DIR).mkdir(exist_ok=True)
+    (out / METRICS_FILE).unlink(missing_ok=True)
+    _atomic_write(cfg_path, json.dumps(record, indent=2).encode())
+    _atomic_write(out / METRICS_FILE, b"")
+    return 0, carry, []
+
+
+def read_metrics(path: Path) -> list[dict]:
+    """The metric lines of a run folder; a torn last line (a crash mid-write) is dropped."""
+    f = Path(path) / METRICS_FILE
+    if not f.is_file():
+        return []
+    lines = []
+    for raw in f.read_text().splitlines():
+        try:
+            lines.append(json.loads(raw))
+        except json.JSONDecodeError:
+            break
+    return lines
+
+
+def _serialize(step: int, carry) -> bytes:
+    host = jax.tree.map(np.asarray, carry)
+    return flax.serialization.msgpack_serialize(
+        {"step": step, "carry": flax.serialization.to_state_dict(host)}
+    )
+
+
+def _read_state(path: Path, template):
+    """(step, carry) from a checkpoint; `template` is a carry of the right structure."""
+    raw = flax.serialization.msgpack_restore(Path(path).read_bytes())
+    restored = flax.serialization.from_state_dict(template, raw["carry"])
+    return int(raw["step"]), jax.tree.map(jnp.asarray, restored)
+
+
+def _write_checkpoint(out: Path, step: int, carry) -> None:
+    folder = out / CHECKPOINT_DIR
+    folder.mkdir(exist_ok=True)
+    _atomic_write(folder / f"step_{step:010d}.msgpack", _serialize(step, carry))
+    for old in sorted(folder.glob("step_*.msgpack"))[:-KEEP_CHECKPOINTS]:
+        old.unlink()
+
+
+def _latest_checkpoint(out: Path) -> Path | None:
+    found = sorted((Path(out) / CHECKPOINT_DIR).glob("step_*.msgpack"))
+    return found[-1] if found else None
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _append_lines(path: Path, lines: list[dict]) -> None:
+    with open(path, "a") as f:
+        f.write("".join(json.dumps(m) + "\n" for m in lines))
+
+
+def fingerprint(ds: Dataset) -> str:
+    """A digest of the arrays that training reads, so a resume cannot silently switch data."""
+    h = hashlib.sha256()
+    for arr in (ds.observations, ds.actions, ds.rewards, ds.terminals, ds.timeouts,
+                ds.episode_starts, ds.final_observations):
+        h.update(np.ascontiguousarray(arr).tobytes())
+    return h.hexdigest()
+
+
+def _version() -> str:
+    from tether import __version__
+
+    return __version__
+
+
+class _progress:
+    """A rich progress bar with steps/s and ETA; silent when disabled."""
+
+    def __init__(self, enabled: bool, name: str, settings: Settings, done: int):
+        self.enabled, self.name, self.settings, self.done = enabled, name, settings, done
+
+    def __enter__(self):
+        if not self.enabled:
+            return lambda n: None
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        self.bar = Progress(
+            TextColumn(f"[bold]{self.name}[/] ×{self.settings.seeds} seeds"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[rate]} steps/s"),
+            TimeElapsedColumn(),
+            TextColumn("eta"),
+            TimeRemainingColumn(),
+            transient=False,
+        )
+        self.bar.start()
+        self.task = self.bar.add_task("train", total=self.settings.steps, completed=self.done, rate="…")
+        self.t0, self.n0 = time.perf_counter(), 0
+
+        def advance(n: int):
+            self.n0 += n
+            rate = self.n0 / max(time.perf_counter() - self.t0, 1e-9)
+            self.bar.update(self.task, advance=n, rate=f"{rate:,.0f}")
+
+        return advance
+
+    def __exit__(self, *exc):
+        if self.enabled:
+            self.bar.stop()
+        return False

@@ -1,0 +1,73 @@
+"""Each algorithm's update on small data: metrics present and finite, losses that fall, and
+what the algorithm should learn where the answer is known."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tether import algos
+from tether.algos.core import Batch, Spec
+from tether.data import Dataset, Discrete
+from tether.train import train
+
+SPEC = Spec(obs_dim=3, action_space=Discrete(4))
+
+
+def fixed_batch(n=64, seed=0) -> Batch:
+    rng = np.random.default_rng(seed)
+    return Batch(
+        observations=jnp.asarray(rng.normal(size=(n, 3)), jnp.float32),
+        actions=jnp.asarray(rng.integers(0, 4, n), jnp.int32),
+        rewards=jnp.asarray(rng.normal(size=n), jnp.float32),
+        next_observations=jnp.asarray(rng.normal(size=(n, 3)), jnp.float32),
+        terminals=jnp.asarray(rng.random(n) < 0.1, jnp.float32),
+    )
+
+
+@pytest.mark.parametrize("name", algos.names())
+def test_update_metrics_finite_and_loss_falls_on_a_fixed_batch(name):
+    algo = algos.get(name)
+    cfg = algo.make_config({"hidden": (32, 32)})
+    state = algo.init(jax.random.PRNGKey(0), SPEC, cfg)
+    batch = fixed_batch()
+    update = jax.jit(lambda s: algo.update(s, batch, cfg, SPEC))
+    losses = []
+    for _ in range(100):
+        state, m = update(state)
+        assert all(np.isfinite(float(v)) for v in m.values())
+        losses.append(float(m["loss"]))
+    assert losses[-1] < 0.8 * losses[0]
+    if name != "bc":
+        assert {"q_data", "q_ood", "td_error"} <= set(m)
+    actions = algo.act(state, batch.observations, cfg, SPEC)
+    assert actions.shape == (64,) and int(actions.min()) >= 0 and int(actions.max()) < 4
+    probs = algo.action_probs(state, batch.observations, cfg, SPEC)
+    np.testing.assert_allclose(np.asarray(probs).sum(-1), 1.0, rtol=1e-5)
+
+
+def bandit(n=4000, probs=(0.6, 0.3, 0.1, 0.0), seed=0) -> Dataset:
+    """One-step episodes from a state-independent behaviour policy; action a pays a."""
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(n, 3)).astype(np.float32)
+    actions = rng.choice(4, size=n, p=probs)
+    return Dataset.from_transitions(obs, actions, actions.astype(np.float32), np.zeros_like(obs),
+                                    np.ones(n, bool), np.zeros(n, bool), Discrete(4), origin="bandit")
+
+
+def test_bc_recovers_the_behaviour_action_frequencies():
+    data = bandit()
+    run = train(data, "bc", {"hidden": (32, 32)}, steps=1500, seeds=2, batch_size=256, chunk_size=500,
+                progress=False)
+    probs = run.action_probs(np.random.default_rng(1).normal(size=(500, 3)).astype(np.float32))
+    freq = np.bincount(data.actions, minlength=4) / data.num_steps
+    np.testing.assert_allclose(probs.mean(axis=1), np.broadcast_to(freq, (2, 4)), atol=0.04)
+
+
+def test_dqn_learns_seen_rewards_and_invents_the_unseen_one():
+    run = train(bandit(), "dqn", {"hidden": (32, 32), "learning_rate": 1e-3}, steps=2000, seeds=2,
+                batch_size=256, chunk_size=500, progress=False)
+    q = run.q_values(np.random.default_rng(1).normal(size=(200, 3)).astype(np.float32)).mean(axis=1)
+    np.testing.assert_allclose(q[:, :3], np.broadcast_to([0.0, 1.0, 2.0], (2, 3)), atol=0.1)
+    # action 3 is never logged: its value is whatever the network extrapolates, not its reward 3
+    assert np.all(np.abs(q[:, 3] - 3.0) > 0.5)

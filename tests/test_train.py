@@ -1,0 +1,125 @@
+"""The engine: reproducibility, resume, vmapped seeds, run folders and refusals."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from tether.data import Box, Dataset, Discrete
+from tether.errors import ConfigError
+from tether.train import Run, train
+
+
+@pytest.fixture(scope="module")
+def data() -> Dataset:
+    rng = np.random.default_rng(0)
+    n = 600
+    obs = rng.normal(size=(n, 4)).astype(np.float32)
+    term = np.zeros(n, bool)
+    term[49::50] = True
+    return Dataset.from_transitions(obs, rng.integers(0, 3, n), rng.normal(size=n), np.roll(obs, -1, 0),
+                                    term, np.zeros(n, bool), Discrete(3), origin="synthetic")
+
+
+SMALL = {"hidden": (16, 16)}
+
+
+def leaves(run):
+    return jax.tree.leaves(run.state)
+
+
+def same(a, b) -> bool:
+    return all(np.array_equal(x, y) for x, y in zip(leaves(a), leaves(b), strict=True))
+
+
+def test_same_seed_gives_identical_parameters(data):
+    a = train(data, "dqn", SMALL, steps=200, seeds=2, chunk_size=100, batch_size=32, progress=False)
+    b = train(data, "dqn", SMALL, steps=200, seeds=2, chunk_size=100, batch_size=32, progress=False)
+    c = train(data, "dqn", SMALL, steps=200, seeds=2, seed=5, chunk_size=100, batch_size=32, progress=False)
+    assert same(a, b)
+    assert not same(a, c)
+    assert a.metrics == b.metrics
+
+
+def test_resume_is_bit_identical_to_an_uninterrupted_run(data, tmp_path):
+    kw = dict(steps=400, seeds=2, chunk_size=100, batch_size=32, checkpoint_every=100, progress=False)
+    full = train(data, "dqn", SMALL, out=tmp_path / "full", **kw)
+    train(data, "dqn", SMALL, out=tmp_path / "cut", **{**kw, "steps": 200})
+    resumed = train(data, "dqn", SMALL, out=tmp_path / "cut", resume=True, **kw)
+    assert resumed.step == 400
+    assert same(full, resumed)
+    lines = (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()
+    assert lines == (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()
+    assert same(Run.load(tmp_path / "cut"), full)
+
+
+def test_resume_after_a_crash_drops_metrics_past_the_checkpoint(data, tmp_path):
+    kw = dict(seeds=1, chunk_size=100, batch_size=32, checkpoint_every=200, progress=False)
+    full = train(data, "bc", SMALL, steps=400, out=tmp_path / "full", **kw)
+    train(data, "bc", SMALL, steps=300, out=tmp_path / "cut", **kw)
+    # a crash after step 300: the last checkpoint was step 300 (the end), pretend it was 200
+    ckpts = sorted((tmp_path / "cut" / "checkpoints").glob("*.msgpack"))
+    ckpts[-1].unlink()
+    (tmp_path / "cut" / "params.msgpack").unlink()
+    with open(tmp_path / "cut" / "metrics.jsonl", "a") as f:
+        f.write('{"step": 3')  # a torn line
+    resumed = train(data, "bc", SMALL, steps=400, out=tmp_path / "cut", resume=True, **kw)
+    assert same(full, resumed)
+    assert [m["step"] for m in resumed.metrics] == [100, 200, 300, 400]
+
+
+def test_vmapped_seeds_equal_separate_runs(data):
+    together = train(data, "dqn", SMALL, steps=200, seeds=3, chunk_size=100, batch_size=32, progress=False)
+    for i in range(3):
+        alone = train(data, "dqn", SMALL, steps=200, seeds=1, seed=i, chunk_size=100, batch_size=32,
+                      progress=False)
+        for x, y in zip(jax.tree.leaves(together.seed_state(i)), leaves(alone), strict=True):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y)[0], rtol=1e-5, atol=1e-6)
+
+
+def test_run_folder_layout(data, tmp_path):
+    run = train(data, "dqn", SMALL, steps=300, seeds=2, chunk_size=100, batch_size=32,
+                checkpoint_every=100, out=tmp_path / "r", progress=False)
+    folder = tmp_path / "r"
+    cfg = json.loads((folder / "config.json").read_text())
+    assert cfg["algo"] == "dqn" and cfg["algo_config"]["hidden"] == [16, 16]
+    assert cfg["settings"]["steps"] == 300 and cfg["dataset"]["steps"] == data.num_steps
+    lines = [json.loads(x) for x in (folder / "metrics.jsonl").read_text().splitlines()]
+    assert [(m["step"], m["seed"]) for m in lines] == [(s, k) for s in (100, 200, 300) for k in (0, 1)]
+    assert {"q_data", "q_ood", "td_error", "loss"} <= set(lines[0])
+    assert len(list((folder / "checkpoints").glob("step_*.msgpack"))) == 2  # the last two kept
+    assert (folder / "params.msgpack").is_file()
+    assert not list(folder.rglob(".*tmp*"))
+    loaded = Run.load(folder)
+    assert loaded.step == 300 and same(loaded, run)
+    obs = data.observations[:7]
+    assert np.array_equal(loaded.act(obs), run.act(obs))
+
+
+def test_dataset_gamma_hint_is_used_unless_overridden(data):
+    hinted = data.with_metadata(gamma=0.5)
+    assert train(hinted, "dqn", SMALL, steps=1, chunk_size=1, batch_size=4, progress=False).config.gamma == 0.5
+    run = train(hinted, "dqn", {**SMALL, "gamma": 0.7}, steps=1, chunk_size=1, batch_size=4, progress=False)
+    assert run.config.gamma == 0.7
+
+
+def test_refusals(data, tmp_path):
+    with pytest.raises(ConfigError, match="unknown algorithm 'cql2'.*known: bc, dqn"):
+        train(data, "cql2", steps=1)
+    with pytest.raises(ConfigError, match="dqn has no option lr"):
+        train(data, "dqn", {"lr": 1.0}, steps=1)
+    with pytest.raises(ConfigError, match="steps must be at least 1"):
+        train(data, "dqn", steps=0)
+    cont = Dataset.from_transitions(np.zeros((3, 2)), np.zeros((3, 1)), np.zeros(3), np.zeros((3, 2)),
+                                    [0, 0, 1], [0, 0, 0], Box((-1.0,), (1.0,)), origin="cont.npz")
+    with pytest.raises(ConfigError, match="dqn takes discrete actions but dataset cont.npz has continuous"):
+        train(cont, "dqn", steps=1)
+    train(data, "bc", SMALL, steps=10, chunk_size=10, batch_size=4, out=tmp_path / "r", progress=False)
+    with pytest.raises(ConfigError, match="already holds a run"):
+        train(data, "bc", SMALL, steps=10, chunk_size=10, batch_size=4, out=tmp_path / "r", progress=False)
+    with pytest.raises(ConfigError, match="algo_config differs"):
+        train(data, "bc", {"hidden": (8,)}, steps=20, chunk_size=10, batch_size=4, out=tmp_path / "r",
+              resume=True, progress=False)
+    with pytest.raises(ConfigError, match="not a run folder"):
+        Run.load(tmp_path)
