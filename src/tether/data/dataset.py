@@ -7,14 +7,14 @@ apart (``final_observations``), so observations live once in memory.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 
 from tether.data.spaces import ActionSpace, Box, Discrete
 from tether.errors import DatasetError
-
-METADATA_KEYS = ("source", "env_id", "gamma", "description")
 
 
 @dataclass(eq=False)
@@ -70,6 +70,11 @@ class Dataset:
                 f"observations has {n} rows but next_observations has {len(nxt)}, terminals "
                 f"{len(term)}, timeouts {len(tout)} in {origin}"
             )
+        if nxt.shape != obs.shape:
+            raise DatasetError(
+                f"next_observations has shape {nxt.shape} but observations has {obs.shape} "
+                f"in {origin}"
+            )
         ends = np.flatnonzero(term | tout)
         if n and (len(ends) == 0 or ends[-1] != n - 1):
             ends = np.append(ends, n - 1)
@@ -78,7 +83,10 @@ class Dataset:
         inner[ends] = False
         if n > 1:
             inside = np.flatnonzero(inner[:-1])
-            differ = inside[np.any(nxt[inside] != obs[inside + 1], axis=tuple(range(1, obs.ndim)))]
+            a, b = nxt[inside], obs[inside + 1]
+            # NaN == NaN here, so a NaN observation is reported by validate() as a NaN.
+            same = (a == b) | ((a != a) & (b != b))
+            differ = inside[~np.all(same, axis=tuple(range(1, obs.ndim)))]
             if len(differ):
                 r = int(differ[0])
                 raise DatasetError(
@@ -162,6 +170,12 @@ class Dataset:
     def with_metadata(self, **updates) -> Dataset:
         return replace(self, metadata={**self.metadata, **updates})
 
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write to path atomically, in the format its extension names (.parquet, .npz)."""
+        from tether.data.formats import save
+
+        return save(self, path)
+
     # ------------------------------------------------------------------ validation
 
     def validate(self) -> Dataset:
@@ -234,10 +248,15 @@ class Dataset:
         if len(starts) == 0 or starts[0] != 0:
             fail("episode_starts must begin with row 0")
         lengths = np.diff(np.append(starts, n))
-        empty = np.flatnonzero(lengths <= 0)
+        empty = np.flatnonzero(lengths == 0)
         if len(empty):
             e = int(empty[0])
             fail(f"episode {e} has zero steps (it starts at row {int(starts[e])})")
+        backwards = np.flatnonzero(lengths < 0)
+        if len(backwards):
+            e = int(backwards[0])
+            fail(f"episode_starts[{e + 1 if e + 1 < len(starts) else e}] is out of order or past the "
+                 f"last row {n - 1}")
         e_count = len(starts)
         if self.final_observations.shape != (e_count, self.observations.shape[1]):
             fail(

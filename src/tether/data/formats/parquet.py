@@ -1,0 +1,160 @@
+"""The native format: Parquet, one row per step, the tether header in the schema metadata."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import BinaryIO
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from tether.data.dataset import Dataset
+from tether.data.formats import header_json, parse_header
+from tether.data.spaces import Discrete
+from tether.errors import DatasetError
+
+VECTOR = "fixed_size_list<float32>"  # stands for any list size in the column checks below
+BATCH_ROWS = 1 << 17
+
+
+def _vectors(x: np.ndarray, null: np.ndarray | None = None) -> pa.FixedSizeListArray:
+    mask = None if null is None else pa.array(null)
+    return pa.FixedSizeListArray.from_arrays(pa.array(x.reshape(-1)), x.shape[1], mask=mask)
+
+
+def write(ds: Dataset, file: BinaryIO) -> None:
+    last = ds.episode_ends - 1
+    is_last = np.zeros(ds.num_steps, dtype=bool)
+    is_last[last] = True
+    # Fixed-size lists keep child slots even for null rows; Parquet does not store them.
+    final = np.zeros_like(ds.observations)
+    final[last] = ds.final_observations
+    columns = {
+        "episode": pa.array(ds.episode_index.astype(np.int64, copy=False)),
+        "step": pa.array(
+            np.arange(ds.num_steps) - np.repeat(ds.episode_starts, ds.episode_lengths)
+        ),
+        "observation": _vectors(ds.observations),
+        "action": pa.array(ds.actions) if ds.discrete else _vectors(ds.actions),
+        "reward": pa.array(ds.rewards),
+        "terminal": pa.array(ds.terminals),
+        "timeout": pa.array(ds.timeouts),
+        "final_observation": _vectors(final, null=~is_last),
+    }
+    if ds.behavior_probs is not None:
+        columns["behavior_prob"] = pa.array(ds.behavior_probs)
+    table = pa.table(columns, metadata={b"tether": header_json(ds).encode()})
+    # Dictionaries pay off for the integer columns only; on float columns they made reading a
+    # 1M x 17 observation column 4x slower. Page checksums turn a flipped byte into an error on
+    # read instead of a wrong number.
+    dictionary = ["episode", "step", "action"] if ds.discrete else ["episode", "step"]
+    pq.write_table(table, file, use_dictionary=dictionary, write_page_checksum=True)
+
+
+def read(path: Path) -> Dataset:
+    origin = path.name
+    try:
+        with pq.ParquetFile(path, page_checksum_verification=True) as pf:
+            return _read(pf, origin)
+    except (pa.ArrowException, OSError) as e:
+        detail = " ".join(str(e).split()) or type(e).__name__
+        raise DatasetError(f"{origin} is not a readable Parquet file: {detail}") from None
+
+
+def _column(
+    pf: pq.ParquetFile,
+    name: str,
+    expected: pa.DataType | str,
+    origin: str,
+    present: np.ndarray | None = None,
+) -> np.ndarray:
+    """One column as a NumPy array of its non-null rows; ``present``: the rows that must be set.
+
+    Decoding a batch at a time keeps peak memory near the size of the result; decoding a whole
+    1M x 17 observation column at once peaked at 5x its size.
+    """
+    schema = pf.schema_arrow
+    if name not in schema.names:
+        raise DatasetError(f"{origin} has no column {name!r}")
+    t = schema.field(name).type
+    vector = pa.types.is_fixed_size_list(t)
+    ok = vector and t.value_type == pa.float32() if expected == VECTOR else t == expected
+    if not ok:
+        raise DatasetError(f"column {name} must be {expected}, got {t} in {origin}")
+
+    if present is None:
+        present = np.ones(pf.metadata.num_rows, dtype=bool)
+    rows = int(present.sum())
+    dtype = (t.value_type if vector else t).to_pandas_dtype()
+    out = np.empty((rows, t.list_size) if vector else rows, dtype=dtype)
+    row = filled = 0
+    for batch in pf.iter_batches(batch_size=BATCH_ROWS, columns=[name]):
+        arr = batch.column(0)
+        valid = arr.is_valid().to_numpy(zero_copy_only=False)
+        wrong = np.flatnonzero(valid != present[row : row + len(arr)])
+        if len(wrong):
+            i = int(wrong[0])
+            state, must = ("set", "null") if valid[i] else ("null", "set")
+            raise DatasetError(
+                f"column {name} is {state} at row {row + i}, where it must be {must}, in {origin}"
+            )
+        values = (arr.flatten() if vector else arr.drop_null()).to_numpy(zero_copy_only=False)
+        k = int(valid.sum())
+        out[filled : filled + k] = values.reshape(out[filled : filled + k].shape)
+        row += len(arr)
+        filled += k
+    return out
+
+
+def _read(pf: pq.ParquetFile, origin: str) -> Dataset:
+    meta = pf.schema_arrow.metadata or {}
+    if b"tether" not in meta:
+        raise DatasetError(
+            f"{origin} is a Parquet file without tether metadata (schema key 'tether'); "
+            f"tether reads only Parquet files it wrote"
+        )
+    space, metadata = parse_header(meta[b"tether"], origin)
+
+    episode = _column(pf, "episode", pa.int64(), origin)
+    n = len(episode)
+    change = np.diff(episode)
+    down = np.flatnonzero(change < 0)
+    if len(down):
+        r = int(down[0]) + 1
+        raise DatasetError(
+            f"column episode decreases at row {r} ({int(episode[r - 1])} then {int(episode[r])}); "
+            f"rows must be stored episode by episode in {origin}"
+        )
+    starts = np.flatnonzero(change) + 1
+    starts = np.concatenate([[0], starts]).astype(np.int64) if n else np.zeros(0, np.int64)
+    lengths = np.diff(np.append(starts, n))
+    step = _column(pf, "step", pa.int64(), origin)
+    expected = np.arange(n) - np.repeat(starts, lengths)
+    wrong = np.flatnonzero(step != expected)
+    if len(wrong):
+        r = int(wrong[0])
+        raise DatasetError(
+            f"column step is {int(step[r])} at row {r}, expected {int(expected[r])}; "
+            f"rows must be stored in step order in {origin}"
+        )
+    is_last = np.zeros(n, dtype=bool)
+    is_last[starts + lengths - 1] = True
+
+    probs = None
+    if "behavior_prob" in pf.schema_arrow.names:
+        probs = _column(pf, "behavior_prob", pa.float32(), origin)
+    discrete = isinstance(space, Discrete)
+    return Dataset(
+        observations=_column(pf, "observation", VECTOR, origin),
+        actions=_column(pf, "action", pa.int64() if discrete else VECTOR, origin),
+        rewards=_column(pf, "reward", pa.float32(), origin),
+        terminals=_column(pf, "terminal", pa.bool_(), origin),
+        timeouts=_column(pf, "timeout", pa.bool_(), origin),
+        episode_starts=starts,
+        final_observations=_column(pf, "final_observation", VECTOR, origin, present=is_last),
+        action_space=space,
+        behavior_probs=probs,
+        metadata=metadata,
+        origin=origin,
+    )

@@ -1,0 +1,47 @@
+"""Shared fixtures for the test suite."""
+
+import numpy as np
+import pytest
+
+from tether.data import Box, Dataset, Discrete
+
+# ---------------------------------------------------------------- tiny datasets (tests/data)
+
+
+@pytest.fixture
+def tiny_discrete() -> Dataset:
+    """7 steps, 3 episodes: rows 0-2 end terminal, 3-4 end by timeout, 5-6 are cut by the log."""
+    obs = np.arange(14, dtype=np.float32).reshape(7, 2)
+    nxt = np.concatenate([obs[1:], [[0, 0]]]).astype(np.float32)
+    nxt[[2, 4, 6]] = [[100, 101], [102, 103], [104, 105]]
+    return Dataset.from_transitions(
+        observations=obs,
+        actions=[0, 1, 2, 1, 1, 0, 1],
+        rewards=[1.0, 0.0, 2.0, -1.0, 0.5, 0.0, 3.0],
+        next_observations=nxt,
+        terminals=[0, 0, 1, 0, 0, 0, 0],
+        timeouts=[0, 0, 0, 0, 1, 0, 0],
+        action_space=Discrete(3),
+        behavior_probs=[0.5, 0.25, 1.0, 0.5, 0.5, 0.75, 0.125],
+        metadata={"source": "synthetic", "gamma": 0.99, "nested": {"a": [1, 2.5, {"b": None}]}},
+        origin="tiny.parquet",
+    )
+
+
+@pytest.fixture
+def tiny_continuous() -> Dataset:
+    """5 steps, 2 episodes of a 2-d Box in [-1, 1] x [-1, 2]: rows 0-2 terminal, 3-4 timeout."""
+    obs = np.random.default_rng(0).normal(size=(5, 3)).astype(np.float32)
+    nxt = np.concatenate([obs[1:], [[0, 0, 0]]]).astype(np.float32)
+    nxt[[2, 4]] = [[7, 8, 9], [-7, -8, -9]]
+    return Dataset.from_transitions(
+        observations=obs,
+        actions=[[-1, 0], [0.5, 2], [1, -1], [0, 1], [-0.5, 0.5]],
+        rewards=[0.25, -0.5, 1.0, 2.0, 0.0],
+        next_observations=nxt,
+        terminals=[0, 0, 1, 0, 0],
+        timeouts=[0, 0, 0, 0, 1],
+        action_space=Box(low=(-1.0, -1.0), high=(1.0, 2.0)),
+        metadata={"env_id": "Tiny-v0", "description": "two episodes"},
+        origin="tiny.npz",
+    )
