@@ -2,6 +2,9 @@
 
 steps/s is the median of 3 timed chunks after a compile chunk; compile time is reported apart.
 Shapes follow the foundation issue: obs 8, 4 discrete actions, 256×256 MLPs, batch 256, 1 seed.
+This machine's speed varies from run to run, so each algorithm is also given as a ratio to a
+reference measured in the same run: one Adam regression step of the same MLP on the same batch,
+the least any update that trains one such network can cost.
 """
 
 from __future__ import annotations
@@ -13,10 +16,13 @@ import statistics
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+import optax
 
 from tether import algos
 from tether.algos.core import Spec
+from tether.algos.nets import MLP
 from tether.data.dataset import Dataset
 from tether.data.spaces import Discrete
 from tether.train import DeviceData, Settings, _chunk_runner, _init_keys, _init_states
@@ -41,9 +47,38 @@ def measure(name: str, ds: Dataset, batch_size: int, chunk: int, repeats: int = 
     cfg = algo.make_config({})
     spec = Spec(ds.obs_dim, ds.action_space)
     settings = Settings(steps=chunk, seeds=1, batch_size=batch_size, chunk_size=chunk)
-    data = DeviceData.from_dataset(ds)
     run = _chunk_runner(algo, cfg, spec, batch_size)
     carry = (_init_states(algo, spec, cfg, settings), _init_keys(settings))
+    return timed(run, carry, DeviceData.from_dataset(ds), chunk, repeats)
+
+
+def reference(ds: Dataset, batch_size: int, chunk: int, repeats: int = 3) -> dict:
+    """Steps/s of a plain supervised step: MLP(256, 256) regression on Q-sized outputs, Adam."""
+    net, opt = MLP((256, 256), ds.action_space.n), optax.adam(3e-4)
+
+    def one(carry, data: DeviceData, length: int):
+        def body(c, _):
+            (params, opt_state), key = c
+            key, sub = jax.random.split(key)
+            b = data.sample(sub, batch_size)
+
+            def loss(p):
+                return jnp.mean((net.apply(p, b.observations) - b.rewards[:, None]) ** 2)
+
+            value, grads = jax.value_and_grad(loss)(params)
+            updates, opt_state = opt.update(grads, opt_state, params)
+            return ((optax.apply_updates(params, updates), opt_state), key), {"loss": value}
+
+        carry, ms = jax.lax.scan(body, carry, None, length=length)
+        return carry, jax.tree.map(jnp.mean, ms)
+
+    run = jax.jit(one, static_argnums=2)
+    params = net.init(jax.random.PRNGKey(0), jnp.zeros((1, ds.obs_dim)))
+    carry = ((params, opt.init(params)), jax.random.PRNGKey(1))
+    return timed(run, carry, DeviceData.from_dataset(ds), chunk, repeats)
+
+
+def timed(run, carry, data: DeviceData, chunk: int, repeats: int) -> dict:
     t0 = time.perf_counter()
     carry, m = run(carry, data, chunk)
     jax.block_until_ready(m)
@@ -59,7 +94,6 @@ def measure(name: str, ds: Dataset, batch_size: int, chunk: int, repeats: int = 
         "min": min(rates),
         "max": max(rates),
         "compile_s": max(first - chunk / statistics.median(rates), 0.0),
-        "batch_size": batch_size,
         "chunk": chunk,
     }
 
@@ -73,12 +107,14 @@ def main() -> None:
     args = p.parse_args()
 
     ds = synthetic_discrete(DISCRETE["obs_dim"], DISCRETE["num_actions"], DISCRETE["steps"])
-    results = {}
-    for name in args.algos.split(","):
-        results[name] = measure(name.strip(), ds, args.batch_size, args.chunk)
-        r = results[name]
-        print(f"{name:8s} {r['steps_per_s']:8.0f} steps/s  (min {r['min']:.0f}, max {r['max']:.0f}, "
-              f"compile {r['compile_s']:.1f} s)", flush=True)
+    ref = reference(ds, args.batch_size, args.chunk)
+    print(f"{'reference':10s} {ref['steps_per_s']:6.0f} steps/s  (one Adam step of the same MLP)")
+    results = {"reference": ref}
+    for name in (n.strip() for n in args.algos.split(",")):
+        r = results[name] = measure(name, ds, args.batch_size, args.chunk)
+        r["ratio_to_reference"] = r["steps_per_s"] / ref["steps_per_s"]
+        print(f"{name:10s} {r['steps_per_s']:6.0f} steps/s  ({r['ratio_to_reference']:.2f}× reference; "
+              f"min {r['min']:.0f}, max {r['max']:.0f}, compile {r['compile_s']:.1f} s)", flush=True)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak RSS {peak_mb:.0f} MB; jax {jax.__version__} on {jax.devices()[0].platform}, "
           f"obs {DISCRETE['obs_dim']}, {DISCRETE['num_actions']} actions, batch {args.batch_size}")

@@ -54,13 +54,10 @@ def double_q_target(q_next_online, q_next_target, rewards, terminals, gamma):
 
 def update(state: DQNState, batch: Batch, cfg: DQNConfig, spec: Spec) -> tuple[DQNState, Metrics]:
     net = _net(spec, cfg)
-    target = double_q_target(
-        net.apply(state.params, batch.next_observations),
-        net.apply(state.target_params, batch.next_observations),
-        batch.rewards,
-        batch.terminals,
-        cfg.gamma,
-    )
+    # online and target nets on s' as one stacked network: one batched matmul per layer
+    both = jax.tree.map(lambda p, t: jnp.stack([p, t]), state.params, state.target_params)
+    q_next_online, q_next_target = jax.vmap(lambda p: net.apply(p, batch.next_observations))(both)
+    target = double_q_target(q_next_online, q_next_target, batch.rewards, batch.terminals, cfg.gamma)
 
     def loss_fn(params):
         q = net.apply(params, batch.observations)
