@@ -161,15 +161,16 @@ def train(algo, dataset_path, steps, seeds, seed, out, resume, batch_size, chunk
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the results here.")
 def evaluate(run_dir, env_id, episodes, seed, json_path) -> None:
     """Roll every seed's policy out and print mean ± std return per seed."""
+    from tether.atomic import atomic_write
     from tether.evaluate import evaluate as run_eval
-    from tether.train import Run, _atomic_write
+    from tether.train import Run
 
     result = run_eval(Run.load(run_dir), env_id, episodes=episodes, seed=seed)
     _print_table(f"{env_id}: {episodes} episodes per seed", ["seed", "return mean", "± std"],
                  [[s, f"{m:.2f}", f"{d:.2f}"] for s, m, d in zip(result.seeds, result.mean, result.std, strict=True)])
     console.print(f"over seeds: {result.mean.mean():.2f} ± {result.mean.std():.2f}")
     if json_path:
-        _atomic_write(Path(json_path), json.dumps(result.to_dict(), indent=2).encode())
+        atomic_write(Path(json_path), json.dumps(result.to_dict(), indent=2).encode())
 
 
 def _print_table(title: str, columns: list[str], rows: list[list]) -> None:

@@ -12,9 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
+from tether.atomic import atomic_write
 from tether.envs import tabular
 from tether.envs import two_state as ts
-from tether.train import _atomic_write, train
+from tether.train import train
 
 EXTRAPOLATED_Q = 5.0  # the lesson's "say 5" for Q(s2, a2)
 
@@ -26,7 +27,7 @@ def run(out: str | Path = "runs/lesson", *, quick: bool = False, seeds: int = 5,
     out.mkdir(parents=True, exist_ok=True)
     result = {"two_state": two_state(out / "two_state", quick=quick, seeds=seeds,
                                      episodes=episodes, seed=seed, progress=progress)}
-    _atomic_write(out / "lesson.json", json.dumps(result, indent=2).encode())
+    atomic_write(out / "lesson.json", json.dumps(result, indent=2).encode())
     return result
 
 

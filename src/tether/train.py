@@ -6,7 +6,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 import time
 from dataclasses import dataclass, field
 from functools import partial
@@ -20,6 +19,7 @@ import numpy as np
 
 from tether import algos
 from tether.algos.core import Algorithm, Batch, Spec
+from tether.atomic import atomic_write
 from tether.data.dataset import Dataset
 from tether.data.spaces import space_from_dict
 from tether.errors import ConfigError
@@ -226,7 +226,7 @@ def train(
             advance(length)
     state = carry[0]
     if out_dir is not None:
-        _atomic_write(out_dir / PARAMS_FILE, _serialize(done, carry))
+        atomic_write(out_dir / PARAMS_FILE, _serialize(done, carry))
     return Run(algorithm, cfg, spec, settings, state, done, metrics, out_dir, record)
 
 
@@ -291,15 +291,15 @@ def _open_run_folder(out: Path, record: dict, carry, resume: bool):
             if done > record["settings"]["steps"]:
                 raise ConfigError(f"cannot resume {out}: it already ran {done} steps, more than --steps")
             metrics = [m for m in read_metrics(out) if m["step"] <= done]
-            _atomic_write(out / METRICS_FILE, "".join(json.dumps(m) + "\n" for m in metrics).encode())
+            atomic_write(out / METRICS_FILE, "".join(json.dumps(m) + "\n" for m in metrics).encode())
             (out / PARAMS_FILE).unlink(missing_ok=True)
-            _atomic_write(cfg_path, json.dumps(record, indent=2).encode())
+            atomic_write(cfg_path, json.dumps(record, indent=2).encode())
             return done, carry, metrics
     out.mkdir(parents=True, exist_ok=True)
     (out / CHECKPOINT_DIR).mkdir(exist_ok=True)
     (out / METRICS_FILE).unlink(missing_ok=True)
-    _atomic_write(cfg_path, json.dumps(record, indent=2).encode())
-    _atomic_write(out / METRICS_FILE, b"")
+    atomic_write(cfg_path, json.dumps(record, indent=2).encode())
+    atomic_write(out / METRICS_FILE, b"")
     return 0, carry, []
 
 
@@ -334,7 +334,7 @@ def _read_state(path: Path, template):
 def _write_checkpoint(out: Path, step: int, carry) -> None:
     folder = out / CHECKPOINT_DIR
     folder.mkdir(exist_ok=True)
-    _atomic_write(folder / f"step_{step:010d}.msgpack", _serialize(step, carry))
+    atomic_write(folder / f"step_{step:010d}.msgpack", _serialize(step, carry))
     for old in sorted(folder.glob("step_*.msgpack"))[:-KEEP_CHECKPOINTS]:
         old.unlink()
 
@@ -342,18 +342,6 @@ def _write_checkpoint(out: Path, step: int, carry) -> None:
 def _latest_checkpoint(out: Path) -> Path | None:
     found = sorted((Path(out) / CHECKPOINT_DIR).glob("step_*.msgpack"))
     return found[-1] if found else None
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def _append_lines(path: Path, lines: list[dict]) -> None:

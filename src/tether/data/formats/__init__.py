@@ -10,6 +10,7 @@ import json
 import os
 from pathlib import Path
 
+from tether.atomic import atomic_open
 from tether.data.dataset import Dataset
 from tether.data.spaces import ActionSpace, space_from_dict
 from tether.errors import DatasetError
@@ -50,25 +51,11 @@ def save(dataset: Dataset, path: str | os.PathLike) -> Path:
     fmt = _format(path)
     # A file that load() would refuse is not worth writing.
     dataset.validate()
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
-        with open(tmp, "wb") as f:
+        with atomic_open(path) as f:
             fmt.write(dataset, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException as e:
-        tmp.unlink(missing_ok=True)
-        if isinstance(e, OSError):
-            raise DatasetError(f"cannot write {path}: {e.strerror or e}") from e
-        raise
-    if os.name == "posix":
-        # Make the rename itself durable, not only the file's contents.
-        fd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+    except OSError as e:
+        raise DatasetError(f"cannot write {path}: {e.strerror or e}") from e
     return path
 
 
