@@ -12,16 +12,7 @@ import pytest
 from tether.data import Dataset, DatasetError, Discrete, load
 from tether.data.formats import npz, parquet, save
 
-ARRAYS = (
-    "observations",
-    "actions",
-    "rewards",
-    "terminals",
-    "timeouts",
-    "episode_starts",
-    "final_observations",
-    "behavior_probs",
-)
+ARRAYS = (*npz.ARRAYS, "behavior_probs")
 
 
 def assert_identical(a: Dataset, b: Dataset) -> None:
