@@ -25,7 +25,7 @@ from tether.algos.core import Spec
 from tether.algos.nets import MLP
 from tether.data.dataset import Dataset
 from tether.data.spaces import Discrete
-from tether.train import DeviceData, Settings, _chunk_runner, _init_keys, _init_states
+from tether.train import DeviceData, Settings, chunk_runner, init_keys, init_states
 
 DISCRETE = {"obs_dim": 8, "num_actions": 4, "steps": 100_000}
 
@@ -47,8 +47,8 @@ def measure(name: str, ds: Dataset, batch_size: int, chunk: int, repeats: int = 
     cfg = algo.make_config({})
     spec = Spec(ds.obs_dim, ds.action_space)
     settings = Settings(steps=chunk, seeds=1, batch_size=batch_size, chunk_size=chunk)
-    run = _chunk_runner(algo, cfg, spec, batch_size)
-    carry = (_init_states(algo, spec, cfg, settings), _init_keys(settings))
+    run = chunk_runner(algo, cfg, spec, batch_size)
+    carry = (init_states(algo, spec, cfg, settings), init_keys(settings))
     return timed(run, carry, DeviceData.from_dataset(ds), chunk, repeats)
 
 

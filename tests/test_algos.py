@@ -33,7 +33,7 @@ def test_update_metrics_finite_and_loss_falls_on_a_fixed_batch(name):
     batch = fixed_batch()
     update = jax.jit(lambda s: algo.update(s, batch, cfg, SPEC))
     losses = []
-    for _ in range(100):
+    for _ in range(200):
         state, m = update(state)
         assert all(np.isfinite(float(v)) for v in m.values())
         losses.append(float(m["loss"]))

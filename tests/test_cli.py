@@ -68,7 +68,7 @@ def test_train_then_evaluate(cartpole_file, tmp_path):
 def test_bad_input_is_one_line_and_exit_2(cartpole_file, tmp_path):
     assert_one_line_error(tether("dataset", "info", tmp_path / "missing.parquet"), "missing.parquet")
     assert_one_line_error(tether("train", "--algo", "nope", "--dataset", cartpole_file, "--steps", 1,
-                                 "--out", tmp_path / "r"), "unknown algorithm 'nope'", "bc, dqn")
+                                 "--out", tmp_path / "r"), "unknown algorithm 'nope'", "bc, bcq, cql, dqn, iql")
     assert_one_line_error(tether("train", "--algo", "bc", "--dataset", cartpole_file, "--steps", 0,
                                  "--out", tmp_path / "r"), "--steps")
     assert_one_line_error(tether("train", "--bogus"), "--bogus")

@@ -105,7 +105,7 @@ def test_dataset_gamma_hint_is_used_unless_overridden(data):
 
 
 def test_refusals(data, tmp_path):
-    with pytest.raises(ConfigError, match="unknown algorithm 'cql2'.*known: bc, dqn"):
+    with pytest.raises(ConfigError, match="unknown algorithm .cql2.*known: bc, bcq, cql, dqn, iql"):
         train(data, "cql2", steps=1)
     with pytest.raises(ConfigError, match="dqn has no option lr"):
         train(data, "dqn", {"lr": 1.0}, steps=1)

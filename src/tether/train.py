@@ -99,7 +99,7 @@ class Run:
         fn = getattr(self.algo, fn_name)
         if fn is None:
             raise ConfigError(f"{self.algo.name} has no {fn_name}")
-        return np.asarray(_per_seed(fn, self.config, self.spec)(self.state, jnp.asarray(obs)))
+        return np.asarray(per_seed(fn, self.config, self.spec)(self.state, jnp.asarray(obs)))
 
     def act(self, obs) -> np.ndarray:
         """Actions of every seed's policy: obs [B, d] -> [S, B], or obs [S, B, d] -> [S, B]."""
@@ -126,7 +126,7 @@ class Run:
             settings = Settings(**saved["settings"])
         except (KeyError, TypeError, ValueError) as e:
             raise ConfigError(f"{cfg_path} is not a tether run config ({e})") from None
-        template = _init_states(algo, spec, config, settings), _init_keys(settings)
+        template = init_states(algo, spec, config, settings), init_keys(settings)
         params_file = path / PARAMS_FILE
         source = params_file if params_file.is_file() else _latest_checkpoint(path)
         if source is None:
@@ -141,7 +141,7 @@ def _per_seed_apply(fn, config, spec, state, obs):
     return jax.vmap(lambda s, o: fn(s, o, config, spec), in_axes=(0, axis))(state, obs)
 
 
-def _per_seed(fn, config, spec):
+def per_seed(fn, config, spec):
     return partial(_per_seed_apply, fn, config, spec)
 
 
@@ -203,21 +203,21 @@ def train(
         "tether_version": _version(),
     }
 
-    carry = _init_states(algorithm, spec, cfg, settings), _init_keys(settings)
+    carry = init_states(algorithm, spec, cfg, settings), init_keys(settings)
     done, metrics = 0, []
     out_dir = Path(out) if out is not None else None
     if out_dir is not None:
         done, carry, metrics = _open_run_folder(out_dir, record, carry, resume)
 
     data = DeviceData.from_dataset(dataset)
-    chunk_fn = _chunk_runner(algorithm, cfg, spec, settings.batch_size)
+    chunk_fn = chunk_runner(algorithm, cfg, spec, settings.batch_size)
     every = max(1, -(-settings.checkpoint_every // settings.chunk_size)) * settings.chunk_size
-    with _progress(progress, algorithm.name, settings, done) as advance:
+    with progress_bar(progress, algorithm.name, settings, done) as advance:
         while done < settings.steps:
             length = min(settings.chunk_size, settings.steps - done)
             carry, chunk_metrics = chunk_fn(carry, data, length)
             done += length
-            lines = _metric_lines(chunk_metrics, done, settings)
+            lines = metric_lines(chunk_metrics, done, settings)
             metrics.extend(lines)
             if out_dir is not None:
                 _append_lines(out_dir / METRICS_FILE, lines)
@@ -230,7 +230,7 @@ def train(
     return Run(algorithm, cfg, spec, settings, state, done, metrics, out_dir, record)
 
 
-def _chunk_runner(algorithm: Algorithm, cfg, spec: Spec, batch_size: int):
+def chunk_runner(algorithm: Algorithm, cfg, spec: Spec, batch_size: int):
     """A jitted function running `length` updates for every seed at once."""
 
     def one_seed(carry, data: DeviceData, length: int):
@@ -247,12 +247,12 @@ def _chunk_runner(algorithm: Algorithm, cfg, spec: Spec, batch_size: int):
     return lambda carry, data, length: run(carry, data, length)
 
 
-def _init_states(algorithm: Algorithm, spec: Spec, cfg, settings: Settings):
+def init_states(algorithm: Algorithm, spec: Spec, cfg, settings: Settings):
     keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(s), 0) for s in _seed_values(settings)])
     return jax.jit(jax.vmap(lambda k: algorithm.init(k, spec, cfg)))(keys)
 
 
-def _init_keys(settings: Settings) -> jax.Array:
+def init_keys(settings: Settings) -> jax.Array:
     return jnp.stack([jax.random.fold_in(jax.random.PRNGKey(s), 1) for s in _seed_values(settings)])
 
 
@@ -260,7 +260,7 @@ def _seed_values(settings: Settings) -> list[int]:
     return [settings.seed + i for i in range(settings.seeds)]
 
 
-def _metric_lines(chunk_metrics: dict, step: int, settings: Settings) -> list[dict]:
+def metric_lines(chunk_metrics: dict, step: int, settings: Settings) -> list[dict]:
     host = {k: np.asarray(v) for k, v in chunk_metrics.items()}
     return [
         {"step": step, "seed": s, **{k: float(v[i]) for k, v in host.items()}}
@@ -364,7 +364,7 @@ def _version() -> str:
     return __version__
 
 
-class _progress:
+class progress_bar:
     """A rich progress bar with steps/s and ETA; silent when disabled."""
 
     def __init__(self, enabled: bool, name: str, settings: Settings, done: int):

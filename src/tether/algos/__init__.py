@@ -9,7 +9,10 @@ from tether.errors import ConfigError
 
 _MODULES = {
     "bc": "tether.algos.bc",
+    "bcq": "tether.algos.bcq",
+    "cql": "tether.algos.cql",
     "dqn": "tether.algos.dqn",
+    "iql": "tether.algos.iql",
 }
 
 

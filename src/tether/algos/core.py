@@ -107,3 +107,13 @@ def ood_q(q: jax.Array, actions: jax.Array) -> jax.Array:
     """Per row, the largest Q over the actions the row's logged action is not (discrete)."""
     others = jnp.arange(q.shape[-1])[None, :] != actions[:, None]
     return masked_max(q, others)
+
+
+def polyak(target, online, tau: float):
+    """target ← (1 − τ) target + τ online, leaf by leaf."""
+    return jax.tree.map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
+
+
+def take(q: jax.Array, actions: jax.Array) -> jax.Array:
+    """q[i, actions[i]] for each row i."""
+    return jnp.take_along_axis(q, actions[:, None], axis=-1)[:, 0]

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from tether.algos.core import Algorithm, Batch, Metrics, Spec, ood_q
+from tether.algos.core import Algorithm, Batch, Metrics, Spec, ood_q, take
 from tether.algos.nets import MLP
 
 
@@ -47,30 +47,38 @@ def init(key: jax.Array, spec: Spec, cfg: DQNConfig) -> DQNState:
 
 def double_q_target(q_next_online, q_next_target, rewards, terminals, gamma):
     """r + γ (1 − terminal) Q_target(s', argmax_a' Q_online(s', a')): the max that extrapolates."""
-    best = jnp.argmax(q_next_online, axis=-1)
-    q_next = jnp.take_along_axis(q_next_target, best[:, None], axis=-1)[:, 0]
+    q_next = take(q_next_target, jnp.argmax(q_next_online, axis=-1))
     return rewards + gamma * (1.0 - terminals) * q_next
 
 
-def update(state: DQNState, batch: Batch, cfg: DQNConfig, spec: Spec) -> tuple[DQNState, Metrics]:
-    net = _net(spec, cfg)
-    # online and target nets on s' as one stacked network: one batched matmul per layer
+def next_state_target(net: MLP, state: DQNState, batch: Batch, gamma: float) -> jax.Array:
+    """The double-Q target, with the online and target nets run on s' as one stacked network."""
     both = jax.tree.map(lambda p, t: jnp.stack([p, t]), state.params, state.target_params)
     q_next_online, q_next_target = jax.vmap(lambda p: net.apply(p, batch.next_observations))(both)
-    target = double_q_target(q_next_online, q_next_target, batch.rewards, batch.terminals, cfg.gamma)
+    return double_q_target(q_next_online, q_next_target, batch.rewards, batch.terminals, gamma)
 
-    def loss_fn(params):
-        q = net.apply(params, batch.observations)
-        q_data = jnp.take_along_axis(q, batch.actions[:, None], axis=-1)[:, 0]
-        td = q_data - target
-        return optax.huber_loss(td, delta=cfg.huber_delta).mean(), (q, q_data, td)
 
-    (loss, (q, q_data, td)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+def apply_gradients(state: DQNState, grads, cfg) -> DQNState:
+    """One Adam step, and a copy to the target net every target_update_period steps."""
     updates, opt_state = _optimizer(cfg).update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     step = state.step + 1
     copy = step % cfg.target_update_period == 0
     target_params = jax.tree.map(lambda p, t: jnp.where(copy, p, t), params, state.target_params)
+    return DQNState(params, target_params, opt_state, step)
+
+
+def update(state: DQNState, batch: Batch, cfg: DQNConfig, spec: Spec) -> tuple[DQNState, Metrics]:
+    net = _net(spec, cfg)
+    target = next_state_target(net, state, batch, cfg.gamma)
+
+    def loss_fn(params):
+        q = net.apply(params, batch.observations)
+        q_data = take(q, batch.actions)
+        td = q_data - target
+        return optax.huber_loss(td, delta=cfg.huber_delta).mean(), (q, q_data, td)
+
+    (loss, (q, q_data, td)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     metrics = {
         "loss": loss,
         "q_data": q_data.mean(),
@@ -78,7 +86,7 @@ def update(state: DQNState, batch: Batch, cfg: DQNConfig, spec: Spec) -> tuple[D
         "td_error": jnp.abs(td).mean(),
         "q_target": target.mean(),
     }
-    return DQNState(params, target_params, opt_state, step), metrics
+    return apply_gradients(state, grads, cfg), metrics
 
 
 def act(state: DQNState, obs: jax.Array, cfg: DQNConfig, spec: Spec) -> jax.Array:

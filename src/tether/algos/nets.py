@@ -19,3 +19,25 @@ class MLP(nn.Module):
         for width in self.hidden:
             x = nn.relu(nn.Dense(width)(x))
         return nn.Dense(self.out)(x)
+
+
+class Ensemble(nn.Module):
+    """`size` independent MLPs evaluated as one stacked network: outputs [size, batch, out].
+
+    Twin critics and Q ensembles run as batched matmuls instead of `size` separate ones.
+    """
+
+    hidden: Sequence[int]
+    out: int
+    size: int
+
+    @nn.compact
+    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
+        stacked = nn.vmap(
+            MLP,
+            variable_axes={"params": 0},
+            split_rngs={"params": True},
+            in_axes=None,
+            axis_size=self.size,
+        )
+        return stacked(hidden=self.hidden, out=self.out)(x)

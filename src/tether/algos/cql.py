@@ -1,0 +1,69 @@
+"""Discrete conservative Q-learning: double DQN plus a penalty that pushes Q down on every action
+(a soft maximum) and back up on the logged one, so unseen actions cannot look better than seen."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from tether.algos import dqn
+from tether.algos.core import Algorithm, Batch, Metrics, Spec, ood_q, take
+
+
+@dataclass(frozen=True)
+class CQLConfig:  # Kumar et al. 2020, "Conservative Q-Learning for Offline RL", Eq. 4 (CQL(H))
+    alpha: float = 1.0  # α: weight of the conservative penalty
+    gamma: float = 0.99
+    learning_rate: float = 3e-4
+    hidden: tuple[int, ...] = (256, 256)
+    target_update_period: int = 1000  # as the double DQN it is built on
+    huber_delta: float = 1.0
+
+
+init = dqn.init
+
+
+def conservative_penalty(q: jax.Array, actions: jax.Array) -> jax.Array:
+    """E_s[log Σ_a exp Q(s, a) − Q(s, a_data)]: the CQL(H) regulariser for discrete actions."""
+    return (jax.nn.logsumexp(q, axis=-1) - take(q, actions)).mean()
+
+
+def update(state: dqn.DQNState, batch: Batch, cfg: CQLConfig, spec: Spec) -> tuple[dqn.DQNState, Metrics]:
+    net = dqn._net(spec, cfg)
+    target = dqn.next_state_target(net, state, batch, cfg.gamma)
+
+    def loss_fn(params):
+        q = net.apply(params, batch.observations)
+        q_data = take(q, batch.actions)
+        td = q_data - target
+        td_loss = optax.huber_loss(td, delta=cfg.huber_delta).mean()
+        penalty = conservative_penalty(q, batch.actions)
+        return td_loss + cfg.alpha * penalty, (q, q_data, td, td_loss, penalty)
+
+    (loss, (q, q_data, td, td_loss, penalty)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    state = dqn.apply_gradients(state, grads, cfg)
+    metrics = {
+        "loss": loss,
+        "td_loss": td_loss,
+        "cql_penalty": penalty,
+        "q_data": q_data.mean(),
+        "q_ood": ood_q(q, batch.actions).mean(),
+        "td_error": jnp.abs(td).mean(),
+    }
+    return state, metrics
+
+
+ALGORITHM = Algorithm(
+    name="cql",
+    config=CQLConfig,
+    action_kind="discrete",
+    init=init,
+    update=update,
+    act=dqn.act,
+    action_probs=dqn.action_probs,
+    q_values=dqn.q_values,
+    summary="conservative Q-learning (logsumexp penalty on double DQN)",
+)

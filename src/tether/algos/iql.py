@@ -1,0 +1,121 @@
+"""Discrete implicit Q-learning: the backup never takes a max over actions. V is an upper
+expectile of Q at the logged actions, Q regresses on r + γ V(s'), and the policy is the logged
+actions reweighted by their advantage."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from tether.algos.core import Algorithm, Batch, Metrics, Spec, ood_q, polyak, take
+from tether.algos.nets import MLP, Ensemble
+
+
+@dataclass(frozen=True)
+class IQLConfig:  # Kostrikov et al. 2021, "Offline RL with Implicit Q-Learning", Eqs. 5–7
+    expectile: float = 0.7  # τ in Eq. 5
+    beta: float = 3.0  # inverse temperature β in Eq. 7
+    gamma: float = 0.99
+    learning_rate: float = 3e-4
+    hidden: tuple[int, ...] = (256, 256)
+    tau: float = 0.005  # Polyak rate of the target critics
+    max_weight: float = 100.0  # the reference implementation's clip on exp(β A)
+
+
+class IQLState(NamedTuple):
+    params: dict  # {"q": twin critics, "v": value, "pi": policy logits}
+    target_q: dict
+    opt_state: optax.OptState
+
+
+def _nets(spec: Spec, cfg: IQLConfig):
+    n = spec.num_actions
+    return Ensemble(cfg.hidden, n, 2), MLP(cfg.hidden, 1), MLP(cfg.hidden, n)
+
+
+def _optimizer(cfg: IQLConfig) -> optax.GradientTransformation:
+    return optax.adam(cfg.learning_rate)
+
+
+def init(key: jax.Array, spec: Spec, cfg: IQLConfig) -> IQLState:
+    x = jnp.zeros((1, spec.obs_dim))
+    kq, kv, kp = jax.random.split(key, 3)
+    q, v, pi = _nets(spec, cfg)
+    params = {"q": q.init(kq, x), "v": v.init(kv, x), "pi": pi.init(kp, x)}
+    return IQLState(params, params["q"], _optimizer(cfg).init(params))
+
+
+def expectile_loss(diff: jax.Array, expectile: float) -> jax.Array:
+    """L_2^τ(u) = |τ − 1(u < 0)| u² (Eq. 5), u = Q − V."""
+    weight = jnp.where(diff > 0, expectile, 1.0 - expectile)
+    return weight * diff**2
+
+
+def update(state: IQLState, batch: Batch, cfg: IQLConfig, spec: Spec) -> tuple[IQLState, Metrics]:
+    q_net, v_net, pi_net = _nets(spec, cfg)
+    q_target = take(q_net.apply(state.target_q, batch.observations).min(axis=0), batch.actions)
+
+    # The three losses touch disjoint parameters, so one gradient of their sum is the three
+    # updates of the paper taken at once (Adam is per-parameter).
+    def loss_fn(params):
+        v = v_net.apply(params["v"], batch.observations)[:, 0]
+        v_loss = expectile_loss(q_target - v, cfg.expectile).mean()
+
+        v_next = jax.lax.stop_gradient(v_net.apply(params["v"], batch.next_observations)[:, 0])
+        backup = batch.rewards + cfg.gamma * (1.0 - batch.terminals) * v_next
+        q_all = q_net.apply(params["q"], batch.observations)  # [2, B, n]
+        q_data = jax.vmap(take, in_axes=(0, None))(q_all, batch.actions)
+        q_loss = ((q_data - backup) ** 2).mean(axis=1).sum()
+
+        adv = jax.lax.stop_gradient(q_target - v)
+        weight = jnp.minimum(jnp.exp(cfg.beta * adv), cfg.max_weight)
+        logp = jax.nn.log_softmax(pi_net.apply(params["pi"], batch.observations))
+        actor_loss = -(weight * take(logp, batch.actions)).mean()
+        aux = (q_all.min(axis=0), q_data, backup, v, adv, q_loss, v_loss, actor_loss)
+        return q_loss + v_loss + actor_loss, aux
+
+    (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    q_min, q_data, backup, v, adv, q_loss, v_loss, actor_loss = aux
+    updates, opt_state = _optimizer(cfg).update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    metrics = {
+        "loss": q_loss + v_loss,
+        "q_loss": q_loss,
+        "v_loss": v_loss,
+        "actor_loss": actor_loss,
+        "q_data": take(q_min, batch.actions).mean(),
+        "q_ood": ood_q(q_min, batch.actions).mean(),
+        "v": v.mean(),
+        "advantage": adv.mean(),
+        "td_error": jnp.abs(q_data - backup).mean(),
+    }
+    return IQLState(params, polyak(state.target_q, params["q"], cfg.tau), opt_state), metrics
+
+
+def action_probs(state: IQLState, obs: jax.Array, cfg: IQLConfig, spec: Spec) -> jax.Array:
+    return jax.nn.softmax(_nets(spec, cfg)[2].apply(state.params["pi"], obs))
+
+
+def act(state: IQLState, obs: jax.Array, cfg: IQLConfig, spec: Spec) -> jax.Array:
+    return jnp.argmax(_nets(spec, cfg)[2].apply(state.params["pi"], obs), axis=-1)
+
+
+def q_values(state: IQLState, obs: jax.Array, cfg: IQLConfig, spec: Spec) -> jax.Array:
+    return _nets(spec, cfg)[0].apply(state.params["q"], obs).min(axis=0)
+
+
+ALGORITHM = Algorithm(
+    name="iql",
+    config=IQLConfig,
+    action_kind="discrete",
+    init=init,
+    update=update,
+    act=act,
+    action_probs=action_probs,
+    q_values=q_values,
+    summary="implicit Q-learning (expectile V, advantage-weighted categorical policy)",
+)

@@ -1,0 +1,167 @@
+"""Online training on the engine: an ε-greedy environment loop around the same algorithm update.
+
+It exists to show the lesson's "off-policy is not offline": the very DQN that diverges on a fixed
+dataset stays bounded when its own exploration keeps correcting it. Each chunk acts for
+`chunk_size` steps in one vectorised environment per seed, then runs `chunk_size` updates in one
+`lax.scan` on a replay buffer that lives on the device.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tether import algos
+from tether.algos.core import Batch, Spec
+from tether.data.spaces import Discrete, space_from_gymnasium
+from tether.errors import ConfigError
+from tether.evaluate import make_vector_env
+from tether.train import Run, Settings, init_keys, init_states, metric_lines, per_seed, progress_bar
+
+
+class Replay(NamedTuple):
+    """Per-seed replay buffers on the device: [seeds, capacity, ...]."""
+
+    observations: jax.Array
+    actions: jax.Array
+    rewards: jax.Array
+    next_observations: jax.Array
+    terminals: jax.Array
+
+
+def _insert(buffer: Replay, rows: Replay, at: jax.Array) -> Replay:
+    return jax.tree.map(
+        lambda b, r: jax.lax.dynamic_update_slice_in_dim(b, r, at, axis=0), buffer, rows)
+
+
+def train_online(
+    env_id: str,
+    algo: str = "dqn",
+    config: dict | None = None,
+    *,
+    steps: int,
+    seeds: int = 1,
+    seed: int = 0,
+    batch_size: int = 256,
+    chunk_size: int = 500,
+    learning_starts: int = 1000,
+    epsilon_start: float = 1.0,
+    epsilon_end: float = 0.05,
+    epsilon_decay_steps: int = 10_000,
+    progress: bool = True,
+) -> Run:
+    """`steps` environment steps per seed, one update per step once `learning_starts` have passed.
+
+    The run's metrics add `episode_return` (mean of the episodes finished in each chunk) and
+    `epsilon` to the algorithm's own. Time-limit truncations are stored as non-terminal.
+    """
+    algorithm = algos.get(algo)
+    env = make_vector_env(env_id, seeds)
+    space = space_from_gymnasium(env.single_action_space)
+    if not isinstance(space, Discrete) or algorithm.action_kind != "discrete":
+        env.close()
+        raise ConfigError(f"online ε-greedy training needs a discrete algorithm and environment; "
+                          f"{algo} is {algorithm.action_kind}, {env_id} is {space.kind}")
+    obs_dim = int(np.prod(env.single_observation_space.shape))
+    spec = Spec(obs_dim, space)
+    cfg = algorithm.make_config(config)
+    settings = Settings(int(steps), int(seeds), int(seed), int(batch_size), int(chunk_size))
+    state, key = init_states(algorithm, spec, cfg, settings), init_keys(settings)
+    capacity = -(-settings.steps // chunk_size) * chunk_size
+    buffer = Replay(
+        jnp.zeros((seeds, capacity, obs_dim), jnp.float32),
+        jnp.zeros((seeds, capacity), jnp.int32),
+        jnp.zeros((seeds, capacity), jnp.float32),
+        jnp.zeros((seeds, capacity, obs_dim), jnp.float32),
+        jnp.zeros((seeds, capacity), jnp.float32),
+    )
+    policy = per_seed(algorithm.act, cfg, spec)
+    insert = jax.jit(jax.vmap(_insert, in_axes=(0, 0, None)), donate_argnums=0)
+    learn = _learner(algorithm, cfg, spec, batch_size)
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=[seed * 1000 + i for i in range(seeds)])
+    just_reset = np.zeros(seeds, dtype=bool)
+    episode_return = np.zeros(seeds)
+    size, done, metrics, run_state = 0, 0, [], (state, key)
+    try:
+        with progress_bar(progress, f"{algorithm.name} online", settings, 0) as advance:
+            while done < settings.steps:
+                rows = {k: [] for k in Replay._fields}
+                valid, finished = [], [[] for _ in range(seeds)]
+                for t in range(chunk_size):
+                    eps = _epsilon(done + t, epsilon_start, epsilon_end, epsilon_decay_steps)
+                    obs32 = np.asarray(obs, np.float32).reshape(seeds, obs_dim)
+                    greedy = np.asarray(policy(run_state[0], jnp.asarray(obs32[:, None])))[:, 0]
+                    explore = rng.random(seeds) < eps
+                    action = np.where(explore, rng.integers(0, space.n, seeds), greedy)
+                    nxt, reward, terminated, truncated, _ = env.step(action)
+                    # after an episode ends the vector env spends one step resetting: not a transition
+                    valid.append(~just_reset)
+                    episode_return += np.where(just_reset, 0.0, reward)
+                    for k, v in zip(Replay._fields, (obs32, action, reward,
+                                                      np.asarray(nxt, np.float32).reshape(seeds, obs_dim),
+                                                      terminated), strict=True):
+                        rows[k].append(v)
+                    ended = (terminated | truncated) & ~just_reset
+                    for i in np.flatnonzero(ended):
+                        finished[i].append(episode_return[i])
+                        episode_return[i] = 0.0
+                    just_reset = ended
+                    obs = nxt
+                mask = np.stack(valid, axis=1)  # [seeds, chunk]
+                chunk_rows = Replay(*(np.stack(rows[k], axis=1).astype(dtype) for k, dtype in zip(
+                    Replay._fields, (np.float32, np.int32, np.float32, np.float32, np.float32), strict=True)))
+                # reset steps are kept in place but made harmless: copies of a real neighbour row
+                chunk_rows = _fill_invalid(chunk_rows, mask)
+                buffer = insert(buffer, jax.tree.map(jnp.asarray, chunk_rows), size)
+                size += chunk_size
+                done += chunk_size
+                if done >= learning_starts:
+                    run_state, m = learn(run_state, buffer, jnp.int32(size), chunk_size)
+                    lines = metric_lines(m, done, settings)
+                else:
+                    lines = [{"step": done, "seed": s} for s in range(seed, seed + seeds)]
+                for i, line in enumerate(lines):
+                    line["epsilon"] = eps
+                    line["episode_return"] = float(np.mean(finished[i])) if finished[i] else None
+                metrics.extend(lines)
+                advance(chunk_size)
+    finally:
+        env.close()
+    return Run(algorithm, cfg, spec, settings, run_state[0], done, metrics, None,
+               {"env_id": env_id, "online": True})
+
+
+def _epsilon(t: int, start: float, end: float, decay: int) -> float:
+    return end + (start - end) * max(0.0, 1.0 - t / max(decay, 1))
+
+
+def _fill_invalid(rows: Replay, mask: np.ndarray) -> Replay:
+    """Replace the reset steps (mask False) by the next valid row of the same seed."""
+    out = []
+    for arr in rows:
+        arr = arr.copy()
+        for i, j in zip(*np.nonzero(~mask), strict=True):
+            k = j + 1 if j + 1 < mask.shape[1] else j - 1
+            arr[i, j] = arr[i, k]
+        out.append(arr)
+    return Replay(*out)
+
+
+def _learner(algorithm, cfg, spec: Spec, batch_size: int):
+    def one_seed(carry, buffer: Replay, size: jax.Array, length: int):
+        def body(c, _):
+            state, key = c
+            key, sub = jax.random.split(key)
+            idx = jax.random.randint(sub, (batch_size,), 0, size)
+            batch = Batch(*(x[idx] for x in buffer))
+            state, m = algorithm.update(state, batch, cfg, spec)
+            return (state, key), m
+
+        carry, ms = jax.lax.scan(body, carry, None, length=length)
+        return carry, jax.tree.map(jnp.mean, ms)
+
+    return jax.jit(jax.vmap(one_seed, in_axes=(0, 0, None, None)), static_argnums=3, donate_argnums=0)
