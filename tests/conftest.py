@@ -5,6 +5,17 @@ import pytest
 
 from tether.data import Box, Dataset, Discrete
 
+
+@pytest.fixture(autouse=True, scope="session")
+def _dataset_cache(tmp_path_factory):
+    """Benchmark datasets that tests generate go to a temporary cache, never ~/.cache (CI starts
+    from an empty one, and a test must not depend on what a person has cached)."""
+    patch = pytest.MonkeyPatch()
+    patch.setenv("TETHER_DATA_DIR", str(tmp_path_factory.mktemp("tether-datasets")))
+    yield
+    patch.undo()
+
+
 # ---------------------------------------------------------------- tiny datasets (tests/data)
 
 

@@ -1,4 +1,4 @@
-"""`tether lesson --quick`: the JSON the lesson promises, with the lesson's exact numbers."""
+"""`tether lesson --quick`, part 1: the JSON the lesson promises, with the lesson's exact numbers."""
 
 import json
 
@@ -10,7 +10,7 @@ from tether import lesson
 @pytest.fixture(scope="module")
 def result(tmp_path_factory):
     out = tmp_path_factory.mktemp("lesson")
-    res = lesson.run(out, quick=True, seeds=3, progress=False)
+    res = lesson.run(out, quick=True, seeds=3, progress=False, parts=("two_state",))
     assert json.loads((out / "lesson.json").read_text()) == json.loads(json.dumps(res))
     return res["two_state"]
 

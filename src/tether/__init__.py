@@ -6,11 +6,12 @@ from tether.data import Box, Dataset, DatasetError, Discrete  # noqa: E402
 from tether.errors import ConfigError, TetherError  # noqa: E402
 
 
-def load(path):
-    """Read a dataset file (.parquet or .npz), validated."""
-    from tether.data.formats import load as _load
+def load(name_or_path):
+    """A dataset file (.parquet or .npz), validated, or a benchmark dataset by name
+    (`tether dataset list`), generated on first use and cached."""
+    from tether.envs.suite import load_any
 
-    return _load(path)
+    return load_any(name_or_path)
 
 
 def train(dataset, algo, config=None, **kwargs):

@@ -26,21 +26,25 @@ def cli() -> None:
 
 @cli.command()
 @click.option("--out", default="runs/lesson", show_default=True, type=click.Path(file_okay=False),
-              help="Folder for lesson.json and the lesson's runs.")
-@click.option("--quick", is_flag=True, help="Fewer training steps (for tests).")
-@click.option("--seeds", default=5, show_default=True, type=click.IntRange(1), help="Seeds per learned method.")
+              help="Folder for lesson.json, lesson.md, the figures and the lesson's runs.")
+@click.option("--quick", is_flag=True, help="Fewer steps and seeds: under two minutes (for tests).")
+@click.option("--full", is_flag=True, help="The complete demonstration: longer, more sizes and seeds.")
+@click.option("--seeds", default=None, type=click.IntRange(1),
+              help="Seeds per learned method [default: 5; 3 with --quick].")
 @click.option("--episodes", default=100, show_default=True, type=click.IntRange(1),
               help="Behaviour episodes in the two-state dataset.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed of the dataset and the first run.")
-def lesson(out: str, quick: bool, seeds: int, episodes: int, seed: int) -> None:
-    """Reproduce the lesson's claims as exact numbers (the two-state MDP)."""
+def lesson(out: str, quick: bool, full: bool, seeds: int | None, episodes: int, seed: int) -> None:
+    """Reproduce the lesson's claims: the two-state MDP exactly, then CartPole."""
     from tether import lesson as lesson_mod
 
-    result = lesson_mod.run(out, quick=quick, seeds=seeds, episodes=episodes, seed=seed,
+    if quick and full:
+        raise click.UsageError("--quick and --full exclude each other")
+    result = lesson_mod.run(out, quick=quick, full=full, seeds=seeds, episodes=episodes, seed=seed,
                             progress=_interactive())
     for item in lesson_mod.render(result):
         console.print(item)
-    console.print(f"wrote {Path(out) / 'lesson.json'}")
+    console.print(f"wrote {Path(out) / 'lesson.json'}, {Path(out) / 'lesson.md'} and the figures beside them")
 
 
 # ---------------------------------------------------------------------- datasets
@@ -48,15 +52,41 @@ def lesson(out: str, quick: bool, seeds: int, episodes: int, seed: int) -> None:
 
 @cli.group()
 def dataset() -> None:
-    """Inspect, validate and convert dataset files (.parquet, .npz)."""
+    """Inspect, validate and convert datasets: files (.parquet, .npz) or benchmark names."""
+
+
+@dataset.command("list")
+def list_() -> None:
+    """The benchmark datasets by name, with sizes and behaviour returns (generates nothing)."""
+    from rich import box
+    from rich.table import Table
+
+    from tether.envs import suite
+
+    table = Table(title="benchmark datasets: tether.load(NAME), or NAME wherever a dataset PATH goes",
+                  box=box.SIMPLE_HEAD, title_justify="left", pad_edge=False)
+    for column in ("name", "env", "level", "ε", "steps", "episodes", "behaviour return", "cached"):
+        table.add_column(column, justify="right" if column in ("steps", "episodes") else "left",
+                         no_wrap=column != "ε")
+    for name in suite.names():
+        e = suite.get(name)
+        levels = suite.MIXED_PARTS if e.epsilon is None else (e.level,)
+        eps = " / ".join(f"{e.env.epsilon(level):g}" for level in levels)
+        table.add_row(name, e.env.env_id, e.level, eps, f"{e.steps:,}", f"{e.episodes:,}",
+                      f"{e.return_mean:.1f} ± {e.return_std:.1f}",
+                      "yes" if suite.is_cached(name) else "no")
+    # a pipe or file gets whole lines; a terminal gets its own width
+    out = console if console.is_terminal else Console(width=160)
+    out.print(table)
+    out.print(f"cache: {suite.cache_dir()} (set TETHER_DATA_DIR to move it)", highlight=False)
 
 
 @dataset.command()
-@click.argument("path", type=click.Path())
+@click.argument("path", metavar="PATH|NAME", type=click.Path())
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
 def info(path: str, as_json: bool) -> None:
     """Steps, episodes, returns, episode lengths and actions of a dataset."""
-    from tether.data.formats import load
+    from tether import load
     from tether.data.summary import describe, render
 
     summary = describe(load(path))
@@ -67,21 +97,22 @@ def info(path: str, as_json: bool) -> None:
 
 
 @dataset.command()
-@click.argument("path", type=click.Path())
+@click.argument("path", metavar="PATH|NAME", type=click.Path())
 def validate(path: str) -> None:
     """Check a dataset file; exit 2 with the first problem found."""
-    from tether.data.formats import load
+    from tether import load
 
     ds = load(path)
     console.print(f"{Path(path).name}: valid ({ds.num_steps} steps, {ds.num_episodes} episodes)")
 
 
 @dataset.command()
-@click.argument("src", type=click.Path())
+@click.argument("src", metavar="SRC|NAME", type=click.Path())
 @click.argument("dst", type=click.Path())
 def convert(src: str, dst: str) -> None:
     """Convert between formats; the format comes from each file's extension."""
-    from tether.data.formats import load, save
+    from tether import load
+    from tether.data.formats import save
 
     ds = load(src)
     save(ds, dst)
@@ -121,7 +152,8 @@ def _value(raw: str):
 
 @cli.command()
 @click.option("--algo", required=True, help="Algorithm name (see `tether algos`).")
-@click.option("--dataset", "dataset_path", required=True, type=click.Path(), help="Dataset file.")
+@click.option("--dataset", "dataset_path", required=True, type=click.Path(),
+              help="Dataset file, or a benchmark name (see `tether dataset list`).")
 @click.option("--steps", required=True, type=click.IntRange(1), help="Updates per seed.")
 @click.option("--seeds", default=1, show_default=True, type=click.IntRange(1), help="Independent seeds (vmapped).")
 @click.option("--seed", default=0, show_default=True, type=int, help="First seed.")
@@ -138,7 +170,7 @@ def train(algo, dataset_path, steps, seeds, seed, out, resume, batch_size, chunk
           checkpoint_every, overrides) -> None:
     """Train an algorithm on a dataset into a run folder."""
     from tether import algos as registry
-    from tether.data.formats import load
+    from tether import load
     from tether.train import train as run_training
 
     registry.get(algo)  # an unknown name fails before the dataset is read
@@ -146,7 +178,8 @@ def train(algo, dataset_path, steps, seeds, seed, out, resume, batch_size, chunk
     run = run_training(ds, algo, _parse_set(overrides), steps=steps, seeds=seeds, seed=seed,
                        batch_size=batch_size, chunk_size=chunk_size,
                        checkpoint_every=checkpoint_every, out=out, resume=resume,
-                       progress=_interactive(), dataset_path=str(Path(dataset_path).resolve()))
+                       progress=_interactive(), dataset_path=str(Path(dataset_path).resolve())
+                       if Path(dataset_path).is_file() else dataset_path)
     last = {m["seed"]: m for m in run.metrics}
     keys = [k for k in ("loss", "q_data", "q_ood", "td_error", "accuracy") if k in next(iter(last.values()))]
     _print_table(f"{algo}: {run.step} steps × {len(run.seeds)} seeds → {out}", ["seed", *keys],

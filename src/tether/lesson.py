@@ -2,12 +2,15 @@
 
 Part 1 is the two-state MDP: the optimal and behaviour values, the dataset's counts, naive
 Q-iteration with the unseen pair at its extrapolated value, the engine's naive DQN and BC.
+Part 2 is CartPole on a low-coverage dataset: dqn against bc, bcq, cql and iql; the same dqn
+trained online; and the naive failure as the dataset grows.
 """
 
 from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -18,15 +21,48 @@ from tether.envs import two_state as ts
 from tether.train import train
 
 EXTRAPOLATED_Q = 5.0  # the lesson's "say 5" for Q(s2, a2)
+CARTPOLE_DATASET = "cartpole-narrow-v0"
+CARTPOLE_ALGOS = ("dqn", "bc", "bcq", "cql", "iql")
+# One network for every method and for online DQN, so only the data and the algorithm differ.
+CARTPOLE_CONFIG = {"hidden": (64, 64)}
 
 
-def run(out: str | Path = "runs/lesson", *, quick: bool = False, seeds: int = 5, episodes: int = 100,
-        seed: int = 0, progress: bool = True) -> dict:
-    """Run the lesson and write OUT/lesson.json (and the runs under OUT/two_state/)."""
+@dataclass(frozen=True)
+class Mode:
+    steps: int  # offline updates per seed
+    seeds: int
+    online_steps: int  # environment steps (one update each) for online dqn
+    sizes: tuple[int, ...]  # episodes of the narrow dataset for "a large dataset does not solve it"
+    size_seeds: int
+    eval_episodes: int
+
+
+MODES = {
+    "quick": Mode(steps=4_000, seeds=3, online_steps=4_000, sizes=(10, 40, 200), size_seeds=2,
+                  eval_episodes=3),
+    "default": Mode(steps=25_000, seeds=5, online_steps=25_000, sizes=(10, 40, 200), size_seeds=3,
+                    eval_episodes=5),
+    "full": Mode(steps=60_000, seeds=5, online_steps=60_000, sizes=(10, 20, 40, 100, 200),
+                 size_seeds=5, eval_episodes=10),
+}
+
+
+def run(out: str | Path = "runs/lesson", *, quick: bool = False, full: bool = False,
+        seeds: int | None = None, episodes: int = 100, seed: int = 0, progress: bool = True,
+        parts: tuple[str, ...] = ("two_state", "cartpole")) -> dict:
+    """Run the lesson; write OUT/lesson.json, OUT/lesson.md, figures, and the runs under OUT/."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    result = {"two_state": two_state(out / "two_state", quick=quick, seeds=seeds,
-                                     episodes=episodes, seed=seed, progress=progress)}
+    mode = MODES["quick" if quick else "full" if full else "default"]
+    result = {}
+    if "two_state" in parts:
+        result["two_state"] = two_state(out / "two_state", quick=quick, seeds=seeds or 5,
+                                        episodes=episodes, seed=seed, progress=progress)
+    if "cartpole" in parts:
+        result["cartpole"] = cartpole(out / "cartpole", mode, seeds=seeds, seed=seed, progress=progress)
+    from tether.report import lesson_report
+
+    lesson_report(result, out)
     atomic_write(out / "lesson.json", json.dumps(result, indent=2).encode())
     return result
 
@@ -111,7 +147,7 @@ def two_state(folder: Path, *, quick: bool, seeds: int, episodes: int, seed: int
     return result
 
 
-def findings(res: dict) -> list[str]:
+def findings(res: dict) -> list[str]:  # part 1
     """What the numbers say, in words, including where a claim of the lesson does not show."""
     true_q = res["optimal"]["q"][ts.S2][ts.A2]
     nq, dq, bc = res["naive_q"], res["naive_dqn"], res["bc"]
@@ -150,25 +186,157 @@ def findings(res: dict) -> list[str]:
     return lines
 
 
-def render(result: dict):
+def render(result: dict) -> list:
     """Rich renderables for the terminal."""
     from rich.table import Table
     from rich.text import Text
 
-    res = result["two_state"]
-    t = Table(title="The lesson's two-state MDP (γ = 0.9), values exact from s1")
-    for col in ("policy", "V(s1)", "Q(s2, a2)", "action at s2", "how"):
-        t.add_column(col)
-    t.add_row("optimal", f"{res['optimal']['v_s1']:.3f}", f"{res['optimal']['q'][1][1]:.1f}",
-              res["optimal"]["action_at_s2"], "value iteration")
-    t.add_row("behaviour", f"{res['behavior']['v_s1']:.3f}", "—", "a1", "linear solve")
-    nq = res["naive_q"]
-    t.add_row("naive Q-iteration", f"{nq['v_s1']:.3f}", f"{nq['q_s2_a2']:.2f}", nq["action_at_s2"],
-              f"unseen pair starts at {nq['q_s2_a2_init']:g}")
-    for d in res["naive_dqn"]["seeds"]:
-        t.add_row(f"naive DQN seed {d['seed']}", f"{d['v_s1']:.3f}", f"{d['q_s2_a2']:.2f}",
-                  d["action_at_s2"], f"{res['naive_dqn']['steps']} steps")
-    t.add_row("BC (mean of seeds)", f"{res['bc']['v_s1']:.3f}", "—", "a1", f"{res['bc']['steps']} steps")
-    counts = ", ".join(f"({k}): {v}" for k, v in res["dataset_counts"].items())
-    return [t, Text(f"dataset: {res['dataset']['episodes']} episodes, {res['dataset']['steps']} steps; {counts}"),
-            *[Text("• " + line) for line in res["findings"]]]
+    items = []
+    if "two_state" in result:
+        res = result["two_state"]
+        t = Table(title="The lesson's two-state MDP (γ = 0.9), values exact from s1")
+        for col in ("policy", "V(s1)", "Q(s2, a2)", "action at s2", "how"):
+            t.add_column(col)
+        t.add_row("optimal", f"{res['optimal']['v_s1']:.3f}", f"{res['optimal']['q'][1][1]:.1f}",
+                  res["optimal"]["action_at_s2"], "value iteration")
+        t.add_row("behaviour", f"{res['behavior']['v_s1']:.3f}", "—", "a1", "linear solve")
+        nq = res["naive_q"]
+        t.add_row("naive Q-iteration", f"{nq['v_s1']:.3f}", f"{nq['q_s2_a2']:.2f}", nq["action_at_s2"],
+                  f"unseen pair starts at {nq['q_s2_a2_init']:g}")
+        for d in res["naive_dqn"]["seeds"]:
+            t.add_row(f"naive DQN seed {d['seed']}", f"{d['v_s1']:.3f}", f"{d['q_s2_a2']:.2f}",
+                      d["action_at_s2"], f"{res['naive_dqn']['steps']} steps")
+        t.add_row("BC (mean of seeds)", f"{res['bc']['v_s1']:.3f}", "—", "a1", f"{res['bc']['steps']} steps")
+        counts = ", ".join(f"({k}): {v}" for k, v in res["dataset_counts"].items())
+        items += [t, Text(f"dataset: {res['dataset']['episodes']} episodes, {res['dataset']['steps']} "
+                          f"steps; {counts}"), *[Text("• " + line) for line in res["findings"]]]
+    if "cartpole" in result:
+        cp = result["cartpole"]
+        t = Table(title=f"CartPole-v1 on {cp['dataset']} ({cp['config']['train_steps']} updates, "
+                        f"{cp['config']['seeds']} seeds; value bound {cp['value_bound']:.0f})")
+        for col in ("method", "return", "final q_data", "final q_ood"):
+            t.add_column(col)
+        rows = [*cp["methods"].items(), ("dqn online", cp["online_dqn"])]
+        for name, m in rows:
+            t.add_row(name, f"{m['return_mean']:.1f} ± {m['return_std']:.1f}",
+                      f"{np.mean(m['final_q_data']):.3g}" if "final_q_data" in m else "—",
+                      f"{np.mean(m['final_q_ood']):.3g}" if "final_q_ood" in m else "—")
+        items += [t, *[Text("• " + line) for line in cp["findings"]]]
+    return items
+
+
+# ---------------------------------------------------------------------- part 2: CartPole
+
+
+def cartpole(folder: Path, mode: Mode, *, seeds: int | None, seed: int, progress: bool) -> dict:
+    """Naive dqn vs bc, bcq, cql, iql on a low-coverage CartPole dataset; dqn online; sizes."""
+    from tether.envs.suite import load_any
+    from tether.evaluate import evaluate
+    from tether.online import train_online
+
+    n_seeds = seeds or mode.seeds
+    data = load_any(CARTPOLE_DATASET)
+    gamma = float(data.metadata.get("gamma", 0.99))
+    bound = float(data.rewards.max()) / (1.0 - gamma)
+    eval_seed = 1_000_000  # evaluation episodes start from states the dataset's episodes did not
+
+    def offline(name: str, ds, n: int, out: Path) -> dict:
+        shutil.rmtree(out, ignore_errors=True)
+        r = train(ds, name, CARTPOLE_CONFIG, steps=mode.steps, seeds=n, seed=seed, batch_size=256,
+                  chunk_size=1000, checkpoint_every=mode.steps, out=out, progress=progress)
+        ev = evaluate(r, "CartPole-v1", episodes=mode.eval_episodes, seed=eval_seed)
+        return summarize(r, ev.mean.tolist(), str(out))
+
+    methods = {name: offline(name, data, n_seeds, folder / name) for name in CARTPOLE_ALGOS}
+
+    online_run = train_online("CartPole-v1", "dqn", CARTPOLE_CONFIG, steps=mode.online_steps,
+                              seeds=n_seeds, seed=seed, progress=progress)
+    online_ev = evaluate(online_run, "CartPole-v1", episodes=mode.eval_episodes, seed=eval_seed)
+    online = summarize(online_run, online_ev.mean.tolist(), None)
+
+    sizes = []
+    for episodes in mode.sizes:
+        subset = data.first_episodes(episodes)
+        entry = offline("dqn", subset, mode.size_seeds, folder / f"dqn-{episodes}-episodes")
+        sizes.append({"episodes": episodes, "steps": subset.num_steps, **entry})
+
+    result = {
+        "dataset": CARTPOLE_DATASET,
+        "env_id": "CartPole-v1",
+        "steps": data.num_steps,
+        "episodes": data.num_episodes,
+        "gamma": gamma,
+        "value_bound": bound,
+        "behavior_return": float(data.episode_returns.mean()),
+        "config": {**CARTPOLE_CONFIG, "hidden": list(CARTPOLE_CONFIG["hidden"]), "batch_size": 256,
+                   "train_steps": mode.steps, "seeds": n_seeds, "eval_episodes": mode.eval_episodes},
+        "methods": methods,
+        "online_dqn": {"env_steps": mode.online_steps, **online},
+        "sizes": sizes,
+    }
+    result["findings"] = cartpole_findings(result)
+    return result
+
+
+def summarize(run, returns: list[float], path: str | None) -> dict:
+    """Per-seed returns, final q_data / q_ood, and their curves over training."""
+    seeds = run.seeds
+    by_seed = {s: [m for m in run.metrics if m["seed"] == s and "loss" in m] for s in seeds}
+    steps = [m["step"] for m in by_seed[seeds[0]]]
+    out = {"run": path, "returns": returns, "return_mean": float(np.mean(returns)),
+           "return_std": float(np.std(returns)), "curves": {"step": steps}}
+    for key in ("q_data", "q_ood"):
+        if key in by_seed[seeds[0]][-1]:
+            out[f"final_{key}"] = [by_seed[s][-1][key] for s in seeds]
+            out["curves"][key] = [[m[key] for m in by_seed[s]] for s in seeds]
+    return out
+
+
+def cartpole_findings(res: dict) -> list[str]:
+    """Each claim of the lesson checked against the numbers; where it fails, the line says so."""
+    bound, m = res["value_bound"], res["methods"]
+    dqn, bc = m["dqn"], m["bc"]
+    n = len(dqn["returns"])
+    above = sum(q > bound for q in dqn["final_q_ood"])
+    worse = sum(r < bc["return_mean"] for r in dqn["returns"])
+    lines = [
+        f"Data: {res['dataset']}, {res['steps']} steps of a near-deterministic expert "
+        f"(behaviour return {res['behavior_return']:.1f}); value bound r_max/(1−γ) = {bound:.0f}.",
+        f"Naive dqn: q_ood ends above the value bound in {above} of {n} seeds (final q_ood "
+        f"{_range(dqn['final_q_ood'])}, q_data {_range(dqn['final_q_data'])}); its return "
+        f"{dqn['return_mean']:.1f} ± {dqn['return_std']:.1f} is below bc's "
+        f"{bc['return_mean']:.1f} in {worse} of {n} seeds.",
+    ]
+    if above < n and worse < n:
+        lines.append("The naive failure did not show in every seed here: see the per-seed numbers.")
+    for name in ("bcq", "cql", "iql"):
+        r = m[name]
+        verdict = "at least" if r["return_mean"] >= bc["return_mean"] - bc["return_std"] else "below"
+        lines.append(
+            f"{name}: return {r['return_mean']:.1f} ± {r['return_std']:.1f} ({verdict} bc's within one "
+            f"std); final q_ood {_range(r['final_q_ood'])}, "
+            f"{'inside' if max(r['final_q_ood']) <= bound else 'outside'} the value bound."
+        )
+    on = res["online_dqn"]
+    peak = max(max(c) for c in on["curves"]["q_ood"])
+    lines.append(
+        f"Off-policy is not offline: the same dqn trained online with ε-greedy exploration for "
+        f"{on['env_steps']} steps peaks at q_ood {peak:.1f} "
+        f"({'within' if peak <= bound else 'ABOVE'} the bound {bound:.0f}) and returns "
+        f"{on['return_mean']:.1f} ± {on['return_std']:.1f}."
+    )
+    size_bits = [
+        f"{s['steps']} steps: {sum(q > bound for q in s['final_q_ood'])}/{len(s['returns'])} seeds above "
+        f"the bound, return {s['return_mean']:.1f}" for s in res["sizes"]
+    ]
+    persists = all(s["return_mean"] < bc["return_mean"] for s in res["sizes"])
+    lines.append(
+        "A large dataset does not solve it: " + "; ".join(size_bits) + "."
+        + ("" if persists else " At some size dqn's return reached bc's: the claim does not hold there.")
+    )
+    return lines
+
+
+def _range(values: list[float]) -> str:
+    lo, hi = min(values), max(values)
+    return f"{lo:.3g}" if np.isclose(lo, hi) else f"{lo:.3g} to {hi:.3g}"

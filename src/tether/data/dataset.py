@@ -8,6 +8,7 @@ apart (``final_observations``), so observations live once in memory.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -109,6 +110,42 @@ class Dataset:
         ds.validate()
         return ds
 
+    @classmethod
+    def concatenate(cls, parts: Sequence[Dataset], metadata: dict | None = None,
+                    origin: str = "dataset") -> Dataset:
+        """The episodes of `parts` in order, as one dataset (only the last may be unfinished).
+
+        behavior_probs are kept when every part has them, each row with its own part's value.
+        """
+        if not parts:
+            raise DatasetError(f"no datasets to concatenate into {origin}")
+        first = parts[0]
+        for p in parts[1:]:
+            if p.action_space != first.action_space or p.obs_dim != first.obs_dim:
+                raise DatasetError(
+                    f"cannot concatenate {p.origin} (action space {p.action_space.to_dict()}, "
+                    f"{p.obs_dim} observation values) with {first.origin} (action space "
+                    f"{first.action_space.to_dict()}, {first.obs_dim} observation values)"
+                )
+        offsets = np.cumsum([0] + [p.num_steps for p in parts[:-1]])
+        probs = [p.behavior_probs for p in parts]
+        ds = cls(
+            observations=np.concatenate([p.observations for p in parts]),
+            actions=np.concatenate([p.actions for p in parts]),
+            rewards=np.concatenate([p.rewards for p in parts]),
+            terminals=np.concatenate([p.terminals for p in parts]),
+            timeouts=np.concatenate([p.timeouts for p in parts]),
+            episode_starts=np.concatenate(
+                [p.episode_starts + o for p, o in zip(parts, offsets, strict=True)]
+            ).astype(np.int64),
+            final_observations=np.concatenate([p.final_observations for p in parts]),
+            action_space=first.action_space,
+            behavior_probs=None if any(b is None for b in probs) else np.concatenate(probs),
+            metadata=dict(metadata or {}),
+            origin=origin,
+        )
+        return ds.validate()
+
     # ------------------------------------------------------------------ shape
 
     @property
@@ -166,6 +203,23 @@ class Dataset:
             r = self.rewards[s:t].astype(np.float64)
             out[e] = float(np.sum(r * gamma ** np.arange(len(r))))
         return out
+
+    def first_episodes(self, n: int) -> Dataset:
+        """The dataset's first n episodes (all of them if it has fewer)."""
+        n = min(int(n), self.num_episodes)
+        end = int(self.episode_ends[n - 1])
+        return replace(
+            self,
+            observations=self.observations[:end],
+            actions=self.actions[:end],
+            rewards=self.rewards[:end],
+            terminals=self.terminals[:end],
+            timeouts=self.timeouts[:end],
+            episode_starts=self.episode_starts[:n],
+            final_observations=self.final_observations[:n],
+            behavior_probs=None if self.behavior_probs is None else self.behavior_probs[:end],
+            origin=f"{self.origin} (first {n} episodes)",
+        )
 
     def with_metadata(self, **updates) -> Dataset:
         return replace(self, metadata={**self.metadata, **updates})

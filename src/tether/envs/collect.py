@@ -21,45 +21,58 @@ def uniform_policy(space) -> Policy:
     return lambda obs, rng: (rng.uniform(low, high).astype(np.float32), None)
 
 
-def rollouts(env_id: str, policy: Policy | None = None, *, episodes: int, seed: int = 0,
-             max_episode_steps: int | None = None) -> Dataset:
-    """Run `policy` (default: uniform) for `episodes` episodes from seeds seed, seed + 1, ...
+def rollouts(env_id: str, policy: Policy | None = None, *, episodes: int | None = None,
+             steps: int | None = None, seed: int = 0, max_episode_steps: int | None = None,
+             metadata: dict | None = None) -> Dataset:
+    """Run `policy` (default: uniform) for whole episodes from env seeds seed, seed + 1, ...
 
-    The environment's time limit becomes `timeouts` and its termination `terminals`; when both
-    are set on one step, the termination wins (the episode really ended).
+    It stops after `episodes` episodes, or after the episode in which the step count reaches
+    `steps`, whichever comes first (at least one of the two must be given). The policy's
+    Generator is seeded with `seed` too, so the same arguments give the same dataset. The
+    environment's time limit becomes `timeouts` and its termination `terminals`; when both are set
+    on one step, the termination wins (the episode really ended).
     """
     import gymnasium as gym
 
+    if episodes is None and steps is None:
+        raise ValueError("rollouts needs episodes=, steps= or both")
     env = gym.make(env_id, max_episode_steps=max_episode_steps)
     space = space_from_gymnasium(env.action_space)
     policy = policy or uniform_policy(space)
     rng = np.random.default_rng(seed)
-    cols: dict[str, list] = {k: [] for k in ("obs", "act", "rew", "next", "term", "tout", "prob")}
+    obs_l, act_l, rew_l, next_l, term_l, tout_l, prob_l = ([] for _ in range(7))
+    e = 0
     try:
-        for e in range(episodes):
+        while (episodes is None or e < episodes) and (steps is None or len(obs_l) < steps):
             obs, _ = env.reset(seed=seed + e)
+            e += 1
             while True:
                 action, prob = policy(np.asarray(obs, np.float32), rng)
                 nxt, reward, terminated, truncated, _ = env.step(action)
-                for key, value in zip(cols, (obs, action, reward, nxt, terminated,
-                                             truncated and not terminated, prob), strict=True):
-                    cols[key].append(value)
+                obs_l.append(obs)
+                act_l.append(action)
+                rew_l.append(reward)
+                next_l.append(nxt)
+                term_l.append(terminated)
+                tout_l.append(truncated and not terminated)
+                prob_l.append(prob)
                 obs = nxt
                 if terminated or truncated:
                     break
     finally:
         env.close()
-    probs = None if any(p is None for p in cols["prob"]) else np.asarray(cols["prob"], np.float32)
+    probs = None if any(p is None for p in prob_l) else np.asarray(prob_l, np.float32)
+    n = len(obs_l)
     return Dataset.from_transitions(
-        np.asarray(cols["obs"], np.float32).reshape(len(cols["obs"]), -1),
-        np.asarray(cols["act"]),
-        np.asarray(cols["rew"], np.float32),
-        np.asarray(cols["next"], np.float32).reshape(len(cols["next"]), -1),
-        np.asarray(cols["term"]),
-        np.asarray(cols["tout"]),
+        np.asarray(obs_l, np.float32).reshape(n, -1),
+        np.asarray(act_l),
+        np.asarray(rew_l, np.float32),
+        np.asarray(next_l, np.float32).reshape(n, -1),
+        np.asarray(term_l),
+        np.asarray(tout_l),
         space,
         behavior_probs=probs,
         metadata={"source": "tether.envs.collect", "env_id": env_id,
-                  "description": f"{episodes} episodes from seed {seed}"},
+                  "description": f"{e} episodes from seed {seed}", **(metadata or {})},
         origin=env_id,
     )

@@ -1,0 +1,358 @@
+"""Benchmark datasets generated here from their names (CartPole-v1 and Acrobot-v1 at five levels),
+bit-identical on every run, and cached as Parquet so each is generated once.
+
+Every seed (environment resets and the policy's Generator) is derived from the dataset's name, and
+the registry records what a generation produces (steps, episodes, behaviour return, SHA-256), so
+`tether dataset list` needs no generation and a cached file can be checked against its name.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import os
+import sys
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from tether.data.dataset import Dataset
+from tether.envs.behavior import EpsilonGreedy, Expert, acrobot_expert, cartpole_expert
+from tether.errors import DatasetError
+
+log = logging.getLogger(__name__)
+
+GAMMA = 0.99
+STEPS = 100_000  # per set: whole episodes until the step count reaches it
+REFERENCE_EPISODES = 100  # episodes behind each reference return
+LEVELS = ("random", "medium", "expert", "mixed", "narrow")
+EXPERT_EPSILON = 0.05  # every action still appears now and then
+NARROW_EPSILON = 0.005  # the low-coverage set: non-expert actions are rare
+MIXED_PARTS = ("random", "medium", "expert")  # a third of the steps each
+
+
+@dataclass(frozen=True)
+class Env:
+    key: str  # the name's prefix
+    env_id: str
+    n_actions: int
+    expert: Expert
+    expert_rule: str  # how the expert decides, for descriptions
+    medium_epsilon: float  # tuned so the medium return is about halfway from random to expert
+    # mean return over REFERENCE_EPISODES of uniform actions and of the pure expert (ε = 0), from
+    # env seeds derived from "<key>-reference-v0"; normalized scores are 100·(R − random)/(expert − random)
+    random_return: float
+    expert_return: float
+
+    def policy(self, epsilon: float) -> EpsilonGreedy:
+        return EpsilonGreedy(self.expert, self.n_actions, epsilon)
+
+    def epsilon(self, level: str) -> float:
+        return {"random": 1.0, "medium": self.medium_epsilon, "expert": EXPERT_EPSILON,
+                "narrow": NARROW_EPSILON}[level]
+
+    def normalized_score(self, returns):
+        """100 for the expert's reference return, 0 for uniform random actions'."""
+        return 100.0 * (np.asarray(returns) - self.random_return) / (
+            self.expert_return - self.random_return)
+
+
+ENVS = {
+    "cartpole": Env("cartpole", "CartPole-v1", 2, cartpole_expert,
+                    "push the cart towards the pole's fall, θ + 0.5·θ̇ > 0",
+                    medium_epsilon=0.37, random_return=23.8, expert_return=500.0),
+    "acrobot": Env("acrobot", "Acrobot-v1", 3, acrobot_expert,
+                   "energy pumping, torque sign of θ̇2 − 0.3·θ̇1",
+                   medium_epsilon=0.77, random_return=-495.33, expert_return=-82.68),
+}
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One named dataset and what its generation produced (checked by tests/test_suite.py)."""
+
+    name: str
+    env: Env
+    level: str
+    steps: int
+    episodes: int
+    return_mean: float  # undiscounted behaviour return over the set's episodes
+    return_std: float
+    digest: str  # tether.train.fingerprint of the generated set
+    probs_digest: str  # SHA-256 of its behavior_probs (the fingerprint leaves them out)
+
+    @property
+    def epsilon(self) -> float | None:
+        """ε of the behaviour policy; None for mixed, whose parts each have their own."""
+        return None if self.level == "mixed" else self.env.epsilon(self.level)
+
+    @property
+    def description(self) -> str:
+        return describe(self.name, self.steps, self.episodes, self.return_mean, self.return_std)
+
+    def metadata(self) -> dict:
+        return _metadata(self.name, self.return_mean, self.return_std, self.episodes,
+                         self.steps)
+
+
+# Filled from a real generation (benchmarks/suite.py prints these rows); tests compare them with
+# a fresh one: name -> steps, episodes, return mean, return std, fingerprint, behavior_probs SHA-256
+_RECORDED: dict[str, tuple[int, int, float, float, str, str]] = {
+    "cartpole-random-v0": (100006, 4542, 22.01805372082783, 11.590629610115796,
+        "88965b8907ed0ab3b64616badd5490a82e5a39789b7c3e472c6be5cdba118b4b",
+        "9caf7e981f163ed48d4946de2df402a74a821808c6f181f0dbe84320f51d4e26"),
+    "cartpole-medium-v0": (100225, 401, 249.93765586034914, 127.63554177688742,
+        "22aed5968fa150cbf0316bf86aff367a66c127236f431fca247b6b2695a1971b",
+        "b875e38949f21b2175102919a9f37951868efc017e2774a87cdbc94f32a471b4"),
+    "cartpole-expert-v0": (100056, 203, 492.88669950738915, 30.11524613377552,
+        "d4d09a3bb463766e57b6e99d70bae415fa0e4ec7244ce8813ff21ec9fb8941bf",
+        "f164bd5031470363ce5bc4b2825dc8dcfd4a117a00d6bd02484614cce4bcac1b"),
+    "cartpole-mixed-v0": (100322, 1705, 58.83988269794722, 115.57034720999343,
+        "1e0beb41e3a195b7714c9ac8adc6f0a6d352f30f3d1e7ef0884da098d76026b5",
+        "579cbaace860aecd8d8ea80873da007f806814bad86cde2023b835c878281cf1"),
+    "cartpole-narrow-v0": (100000, 200, 500.0, 0.0,
+        "329a0300bbd0e4d29d77cf53a57b91cc2200d9a12a911b0f7e850133f918109c",
+        "9d56946283f75e2f856cfaaf0f85e15efed56505aaac329b44d0528f94a49431"),
+    "acrobot-random-v0": (100266, 201, -498.81592039800995, 11.494361380949032,
+        "90696da50bf3329309b2e6dda1bc588812a1281f51123dd8731d8f43e00f9a2c",
+        "2f435b22437a4364555de2ecb9ea585fb4362c207e4701f788837e232d102553"),
+    "acrobot-medium-v0": (100244, 354, -282.183615819209, 69.70286137671101,
+        "1d972e705aaa272f4932ade8ff4d47d027a215b0736e8be86c52a69c7af89b0a",
+        "d5fbe400428060df92692045e245e30f73bcad2f8ca2e209ef40c4659f316d52"),
+    "acrobot-expert-v0": (100022, 1091, -90.68285976168653, 38.13724395180816,
+        "91a1fcabe9783feb1b0a8be6b60d2f4a58270fbdc69edecbf406d8f5bdd52643",
+        "cb28e967aef5afc94450081f6f42fbb641ae0a1f77b8d4e28e3d12ee2af18206"),
+    "acrobot-mixed-v0": (100290, 548, -182.13686131386862, 146.81763313841984,
+        "91878c3d1fd62e1c50eba6c45b1cf772b0c098560ca6fc43348e033293cb3740",
+        "9859f91dc891210dc76b069ca7e4c87678bdbba3021538e4977a964f331e853f"),
+    "acrobot-narrow-v0": (100039, 1202, -82.22712146422629, 26.7728939436269,
+        "4341dc926ef4ea219380df8f7bdda518e3c4b325b585877753bfa4cd8b7c0598",
+        "6237ea9ed1a95c7ed83decdae00969b5230388b0ba368cec3d75399151309f0f"),
+}
+
+
+def _entries() -> dict[str, Entry]:
+    out = {}
+    for key, env in ENVS.items():
+        for level in LEVELS:
+            name = f"{key}-{level}-v0"
+            rec = _RECORDED.get(name, (0, 0, math.nan, math.nan, "", ""))
+            out[name] = Entry(name, env, level, *rec)
+    return out
+
+
+REGISTRY: dict[str, Entry] = _entries()
+
+
+def names() -> list[str]:
+    return list(REGISTRY)
+
+
+def get(name: str) -> Entry:
+    try:
+        return REGISTRY[name]
+    except KeyError:
+        raise DatasetError(f"no dataset named {name!r}; known dataset names: "
+                           f"{', '.join(REGISTRY)}") from None
+
+
+# ---------------------------------------------------------------------- generation
+
+
+def seed_of(label: str) -> int:
+    """A 31-bit seed from a label, the same on every machine and Python (unlike hash())."""
+    return int.from_bytes(hashlib.sha256(label.encode()).digest()[:4], "big") & 0x7FFF_FFFF
+
+
+def generate(name: str, steps: int | None = None) -> Dataset:
+    """The dataset `name`, generated now. `steps` overrides the size (tests use small sets)."""
+    from tether.envs.collect import rollouts
+
+    entry = get(name)
+    env = entry.env
+    target = STEPS if steps is None else steps
+    if entry.level == "mixed":
+        # each part has its own label, so its env seeds differ from every other part's and set's
+        share = math.ceil(target / len(MIXED_PARTS))
+        parts = [rollouts(env.env_id, env.policy(env.epsilon(level)), steps=share,
+                          seed=seed_of(f"{name}/{level}")) for level in MIXED_PARTS]
+        ds = Dataset.concatenate(parts, origin=name)
+    else:
+        ds = rollouts(env.env_id, env.policy(env.epsilon(entry.level)), steps=target,
+                      seed=seed_of(name))
+        ds = replace(ds, origin=name)
+    returns = ds.episode_returns
+    return replace(ds, metadata=_metadata(name, float(returns.mean()), float(returns.std()),
+                                          ds.num_episodes, ds.num_steps))
+
+
+def reference_returns(key: str) -> tuple[float, float]:
+    """(uniform random, pure expert) mean returns over REFERENCE_EPISODES, as Env records them."""
+    from tether.envs.collect import rollouts
+
+    env = ENVS[key]
+    seed = seed_of(f"{key}-reference-v0")
+    return tuple(
+        float(rollouts(env.env_id, env.policy(eps), episodes=REFERENCE_EPISODES,
+                       seed=seed).episode_returns.mean())
+        for eps in (1.0, 0.0)
+    )
+
+
+def describe(name: str, steps: int, episodes: int, mean: float, std: float) -> str:
+    entry = get(name)
+    env = entry.env
+    if entry.level == "mixed":
+        how = (f"the union of {', '.join(MIXED_PARTS)} episodes, a third of the steps each "
+               f"(ε = 1, {env.medium_epsilon}, {EXPERT_EPSILON}; behavior_probs are those of the "
+               f"policy that logged each episode)")
+    elif entry.level == "random":
+        how = "uniformly random actions (ε = 1)"
+    else:
+        why = {"medium": ", chosen so the return is about halfway from random to expert",
+               "expert": "", "narrow": ": low coverage, the other actions are rare"}[entry.level]
+        how = (f"the scripted expert ({env.expert_rule}) with probability 1 − ε, else a uniformly "
+               f"random action, ε = {entry.epsilon}{why}")
+    return (f"{env.env_id} {entry.level}: {how}. {steps:,} steps, {episodes:,} episodes; "
+            f"behaviour return {mean:.1f} ± {std:.1f} (reference returns: random "
+            f"{env.random_return}, expert {env.expert_return})")
+
+
+def _metadata(name: str, mean: float, std: float, episodes: int, steps: int) -> dict:
+    entry = get(name)
+    env = entry.env
+    meta = {
+        "source": "tether.envs.suite",
+        "name": name,
+        "env_id": env.env_id,
+        "gamma": GAMMA,
+        "level": entry.level,
+        "epsilon": entry.epsilon,
+        "behavior_return": {"mean": mean, "std": std, "episodes": episodes},
+        "reference_returns": {"random": env.random_return, "expert": env.expert_return},
+        "description": describe(name, steps, episodes, mean, std),
+    }
+    if entry.level == "mixed":
+        meta["parts"] = [{"level": lv, "epsilon": env.epsilon(lv)} for lv in MIXED_PARTS]
+    return meta
+
+
+def probs_digest(ds: Dataset) -> str:
+    return hashlib.sha256(np.ascontiguousarray(ds.behavior_probs).tobytes()).hexdigest()
+
+
+def digests(ds: Dataset) -> tuple[str, str]:
+    """(fingerprint, behavior_probs SHA-256): what the registry records of a set."""
+    from tether.train import fingerprint
+
+    return fingerprint(ds), probs_digest(ds)
+
+
+# ---------------------------------------------------------------------- cache
+
+
+def cache_dir() -> Path:
+    """$TETHER_DATA_DIR if set, else ~/.cache/tether/datasets."""
+    env = os.environ.get("TETHER_DATA_DIR")
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "tether" / "datasets"
+
+
+def cache_path(name: str) -> Path:
+    return cache_dir() / f"{get(name).name}.parquet"
+
+
+def load(name: str) -> Dataset:
+    """The named dataset: from the cache when its digests match the registry, else generated
+    and cached (atomically)."""
+    from tether.data.formats import load as load_file
+
+    entry = get(name)
+    reference = (entry.digest, entry.probs_digest)
+    path = cache_path(name)
+    if path.is_file():
+        try:
+            cached = load_file(path)
+        except DatasetError as e:
+            reason = str(e)
+        else:
+            found = digests(cached)
+            if found == reference:
+                # metadata is not data: take the registry's, so rewording needs no regeneration
+                return replace(cached, metadata=entry.metadata(), origin=name)
+            local = cached.metadata.get("generated_here", {})
+            if (local.get("platform") == platform_tag() and local.get("reference") == entry.digest
+                    and tuple(local.get("digests", ())) == found):
+                _warn_not_reference(name)  # intact, and what this platform generates
+                return replace(cached, origin=name)
+            reason = "its contents differ from the registry's digest"
+        log.warning("tether: the cached %s (%s) is not usable: %s; regenerating it from its name "
+                    "(nothing is lost)", name, path, reason)
+    ds = generate(name)
+    found = digests(ds)
+    if found != reference:
+        _warn_not_reference(name)
+        ds = ds.with_metadata(generated_here={"platform": platform_tag(), "digests": list(found),
+                                              "reference": entry.digest})
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        ds.save(path)
+    except (OSError, DatasetError) as e:
+        raise DatasetError(f"cannot cache {name} in {path.parent} ({e}); set TETHER_DATA_DIR to a "
+                           f"writable folder") from None
+    return ds
+
+
+# The registry's digests were recorded on x86-64 Linux (glibc 2.36, a CPU with AVX2 and FMA) with
+# the pinned NumPy and gymnasium. CartPole's sets measured the same with NumPy's and glibc's SIMD
+# paths turned off, but Acrobot's integrate sin/cos through libm and NumPy's float32 kernels, whose
+# last bit differs without FMA (and may on other libms): the physics is chaotic enough that one
+# bit changes later steps. Such a platform gets its own generation, checked against itself.
+_warned: set[str] = set()
+
+
+def _warn_not_reference(name: str) -> None:
+    if name not in _warned:
+        _warned.add(name)
+        log.warning("tether: %s as generated on this platform differs from the registry's "
+                    "digest (floating-point rounding of the simulator differs from the reference "
+                    "platform's, x86-64 Linux with FMA); using this platform's generation", name)
+
+
+def on_reference_platform() -> bool:
+    """Whether this machine computes like the one that recorded the registry's digests."""
+    import platform
+
+    features = getattr(getattr(np, "_core", None), "_multiarray_umath", None)
+    features = getattr(features, "__cpu_features__", {})
+    return (sys.platform == "linux" and platform.machine() in ("x86_64", "AMD64")
+            and platform.libc_ver()[0] == "glibc" and bool(features.get("FMA3"))
+            and bool(features.get("AVX2")))
+
+
+def platform_tag() -> str:
+    """What the simulators' floating point depends on, to tell this platform's generations."""
+    import platform
+
+    import gymnasium
+
+    fma = "fma" if on_reference_platform() else "other"
+    return (f"{sys.platform} {platform.machine()} {'-'.join(platform.libc_ver())} {fma} "
+            f"numpy {np.__version__} gymnasium {gymnasium.__version__}")
+
+
+def load_any(name_or_path) -> Dataset:
+    """An existing file (.parquet, .npz) by path, else a registered dataset by name."""
+    from tether.data.formats import load as load_file
+
+    if Path(name_or_path).is_file():
+        return load_file(name_or_path)
+    if str(name_or_path) in REGISTRY:
+        return load(str(name_or_path))
+    raise DatasetError(f"no such file or dataset name {str(name_or_path)!r}; known dataset "
+                       f"names: {', '.join(REGISTRY)}")
+
+
+def is_cached(name: str) -> bool:
+    return cache_path(name).is_file()

@@ -1,0 +1,5 @@
+"""Plots and written reports."""
+
+from tether.report.lesson import lesson_report
+
+__all__ = ["lesson_report"]
