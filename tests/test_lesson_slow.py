@@ -1,4 +1,4 @@
-"""The default lesson (what `make demo` runs), 5 seeds: run with `make test-slow`."""
+"""Part 1 of the default lesson (what `make demo` runs), 5 seeds: run with `make test-slow`."""
 
 import pytest
 
@@ -8,7 +8,7 @@ pytestmark = pytest.mark.slow
 
 
 def test_default_lesson(tmp_path):
-    res = lesson.run(tmp_path, progress=False)["two_state"]
+    res = lesson.run(tmp_path, progress=False, parts=("two_state",))["two_state"]
     assert res["naive_q"]["v_s1"] == pytest.approx(-9.0, abs=1e-12)
     assert len(res["naive_dqn"]["seeds"]) == 5 and res["naive_dqn"]["steps"] == 10_000
     for d in res["naive_dqn"]["seeds"]:

@@ -40,7 +40,7 @@ class Mode:
 MODES = {
     "quick": Mode(steps=4_000, seeds=3, online_steps=4_000, sizes=(10, 40, 200), size_seeds=2,
                   eval_episodes=3),
-    "default": Mode(steps=25_000, seeds=5, online_steps=25_000, sizes=(10, 40, 200), size_seeds=3,
+    "default": Mode(steps=25_000, seeds=5, online_steps=25_000, sizes=(10, 40, 200), size_seeds=2,
                     eval_episodes=5),
     "full": Mode(steps=60_000, seeds=5, online_steps=60_000, sizes=(10, 20, 40, 100, 200),
                  size_seeds=5, eval_episodes=10),

@@ -1,0 +1,240 @@
+"""Returns of every discrete algorithm on the benchmark datasets: mean ± std over seeds.
+
+For each dataset × algorithm: `tether.train.train` in memory (no run folder), the same MLP for
+every algorithm (`hidden`, so only the algorithm differs), then `tether.evaluate.evaluate` of every
+seed's greedy policy from environment seeds 1,000,000 on (states the datasets' episodes did not
+start from). Each seed's return is its mean over the evaluation episodes; the table gives the mean
+± std of those over seeds, and the normalized score 100·(R − random)/(expert − random) from the
+registry's reference returns. Writes OUT.json and OUT.md (atomically; the JSON after every
+dataset, so an interrupted run keeps what it finished). `--merge` joins several JSON results (runs
+done dataset by dataset) into one table without training.
+
+    python benchmarks/scores.py --datasets cartpole-mixed-v0,acrobot-mixed-v0 --out benchmarks/results/mixed
+    python benchmarks/scores.py --merge benchmarks/results/mixed.json benchmarks/results/rest.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tether.atomic import atomic_write
+from tether.data.spaces import Discrete
+from tether.envs import suite
+
+ALGOS = ("dqn", "bc", "bcq", "cql", "iql")
+EVAL_SEED = 1_000_000
+# settings that must agree for results to share one table
+COMPARABLE = ("steps", "seeds", "hidden", "batch_size", "chunk_size", "eval_episodes", "eval_seed")
+
+
+def discrete_names() -> list[str]:
+    """Every registered dataset whose environment has a discrete action space."""
+    return [name for name, e in suite.REGISTRY.items() if isinstance(e.env.n_actions, int)]
+
+
+def machine() -> str:
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{os.cpu_count()}-core CPU ({model})"
+
+
+def behavior(name: str) -> dict:
+    e = suite.get(name)
+    return {
+        "mean": e.return_mean,
+        "std": e.return_std,
+        "episodes": e.episodes,
+        "normalized": float(e.env.normalized_score(e.return_mean)),
+    }
+
+
+def run_one(ds, name: str, algo: str, args) -> dict:
+    from tether.evaluate import evaluate
+    from tether.train import train
+
+    entry = suite.get(name)
+    t0 = time.perf_counter()
+    run = train(ds, algo, {"hidden": tuple(args.hidden)}, steps=args.steps, seeds=args.seeds,
+                batch_size=args.batch_size, chunk_size=args.chunk_size, progress=False)
+    train_s = time.perf_counter() - t0
+    ev = evaluate(run, entry.env.env_id, episodes=args.eval_episodes, seed=EVAL_SEED)
+    wall = time.perf_counter() - t0
+    returns = [float(r) for r in ev.mean]
+    out = {
+        "returns": returns,  # per seed: mean over the evaluation episodes
+        "return_mean": float(np.mean(returns)),
+        "return_std": float(np.std(returns)),
+        "normalized": [float(x) for x in entry.env.normalized_score(returns)],
+        "seeds": run.seeds,
+    }
+    out["normalized_mean"] = float(np.mean(out["normalized"]))
+    out["normalized_std"] = float(np.std(out["normalized"]))
+    last = {s: [m for m in run.metrics if m["seed"] == s and "loss" in m][-1] for s in run.seeds}
+    for key in ("q_data", "q_ood"):
+        if all(key in m for m in last.values()):
+            vals = [float(last[s][key]) for s in run.seeds]
+            out[f"final_{key}"] = vals
+            out[f"final_{key}_mean"] = float(np.mean(vals))
+    out["train_s"] = train_s
+    out["wall_s"] = wall
+    return out
+
+
+def fmt(x: float) -> str:
+    return f"{x:.1f}"
+
+
+def markdown(doc: dict) -> str:
+    s = doc["settings"]
+    algos = s["algos"]
+    hidden = "×".join(str(h) for h in s["hidden"])
+    minutes = s["wall_s"] / 60
+    lines = [
+        f"Mean ± std over {s['seeds']} seeds of the evaluation return (each seed: mean of "
+        f"{s['eval_episodes']} episodes of its greedy policy, env seeds from {s['eval_seed']:,}); "
+        f"normalized score 100·(R − random)/(expert − random) in parentheses. "
+        f"{s['steps']:,} updates per seed, batch {s['batch_size']}, the same MLP {hidden} for every "
+        f"algorithm, otherwise each algorithm's default config; jax {s['jax']} on a {s['machine']}; "
+        f"total wall time {minutes:.1f} min. Best algorithm per row in bold (ties all bold); behaviour is the "
+        f"dataset's own return (mean ± std over its episodes).",
+        "",
+        "| dataset | behaviour | " + " | ".join(algos) + " |",
+        "|---|---|" + "---|" * len(algos),
+    ]
+    for name, res in doc["results"].items():
+        b = res["behavior_return"]
+        row = [f"`{name}`", f"{fmt(b['mean'])} ± {fmt(b['std'])} ({b['normalized']:.0f})"]
+        present = {a: res["algos"][a] for a in algos if a in res["algos"]}
+        top = max((r["return_mean"] for r in present.values()), default=None)
+        for a in algos:
+            if a not in present:
+                row.append("—")
+                continue
+            r = present[a]
+            cell = f"{fmt(r['return_mean'])} ± {fmt(r['return_std'])} ({r['normalized_mean']:.0f})"
+            row.append(f"**{cell}**" if r["return_mean"] == top else cell)  # ties all bold
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write(doc: dict, out: str) -> None:
+    out_path = Path(out)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(out_path.with_name(out_path.name + ".json"), json.dumps(doc, indent=2).encode())
+    atomic_write(out_path.with_name(out_path.name + ".md"), markdown(doc).encode())
+
+
+def merge(files: list[str], out: str) -> dict:
+    docs = [json.loads(Path(f).read_text()) for f in files]
+    first = docs[0]["settings"]
+    for f, d in zip(files[1:], docs[1:], strict=True):
+        diff = [k for k in COMPARABLE if d["settings"].get(k) != first.get(k)]
+        if diff:
+            sys.exit(f"scores.py: error: {f} differs from {files[0]} in {', '.join(diff)}; "
+                     f"results with different settings do not share a table")
+    results = {}
+    for d in docs:
+        results.update(d["results"])
+    order = {n: i for i, n in enumerate(suite.names())}
+    results = dict(sorted(results.items(), key=lambda kv: order.get(kv[0], len(order))))
+    algos = list(dict.fromkeys(a for d in docs for a in d["settings"]["algos"]))
+    settings = {**first, "algos": algos, "wall_s": sum(d["settings"]["wall_s"] for d in docs),
+                "datasets": list(results), "merged_from": [str(f) for f in files]}
+    doc = {"settings": settings, "results": results}
+    write(doc, out)
+    return doc
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--algos", default=",".join(ALGOS), help="comma-separated algorithm names")
+    p.add_argument("--datasets", default=",".join(discrete_names()),
+                   help="comma-separated dataset names (default: every discrete set in the registry)")
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--steps", type=int, default=10_000, help="updates per seed")
+    p.add_argument("--hidden", default="64,64", help="the MLP of every algorithm, e.g. 64,64")
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--chunk-size", type=int, default=1000)
+    p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--out", default="benchmarks/results/scores", help="writes OUT.json and OUT.md")
+    p.add_argument("--merge", nargs="+", metavar="FILE",
+                   help="merge these JSON results into one table (no training)")
+    args = p.parse_args()
+
+    if args.merge:
+        doc = merge(args.merge, args.out)
+        print(markdown(doc), end="")
+        print(f"wrote {args.out}.json and {args.out}.md", flush=True)
+        return
+
+    import jax
+
+    from tether import algos as registry
+
+    args.hidden = [int(h) for h in args.hidden.split(",") if h.strip()]
+    algo_names = [a.strip() for a in args.algos.split(",") if a.strip()]
+    datasets = [d.strip() for d in args.datasets.split(",") if d.strip()]
+    for a in algo_names:
+        registry.get(a)  # unknown names fail here, before any training
+    for d in datasets:
+        suite.get(d)
+    settings = {
+        "algos": algo_names, "datasets": datasets, "steps": args.steps, "seeds": args.seeds,
+        "hidden": args.hidden, "batch_size": args.batch_size, "chunk_size": args.chunk_size,
+        "eval_episodes": args.eval_episodes, "eval_seed": EVAL_SEED, "jax": jax.__version__,
+        "platform": jax.devices()[0].platform, "machine": machine(), "wall_s": 0.0,
+        "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
+    doc = {"settings": settings, "results": {}}
+    t_start = time.perf_counter()
+    print(f"{len(datasets)} datasets × {len(algo_names)} algorithms × {args.seeds} seeds, "
+          f"{args.steps} updates each, MLP {args.hidden}; jax {jax.__version__} on {machine()}",
+          flush=True)
+    for name in datasets:
+        t0 = time.perf_counter()
+        ds = suite.load(name)
+        if not isinstance(ds.action_space, Discrete):
+            print(f"{name}: skipped, actions are not discrete", flush=True)
+            continue
+        b = behavior(name)
+        entry = {"behavior_return": b, "env_id": suite.get(name).env.env_id,
+                 "reference_returns": {"random": suite.get(name).env.random_return,
+                                       "expert": suite.get(name).env.expert_return},
+                 "algos": {}}
+        doc["results"][name] = entry
+        print(f"{name}: behaviour {b['mean']:.1f} ± {b['std']:.1f} ({b['normalized']:.0f})",
+              flush=True)
+        for algo in algo_names:
+            r = entry["algos"][algo] = run_one(ds, name, algo, args)
+            q = ""
+            if "final_q_data_mean" in r:
+                q = f"  q_data {r['final_q_data_mean']:.3g}, q_ood {r['final_q_ood_mean']:.3g}"
+            print(f"  {name} {algo:4s} {r['return_mean']:8.1f} ± {r['return_std']:6.1f} "
+                  f"({r['normalized_mean']:5.1f}){q}  {r['wall_s']:.0f} s", flush=True)
+        entry["wall_s"] = time.perf_counter() - t0
+        settings["wall_s"] = time.perf_counter() - t_start
+        write(doc, args.out)  # after every dataset: an interrupted run keeps what it did
+        print(f"{name}: done in {entry['wall_s']:.0f} s (total {settings['wall_s']:.0f} s)", flush=True)
+    settings["wall_s"] = time.perf_counter() - t_start
+    settings["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
+    write(doc, args.out)
+    print(markdown(doc), end="")
+    print(f"wrote {args.out}.json and {args.out}.md", flush=True)
+
+
+if __name__ == "__main__":
+    main()
