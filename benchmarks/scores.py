@@ -98,6 +98,12 @@ def fmt(x: float) -> str:
     return f"{x:.1f}"
 
 
+def score(x: float) -> str:
+    """A normalized score to the nearest integer, never "-0"."""
+    text = f"{x:.0f}"
+    return "0" if text == "-0" else text
+
+
 def markdown(doc: dict) -> str:
     s = doc["settings"]
     algos = s["algos"]
@@ -117,7 +123,7 @@ def markdown(doc: dict) -> str:
     ]
     for name, res in doc["results"].items():
         b = res["behavior_return"]
-        row = [f"`{name}`", f"{fmt(b['mean'])} ± {fmt(b['std'])} ({b['normalized']:.0f})"]
+        row = [f"`{name}`", f"{fmt(b['mean'])} ± {fmt(b['std'])} ({score(b['normalized'])})"]
         present = {a: res["algos"][a] for a in algos if a in res["algos"]}
         top = max((r["return_mean"] for r in present.values()), default=None)
         for a in algos:
@@ -125,7 +131,7 @@ def markdown(doc: dict) -> str:
                 row.append("—")
                 continue
             r = present[a]
-            cell = f"{fmt(r['return_mean'])} ± {fmt(r['return_std'])} ({r['normalized_mean']:.0f})"
+            cell = f"{fmt(r['return_mean'])} ± {fmt(r['return_std'])} ({score(r['normalized_mean'])})"
             row.append(f"**{cell}**" if r["return_mean"] == top else cell)  # ties all bold
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
@@ -216,7 +222,7 @@ def main() -> None:
                                        "expert": suite.get(name).env.expert_return},
                  "algos": {}}
         doc["results"][name] = entry
-        print(f"{name}: behaviour {b['mean']:.1f} ± {b['std']:.1f} ({b['normalized']:.0f})",
+        print(f"{name}: behaviour {b['mean']:.1f} ± {b['std']:.1f} ({score(b['normalized'])})",
               flush=True)
         for algo in algo_names:
             r = entry["algos"][algo] = run_one(ds, name, algo, args)
