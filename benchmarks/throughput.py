@@ -23,6 +23,7 @@ import optax
 from tether import algos
 from tether.algos.core import Spec
 from tether.algos.nets import MLP
+from tether.atomic import atomic_write
 from tether.data.dataset import Dataset
 from tether.data.spaces import Discrete
 from tether.train import DeviceData, Settings, chunk_runner, init_keys, init_states
@@ -116,11 +117,11 @@ def main() -> None:
         print(f"{name:10s} {r['steps_per_s']:6.0f} steps/s  ({r['ratio_to_reference']:.2f}× reference; "
               f"min {r['min']:.0f}, max {r['max']:.0f}, compile {r['compile_s']:.1f} s)", flush=True)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    results["peak_rss_mb"] = peak_mb
     print(f"peak RSS {peak_mb:.0f} MB; jax {jax.__version__} on {jax.devices()[0].platform}, "
           f"obs {DISCRETE['obs_dim']}, {DISCRETE['num_actions']} actions, batch {args.batch_size}")
     if args.json_path:
-        with open(args.json_path, "w") as f:
-            json.dump(results, f, indent=2)
+        atomic_write(args.json_path, json.dumps(results, indent=2).encode())
 
 
 if __name__ == "__main__":

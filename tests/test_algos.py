@@ -71,3 +71,25 @@ def test_dqn_learns_seen_rewards_and_invents_the_unseen_one():
     np.testing.assert_allclose(q[:, :3], np.broadcast_to([0.0, 1.0, 2.0], (2, 3)), atol=0.1)
     # action 3 is never logged: its value is whatever the network extrapolates, not its reward 3
     assert np.all(np.abs(q[:, 3] - 3.0) > 0.5)
+
+
+def test_exact_pieces_of_the_losses():
+    from tether.algos.bcq import allowed
+    from tether.algos.cql import conservative_penalty
+    from tether.algos.dqn import double_q_target
+    from tether.algos.iql import expectile_loss
+
+    # IQL Eq. 5: weight τ above the expectile, 1 − τ below
+    np.testing.assert_allclose(expectile_loss(jnp.array([1.0, -1.0, 2.0]), 0.7), [0.7, 0.3, 2.8], rtol=1e-6)
+    # CQL(H): log n on a flat Q, and it grows when an unlogged action's Q rises
+    flat = conservative_penalty(jnp.zeros((3, 4)), jnp.array([0, 1, 2]))
+    assert float(flat) == pytest.approx(np.log(4), rel=1e-6)
+    raised = conservative_penalty(jnp.array([[0.0, 5.0, 0.0, 0.0]]), jnp.array([0]))
+    assert float(raised) > float(flat)
+    # BCQ: allowed where G(a|s) / max G > τ
+    mask = allowed(jnp.log(jnp.array([[0.6, 0.3, 0.1]])), 0.3)
+    assert mask.tolist() == [[True, True, False]]
+    # double DQN: the online net picks the action, the target net prices it; terminals stop it
+    target = double_q_target(jnp.array([[1.0, 2.0], [3.0, 0.0]]), jnp.array([[10.0, 20.0], [30.0, 40.0]]),
+                             jnp.array([1.0, 1.0]), jnp.array([0.0, 1.0]), 0.5)
+    np.testing.assert_allclose(target, [1.0 + 0.5 * 20.0, 1.0])

@@ -48,4 +48,7 @@ def test_findings_report_what_happened(result):
     text = " ".join(result["findings"])
     assert "-9.000" in text and "0 times" in text
     flipped = result["naive_dqn"]["greedy_a2_at_s2"]
-    assert (f"In {flipped} of 3 seeds" in text) or (f"In {3 - flipped} of 3 seeds" in text)
+    if flipped:
+        assert f"In {flipped} of 3 seeds the invented value beats Q(s2, a1)" in text
+    if flipped < 3:
+        assert f"In {3 - flipped} of 3 seeds the invented value stays below Q(s2, a1)" in text

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from tether.data import Box, Dataset, Discrete
-from tether.errors import ConfigError
+from tether.errors import ConfigError, DatasetError
 from tether.train import Run, train
 
 
@@ -67,6 +67,65 @@ def test_resume_after_a_crash_drops_metrics_past_the_checkpoint(data, tmp_path):
     resumed = train(data, "bc", SMALL, steps=400, out=tmp_path / "cut", resume=True, **kw)
     assert same(full, resumed)
     assert [m["step"] for m in resumed.metrics] == [100, 200, 300, 400]
+
+
+def test_resume_from_a_step_between_chunks(data, tmp_path):
+    kw = dict(seeds=1, chunk_size=100, batch_size=32, checkpoint_every=100, progress=False)
+    full = train(data, "dqn", SMALL, steps=400, out=tmp_path / "full", **kw)
+    train(data, "dqn", SMALL, steps=150, out=tmp_path / "cut", **kw)
+    resumed = train(data, "dqn", SMALL, steps=400, out=tmp_path / "cut", resume=True, **kw)
+    assert same(full, resumed)
+    # chunks realign to multiples of chunk_size, and checkpoints keep coming
+    assert [m["step"] for m in resumed.metrics] == [100, 150, 200, 300, 400]
+    names = sorted(p.name for p in (tmp_path / "cut" / "checkpoints").glob("*.msgpack"))
+    assert names == ["step_0000000300.msgpack", "step_0000000400.msgpack"]
+
+
+def test_damaged_run_files_are_refused_by_name(data, tmp_path):
+    kw = dict(seeds=1, chunk_size=10, batch_size=4, progress=False)
+    train(data, "bc", SMALL, steps=10, out=tmp_path / "r", **kw)
+    (tmp_path / "r" / "params.msgpack").write_bytes(b"not msgpack at all")
+    with pytest.raises(ConfigError, match="params.msgpack is damaged"):
+        Run.load(tmp_path / "r")
+    train(data, "bc", {"hidden": (8,)}, steps=10, out=tmp_path / "other", **kw)
+    (tmp_path / "r" / "params.msgpack").write_bytes((tmp_path / "other" / "params.msgpack").read_bytes())
+    with pytest.raises(ConfigError, match="belongs to another run"):
+        Run.load(tmp_path / "r")
+    (tmp_path / "r" / "config.json").write_text("{ torn")
+    with pytest.raises(ConfigError, match="config.json is not a readable tether run config"):
+        train(data, "bc", SMALL, steps=20, out=tmp_path / "r", resume=True, **kw)
+    with pytest.raises(ConfigError, match="config.json is not a readable"):
+        Run.load(tmp_path / "r")
+
+
+def test_a_fresh_start_clears_stale_checkpoints(data, tmp_path):
+    kw = dict(seeds=1, chunk_size=10, batch_size=4, checkpoint_every=10, progress=False)
+    train(data, "bc", SMALL, steps=50, out=tmp_path / "r", **kw)
+    (tmp_path / "r" / "config.json").unlink()
+    train(data, "bc", SMALL, steps=20, out=tmp_path / "r", **kw)
+    names = sorted(p.name for p in (tmp_path / "r" / "checkpoints").glob("*.msgpack"))
+    assert names == ["step_0000000010.msgpack", "step_0000000020.msgpack"]
+
+
+def test_sampled_batches_bootstrap_timeouts_and_not_terminals(tiny_discrete):
+    from tether.train import DeviceData
+
+    batch = DeviceData.from_dataset(tiny_discrete).sample(jax.random.PRNGKey(0), 500)
+    obs, nxt = np.asarray(batch.observations), np.asarray(batch.next_observations)
+    rows = (obs[:, 0] / 2).astype(int)  # tiny_discrete's row r has observation [2r, 2r + 1]
+    expected_next = {0: [2, 3], 1: [4, 5], 2: [100, 101], 3: [8, 9], 4: [102, 103], 5: [12, 13],
+                     6: [104, 105]}
+    assert set(rows.tolist()) == set(range(7))
+    for r, n in zip(rows, nxt, strict=True):
+        assert n.tolist() == expected_next[r]
+    # only row 2 really ended; row 4's timeout bootstraps from its final observation
+    assert np.array_equal(np.asarray(batch.terminals) == 1.0, rows == 2)
+    assert np.array_equal(np.asarray(batch.rewards), tiny_discrete.rewards[rows])
+
+
+def test_a_non_numeric_gamma_hint_is_refused(data):
+    with pytest.raises(DatasetError, match="metadata gamma of synthetic must be a number"):
+        train(data.with_metadata(gamma="0.9x"), "dqn", steps=1, progress=False)
 
 
 def test_vmapped_seeds_equal_separate_runs(data):

@@ -43,7 +43,10 @@ def make_vector_env(env_id: str, num_envs: int):
     import gymnasium as gym
 
     try:
-        return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="sync")
+        # NEXT_STEP: after an episode ends, the following step() only resets that sub-env;
+        # the online loop relies on it to keep reset steps out of its replay buffer
+        return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="sync",
+                            vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP})
     except gym.error.Error as e:
         raise ConfigError(f"cannot make environment {env_id!r}: {e}") from None
 

@@ -56,7 +56,7 @@ def run(out: str | Path = "runs/lesson", *, quick: bool = False, full: bool = Fa
     mode = MODES["quick" if quick else "full" if full else "default"]
     result = {}
     if "two_state" in parts:
-        result["two_state"] = two_state(out / "two_state", quick=quick, seeds=seeds or 5,
+        result["two_state"] = two_state(out / "two_state", quick=quick, seeds=seeds or mode.seeds,
                                         episodes=episodes, seed=seed, progress=progress)
     if "cartpole" in parts:
         result["cartpole"] = cartpole(out / "cartpole", mode, seeds=seeds, seed=seed, progress=progress)
@@ -72,14 +72,16 @@ def two_state(folder: Path, *, quick: bool, seeds: int, episodes: int, seed: int
     v_star, q_star = tabular.value_iteration(mdp)
     v_behavior = tabular.policy_evaluation(mdp, ts.BEHAVIOR)
 
-    s, a, r, s_next, term, _ = ts.sample(episodes, seed)
+    data = ts.dataset(episodes, seed)  # one dataset for the tabular and the neural learners
+    s, a = np.argmax(data.observations, axis=1), data.actions
+    s_next = np.argmax(data.next_observations, axis=1)  # terminal rows: never bootstrapped
     counts = np.bincount(s * 2 + a, minlength=4).reshape(2, 2)
     q_init = np.zeros((2, 2))
     q_init[ts.S2, ts.A2] = EXTRAPOLATED_Q
-    q_naive, iterations = tabular.offline_q_iteration(s, a, r, s_next, term, q_init, mdp.gamma)
+    q_naive, iterations = tabular.offline_q_iteration(s, a, data.rewards.astype(np.float64), s_next,
+                                                      data.terminals, q_init, mdp.gamma)
     v_naive = tabular.policy_evaluation(mdp, tabular.greedy(q_naive))
 
-    data = ts.dataset(episodes, seed)
     states = ts.one_hot(np.arange(2))
     value_bound = float(data.rewards.max()) / (1.0 - mdp.gamma)
     steps = {"dqn": 2_000 if quick else 10_000, "bc": 1_000 if quick else 2_000}
@@ -117,7 +119,7 @@ def two_state(folder: Path, *, quick: bool, seeds: int, episodes: int, seed: int
             "q": q_star.tolist(),
         },
         "behavior": {"v_s1": float(v_behavior[ts.S1]), "policy": ts.BEHAVIOR.tolist()},
-        "dataset": {"episodes": episodes, "steps": int(len(s)), "seed": seed},
+        "dataset": {"episodes": episodes, "steps": data.num_steps, "seed": seed},
         "dataset_counts": {
             f"{ts.STATE_NAMES[i]},{ts.ACTION_NAMES[j]}": int(counts[i, j])
             for i in range(2) for j in range(2)

@@ -59,6 +59,8 @@ def train_online(
     `epsilon` to the algorithm's own. Time-limit truncations are stored as non-terminal.
     """
     algorithm = algos.get(algo)
+    if chunk_size < 2:
+        raise ConfigError(f"chunk_size must be at least 2 for online training, got {chunk_size}")
     env = make_vector_env(env_id, seeds)
     space = space_from_gymnasium(env.single_action_space)
     if not isinstance(space, Discrete) or algorithm.action_kind != "discrete":

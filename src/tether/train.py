@@ -22,7 +22,7 @@ from tether.algos.core import Algorithm, Batch, Spec
 from tether.atomic import atomic_write
 from tether.data.dataset import Dataset
 from tether.data.spaces import space_from_dict
-from tether.errors import ConfigError
+from tether.errors import ConfigError, DatasetError
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
@@ -118,8 +118,8 @@ class Run:
         cfg_path = path / CONFIG_FILE
         if not cfg_path.is_file():
             raise ConfigError(f"{path} is not a run folder (no {CONFIG_FILE})")
+        saved = _read_config(cfg_path)
         try:
-            saved = json.loads(cfg_path.read_text())
             algo = algos.get(saved["algo"])
             config = algo.make_config(saved["algo_config"])
             spec = Spec(saved["spec"]["obs_dim"], space_from_dict(saved["spec"]["action_space"]))
@@ -181,6 +181,8 @@ def train(
     cfg = algorithm.make_config(overrides)
     hint = dataset.metadata.get("gamma")
     if "gamma" not in overrides and hint is not None and hasattr(cfg, "gamma"):
+        if not isinstance(hint, (int, float)) or not 0.0 < float(hint) <= 1.0:
+            raise DatasetError(f"metadata gamma of {dataset.origin} must be a number in (0, 1], got {hint!r}")
         cfg = dataclasses.replace(cfg, gamma=float(hint))  # the dataset's own discount
     spec = Spec(dataset.obs_dim, dataset.action_space)
     settings = Settings(int(steps), int(seeds), int(seed), int(batch_size), int(chunk_size),
@@ -214,14 +216,15 @@ def train(
     every = max(1, -(-settings.checkpoint_every // settings.chunk_size)) * settings.chunk_size
     with progress_bar(progress, algorithm.name, settings, done) as advance:
         while done < settings.steps:
-            length = min(settings.chunk_size, settings.steps - done)
+            # chunks end on multiples of chunk_size, also after resuming from a run's last step
+            length = min(settings.chunk_size - done % settings.chunk_size, settings.steps - done)
             carry, chunk_metrics = chunk_fn(carry, data, length)
-            done += length
+            before, done = done, done + length
             lines = metric_lines(chunk_metrics, done, settings)
             metrics.extend(lines)
             if out_dir is not None:
                 _append_lines(out_dir / METRICS_FILE, lines)
-                if done % every == 0 or done == settings.steps:
+                if done // every > before // every or done == settings.steps:
                     _write_checkpoint(out_dir, done, carry)
             advance(length)
     state = carry[0]
@@ -276,14 +279,14 @@ def _open_run_folder(out: Path, record: dict, carry, resume: bool):
     if cfg_path.exists() and not resume:
         raise ConfigError(f"{out} already holds a run; pass --resume to continue it, or choose another --out")
     if resume and cfg_path.exists():
-        saved = json.loads(cfg_path.read_text())
+        saved = _read_config(cfg_path)
         for key in ("algo", "algo_config", "spec"):
             if saved.get(key) != json.loads(json.dumps(record[key])):
                 raise ConfigError(f"cannot resume {out}: its {key} differs from this command's")
         fixed = {k: v for k, v in record["settings"].items() if k != "steps"}
-        if {k: saved["settings"].get(k) for k in fixed} != fixed:
+        if {k: saved.get("settings", {}).get(k) for k in fixed} != fixed:
             raise ConfigError(f"cannot resume {out}: its engine settings differ from this command's")
-        if saved["dataset"]["sha256"] != record["dataset"]["sha256"]:
+        if saved.get("dataset", {}).get("sha256") != record["dataset"]["sha256"]:
             raise ConfigError(f"cannot resume {out}: it was trained on a different dataset")
         ckpt = _latest_checkpoint(out)
         if ckpt is not None:
@@ -297,6 +300,9 @@ def _open_run_folder(out: Path, record: dict, carry, resume: bool):
             return done, carry, metrics
     out.mkdir(parents=True, exist_ok=True)
     (out / CHECKPOINT_DIR).mkdir(exist_ok=True)
+    for stale in (out / CHECKPOINT_DIR).glob("step_*.msgpack"):  # a fresh start owns the folder
+        stale.unlink()
+    (out / PARAMS_FILE).unlink(missing_ok=True)
     (out / METRICS_FILE).unlink(missing_ok=True)
     atomic_write(cfg_path, json.dumps(record, indent=2).encode())
     atomic_write(out / METRICS_FILE, b"")
@@ -326,9 +332,22 @@ def _serialize(step: int, carry) -> bytes:
 
 def _read_state(path: Path, template):
     """(step, carry) from a checkpoint; `template` is a carry of the right structure."""
-    raw = flax.serialization.msgpack_restore(Path(path).read_bytes())
-    restored = flax.serialization.from_state_dict(template, raw["carry"])
-    return int(raw["step"]), jax.tree.map(jnp.asarray, restored)
+    try:
+        raw = flax.serialization.msgpack_restore(Path(path).read_bytes())
+        restored = flax.serialization.from_state_dict(template, raw["carry"])
+        shapes = [np.shape(x) for x in jax.tree.leaves(restored)]
+        if shapes != [np.shape(x) for x in jax.tree.leaves(template)]:
+            raise ValueError("its arrays have other shapes than this run's networks")
+        return int(raw["step"]), jax.tree.map(jnp.asarray, restored)
+    except Exception as e:  # msgpack, flax and numpy each raise their own kinds
+        raise ConfigError(f"{path} is damaged or belongs to another run ({type(e).__name__}: {e})") from None
+
+
+def _read_config(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"{path} is not a readable tether run config ({e})") from None
 
 
 def _write_checkpoint(out: Path, step: int, carry) -> None:

@@ -112,7 +112,7 @@ def _online(cp: dict, path: Path) -> Path:
     ax.plot(on["step"], _mean_curve(on["q_data"]), color=COLORS["online"], ls="--", label="online dqn q_data")
     ax.axhline(cp["value_bound"], color="black", ls=":", label="r_max/(1−γ)")
     ax.set_yscale("symlog", linthresh=10)
-    ax.set_xlabel("update")
+    ax.set_xlabel("update (online: environment steps, one update each)")
     ax.set_title("Off-policy is not offline: the same dqn, online vs offline")
     ax.legend(fontsize=7)
     return _save(fig, path)
