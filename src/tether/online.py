@@ -19,7 +19,16 @@ from tether.algos.core import Batch, Spec
 from tether.data.spaces import Discrete, space_from_gymnasium
 from tether.errors import ConfigError
 from tether.evaluate import make_vector_env
-from tether.train import Run, Settings, init_keys, init_states, metric_lines, per_seed, progress_bar
+from tether.train import (
+    Run,
+    Settings,
+    chunk_runner,
+    init_keys,
+    init_states,
+    metric_lines,
+    per_seed,
+    progress_bar,
+)
 
 
 class Replay(NamedTuple):
@@ -30,6 +39,17 @@ class Replay(NamedTuple):
     rewards: jax.Array
     next_observations: jax.Array
     terminals: jax.Array
+
+
+class Filled(NamedTuple):
+    """The first `size` rows of a seed's replay buffer, as the engine's chunk runner samples them."""
+
+    buffer: Replay
+    size: jax.Array
+
+    def sample(self, key: jax.Array, batch_size: int) -> Batch:
+        idx = jax.random.randint(key, (batch_size,), 0, self.size)
+        return Batch(*(x[idx] for x in self.buffer))
 
 
 def _insert(buffer: Replay, rows: Replay, at: jax.Array) -> Replay:
@@ -82,7 +102,7 @@ def train_online(
     )
     policy = per_seed(algorithm.act, cfg, spec)
     insert = jax.jit(jax.vmap(_insert, in_axes=(0, 0, None)), donate_argnums=0)
-    learn = _learner(algorithm, cfg, spec, batch_size)
+    learn = chunk_runner(algorithm, cfg, spec, batch_size, data_axis=0)
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=[seed * 1000 + i for i in range(seeds)])
     just_reset = np.zeros(seeds, dtype=bool)
@@ -122,7 +142,8 @@ def train_online(
                 size += chunk_size
                 done += chunk_size
                 if done >= learning_starts:
-                    run_state, m = learn(run_state, buffer, jnp.int32(size), chunk_size)
+                    filled = Filled(buffer, jnp.full((seeds,), size, jnp.int32))
+                    run_state, m = learn(run_state, filled, chunk_size)
                     lines = metric_lines(m, done, settings)
                 else:
                     lines = [{"step": done, "seed": s} for s in range(seed, seed + seeds)]
@@ -153,17 +174,3 @@ def _fill_invalid(rows: Replay, mask: np.ndarray) -> Replay:
     return Replay(*out)
 
 
-def _learner(algorithm, cfg, spec: Spec, batch_size: int):
-    def one_seed(carry, buffer: Replay, size: jax.Array, length: int):
-        def body(c, _):
-            state, key = c
-            key, sub = jax.random.split(key)
-            idx = jax.random.randint(sub, (batch_size,), 0, size)
-            batch = Batch(*(x[idx] for x in buffer))
-            state, m = algorithm.update(state, batch, cfg, spec)
-            return (state, key), m
-
-        carry, ms = jax.lax.scan(body, carry, None, length=length)
-        return carry, jax.tree.map(jnp.mean, ms)
-
-    return jax.jit(jax.vmap(one_seed, in_axes=(0, 0, None, None)), static_argnums=3, donate_argnums=0)

@@ -233,10 +233,14 @@ def train(
     return Run(algorithm, cfg, spec, settings, state, done, metrics, out_dir, record)
 
 
-def chunk_runner(algorithm: Algorithm, cfg, spec: Spec, batch_size: int):
-    """A jitted function running `length` updates for every seed at once."""
+def chunk_runner(algorithm: Algorithm, cfg, spec: Spec, batch_size: int, data_axis: int | None = None):
+    """A jitted function running `length` updates for every seed at once.
 
-    def one_seed(carry, data: DeviceData, length: int):
+    `data` is anything with `sample(key, batch_size) -> Batch`: one dataset shared by the seeds
+    (data_axis None), or one per seed stacked on axis 0 (the online replay buffers).
+    """
+
+    def one_seed(carry, data, length: int):
         def body(c, _):
             state, key = c
             key, sub = jax.random.split(key)
@@ -246,7 +250,7 @@ def chunk_runner(algorithm: Algorithm, cfg, spec: Spec, batch_size: int):
         carry, ms = jax.lax.scan(body, carry, None, length=length)
         return carry, jax.tree.map(jnp.mean, ms)
 
-    run = jax.jit(jax.vmap(one_seed, in_axes=(0, None, None)), static_argnums=2, donate_argnums=0)
+    run = jax.jit(jax.vmap(one_seed, in_axes=(0, data_axis, None)), static_argnums=2, donate_argnums=0)
     return lambda carry, data, length: run(carry, data, length)
 
 

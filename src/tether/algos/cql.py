@@ -6,11 +6,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import jax
-import jax.numpy as jnp
-import optax
 
 from tether.algos import dqn
-from tether.algos.core import Algorithm, Batch, Metrics, Spec, ood_q, take
+from tether.algos.core import Algorithm, Batch, Metrics, Spec, take
 
 
 @dataclass(frozen=True)
@@ -32,28 +30,18 @@ def conservative_penalty(q: jax.Array, actions: jax.Array) -> jax.Array:
 
 
 def update(state: dqn.DQNState, batch: Batch, cfg: CQLConfig, spec: Spec) -> tuple[dqn.DQNState, Metrics]:
-    net = dqn._net(spec, cfg)
+    net = dqn.q_net(spec, cfg)
     target = dqn.next_state_target(net, state, batch, cfg.gamma)
 
     def loss_fn(params):
-        q = net.apply(params, batch.observations)
-        q_data = take(q, batch.actions)
-        td = q_data - target
-        td_loss = optax.huber_loss(td, delta=cfg.huber_delta).mean()
+        td_loss, (q, q_data, td) = dqn.td_loss(net, params, batch, target, cfg)
         penalty = conservative_penalty(q, batch.actions)
         return td_loss + cfg.alpha * penalty, (q, q_data, td, td_loss, penalty)
 
     (loss, (q, q_data, td, td_loss, penalty)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-    state = dqn.apply_gradients(state, grads, cfg)
-    metrics = {
-        "loss": loss,
-        "td_loss": td_loss,
-        "cql_penalty": penalty,
-        "q_data": q_data.mean(),
-        "q_ood": ood_q(q, batch.actions).mean(),
-        "td_error": jnp.abs(td).mean(),
-    }
-    return state, metrics
+    metrics = {"loss": loss, "td_loss": td_loss, "cql_penalty": penalty,
+               **dqn.q_metrics(q, q_data, td, batch.actions)}
+    return dqn.apply_gradients(state, grads, cfg), metrics
 
 
 ALGORITHM = Algorithm(

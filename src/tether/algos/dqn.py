@@ -32,7 +32,7 @@ class DQNState(NamedTuple):
     step: jax.Array
 
 
-def _net(spec: Spec, cfg: DQNConfig) -> MLP:
+def q_net(spec: Spec, cfg: DQNConfig) -> MLP:
     return MLP(hidden=cfg.hidden, out=spec.num_actions)
 
 
@@ -41,7 +41,7 @@ def _optimizer(cfg: DQNConfig) -> optax.GradientTransformation:
 
 
 def init(key: jax.Array, spec: Spec, cfg: DQNConfig) -> DQNState:
-    params = _net(spec, cfg).init(key, jnp.zeros((1, spec.obs_dim)))
+    params = q_net(spec, cfg).init(key, jnp.zeros((1, spec.obs_dim)))
     return DQNState(params, params, _optimizer(cfg).init(params), jnp.zeros((), jnp.int32))
 
 
@@ -68,29 +68,29 @@ def apply_gradients(state: DQNState, grads, cfg) -> DQNState:
     return DQNState(params, target_params, opt_state, step)
 
 
+def td_loss(net: MLP, params, batch: Batch, target: jax.Array, cfg) -> tuple[jax.Array, tuple]:
+    """Huber loss of Q(s, a_data) against the target; aux (q, q_data, td) for the metrics."""
+    q = net.apply(params, batch.observations)
+    q_data = take(q, batch.actions)
+    td = q_data - target
+    return optax.huber_loss(td, delta=cfg.huber_delta).mean(), (q, q_data, td)
+
+
+def q_metrics(q: jax.Array, q_data: jax.Array, td: jax.Array, actions: jax.Array) -> Metrics:
+    return {"q_data": q_data.mean(), "q_ood": ood_q(q, actions).mean(), "td_error": jnp.abs(td).mean()}
+
+
 def update(state: DQNState, batch: Batch, cfg: DQNConfig, spec: Spec) -> tuple[DQNState, Metrics]:
-    net = _net(spec, cfg)
+    net = q_net(spec, cfg)
     target = next_state_target(net, state, batch, cfg.gamma)
-
-    def loss_fn(params):
-        q = net.apply(params, batch.observations)
-        q_data = take(q, batch.actions)
-        td = q_data - target
-        return optax.huber_loss(td, delta=cfg.huber_delta).mean(), (q, q_data, td)
-
-    (loss, (q, q_data, td)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-    metrics = {
-        "loss": loss,
-        "q_data": q_data.mean(),
-        "q_ood": ood_q(q, batch.actions).mean(),
-        "td_error": jnp.abs(td).mean(),
-        "q_target": target.mean(),
-    }
+    (loss, aux), grads = jax.value_and_grad(
+        lambda p: td_loss(net, p, batch, target, cfg), has_aux=True)(state.params)
+    metrics = {"loss": loss, **q_metrics(*aux, batch.actions), "q_target": target.mean()}
     return apply_gradients(state, grads, cfg), metrics
 
 
 def act(state: DQNState, obs: jax.Array, cfg: DQNConfig, spec: Spec) -> jax.Array:
-    return jnp.argmax(_net(spec, cfg).apply(state.params, obs), axis=-1)
+    return jnp.argmax(q_net(spec, cfg).apply(state.params, obs), axis=-1)
 
 
 def action_probs(state: DQNState, obs: jax.Array, cfg: DQNConfig, spec: Spec) -> jax.Array:
@@ -98,7 +98,7 @@ def action_probs(state: DQNState, obs: jax.Array, cfg: DQNConfig, spec: Spec) ->
 
 
 def q_values(state: DQNState, obs: jax.Array, cfg: DQNConfig, spec: Spec) -> jax.Array:
-    return _net(spec, cfg).apply(state.params, obs)
+    return q_net(spec, cfg).apply(state.params, obs)
 
 
 ALGORITHM = Algorithm(
