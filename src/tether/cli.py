@@ -119,6 +119,29 @@ def convert(src: str, dst: str) -> None:
     console.print(f"wrote {dst} ({ds.num_steps} steps, {ds.num_episodes} episodes)")
 
 
+@cli.command()
+@click.argument("path", metavar="PATH|NAME", type=click.Path())
+@click.option("--json", "json_path", type=click.Path(dir_okay=False),
+              help="Also write the audit as JSON here ('-' prints JSON instead of the table).")
+@click.option("--neighbours", default=50, show_default=True, type=click.IntRange(2),
+              help="k of the k-nearest-neighbour coverage estimates.")
+def audit(path: str, json_path: str | None, neighbours: int) -> None:
+    """Coverage of a dataset before training: returns, lengths, rewards, ends, actions overall and
+    near similar states, behaviour entropy, and warnings in plain words."""
+    from tether import load
+    from tether.atomic import atomic_write
+    from tether.data.audit import audit as run_audit
+    from tether.data.audit import render
+
+    report = run_audit(load(path), k=neighbours)
+    if json_path == "-":
+        click.echo(json.dumps(report, indent=2))
+        return
+    console.print(render(report, title=f"audit of {Path(path).name}"))
+    if json_path:
+        atomic_write(Path(json_path), json.dumps(report, indent=2).encode())
+
+
 # ---------------------------------------------------------------------- training
 
 
@@ -166,9 +189,19 @@ def _value(raw: str):
               help="Steps between checkpoints (rounded up to whole chunks).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Algorithm option, e.g. --set learning_rate=1e-3 --set hidden=128,128.")
+@click.option("--stop-on-divergence", is_flag=True,
+              help="Stop when a seed's divergence alarm fires; keep the last healthy parameters.")
+@click.option("--no-diagnostics", is_flag=True, help="Skip the extrapolation monitors (and the alarm).")
 def train(algo, dataset_path, steps, seeds, seed, out, resume, batch_size, chunk_size,
-          checkpoint_every, overrides) -> None:
-    """Train an algorithm on a dataset into a run folder."""
+          checkpoint_every, overrides, stop_on_divergence, no_diagnostics) -> None:
+    """Train an algorithm on a dataset into a run folder.
+
+    After every chunk each seed is measured on a fixed probe of dataset states: Q-values outside
+    the value bound, the OOD gap, overestimation against observed returns and how often the policy
+    picks actions the data rarely takes there. The divergence alarm's rule is in diagnostics.json.
+    """
+    if stop_on_divergence and no_diagnostics:
+        raise click.UsageError("--stop-on-divergence needs the diagnostics; drop --no-diagnostics")
     from tether import algos as registry
     from tether import load
     from tether.train import train as run_training
@@ -179,11 +212,25 @@ def train(algo, dataset_path, steps, seeds, seed, out, resume, batch_size, chunk
                        batch_size=batch_size, chunk_size=chunk_size,
                        checkpoint_every=checkpoint_every, out=out, resume=resume,
                        progress=_interactive(), dataset_path=str(Path(dataset_path).resolve())
-                       if Path(dataset_path).is_file() else dataset_path)
+                       if Path(dataset_path).is_file() else dataset_path,
+                       diagnostics=not no_diagnostics, stop_on_divergence=stop_on_divergence)
     last = {m["seed"]: m for m in run.metrics}
-    keys = [k for k in ("loss", "q_data", "q_ood", "td_error", "accuracy") if k in next(iter(last.values()))]
+    keys = [k for k in ("loss", "q_data", "q_ood", "td_error", "accuracy", "ood_gap", "q_above_bound",
+                        "policy_unsupported") if k in next(iter(last.values()))]
     _print_table(f"{algo}: {run.step} steps × {len(run.seeds)} seeds → {out}", ["seed", *keys],
                  [[s, *(f"{m[k]:.4g}" for k in keys)] for s, m in last.items()])
+    if run.diagnostics is not None:
+        lo, hi = run.diagnostics["bound"]
+        for s, fired in run.diagnostics["alarm"].items():
+            if fired:
+                console.print(f"[bold red]divergence alarm[/], seed {s}, step {fired['step']}: "
+                              f"{fired['reason']} (value bound [{lo:.4g}, {hi:.4g}])", highlight=False)
+        if run.diagnostics["stopped"]:
+            st = run.diagnostics["stopped"]
+            console.print(f"stopped at step {st['step']}; kept the parameters of step {st['kept_step']}",
+                          highlight=False)
+        elif not run.diagnostics["fired"]:
+            console.print(f"no divergence alarm (value bound [{lo:.4g}, {hi:.4g}])", highlight=False)
 
 
 @cli.command()
@@ -193,17 +240,43 @@ def train(algo, dataset_path, steps, seeds, seed, out, resume, batch_size, chunk
 @click.option("--seed", default=0, show_default=True, type=int, help="First environment seed.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the results here.")
 def evaluate(run_dir, env_id, episodes, seed, json_path) -> None:
-    """Roll every seed's policy out and print mean ± std return per seed."""
+    """Roll every seed's policy out and print mean ± std return per seed; the results are saved
+    as RUN/evaluation.json, where `tether report` finds them."""
     from tether.atomic import atomic_write
     from tether.evaluate import evaluate as run_eval
+    from tether.report.runs import EVALUATION_FILE
     from tether.train import Run
 
     result = run_eval(Run.load(run_dir), env_id, episodes=episodes, seed=seed)
     _print_table(f"{env_id}: {episodes} episodes per seed", ["seed", "return mean", "± std"],
                  [[s, f"{m:.2f}", f"{d:.2f}"] for s, m, d in zip(result.seeds, result.mean, result.std, strict=True)])
     console.print(f"over seeds: {result.mean.mean():.2f} ± {result.mean.std():.2f}")
+    data = json.dumps(result.to_dict(), indent=2).encode()
+    atomic_write(Path(run_dir) / EVALUATION_FILE, data)
     if json_path:
-        atomic_write(Path(json_path), json.dumps(result.to_dict(), indent=2).encode())
+        atomic_write(Path(json_path), data)
+
+
+@cli.command()
+@click.argument("run_dirs", metavar="RUN [RUN ...]", nargs=-1, required=True, type=click.Path())
+@click.option("--out", default="report.html", show_default=True, type=click.Path(dir_okay=False),
+              help="The HTML file; its markdown twin and figures go beside it.")
+@click.option("--episodes", default=10, show_default=True, type=click.IntRange(0),
+              help="Evaluation episodes per seed for runs with no evaluation.json (0: do not evaluate).")
+@click.option("--env", "env_id", default=None,
+              help="Environment for those evaluations [default: the one the dataset names].")
+def report(run_dirs, out, episodes, env_id) -> None:
+    """One self-contained HTML report (and a markdown twin) comparing runs: training curves, Q
+    against the value bound, divergence alarms, returns, and whether each run beats BC."""
+    from tether.report.runs import report as write_report
+
+    written, runs, notes = write_report(list(run_dirs), out, evaluate_episodes=episodes, env_id=env_id)
+    for note in notes:
+        console.print(note, highlight=False)
+    for r in runs:
+        for m in r.missing:
+            console.print(f"{r.label}: missing {m}", highlight=False)
+    console.print(f"wrote {written[-1]} and {written[-2]}", highlight=False)
 
 
 def _print_table(title: str, columns: list[str], rows: list[list]) -> None:

@@ -216,13 +216,15 @@ def render(result: dict) -> list:
         cp = result["cartpole"]
         t = Table(title=f"CartPole-v1 on {cp['dataset']} ({cp['config']['train_steps']} updates, "
                         f"{cp['config']['seeds']} seeds; value bound {cp['value_bound']:.0f})")
-        for col in ("method", "return", "final q_data", "final q_ood"):
+        for col in ("method", "return", "final q_data", "final q_ood", "divergence alarm"):
             t.add_column(col)
         rows = [*cp["methods"].items(), ("dqn online", cp["online_dqn"])]
         for name, m in rows:
+            alarm = m.get("alarm_steps")
             t.add_row(name, f"{m['return_mean']:.1f} ± {m['return_std']:.1f}",
                       f"{np.mean(m['final_q_data']):.3g}" if "final_q_data" in m else "—",
-                      f"{np.mean(m['final_q_ood']):.3g}" if "final_q_ood" in m else "—")
+                      f"{np.mean(m['final_q_ood']):.3g}" if "final_q_ood" in m else "—",
+                      "—" if alarm is None else f"{sum(a is not None for a in alarm)}/{len(alarm)} seeds")
         items += [t, *[Text("• " + line) for line in cp["findings"]]]
     return items
 
@@ -235,6 +237,7 @@ def cartpole(folder: Path, mode: Mode, *, seeds: int | None, seed: int, progress
     from tether.envs.suite import load_any
     from tether.evaluate import evaluate
     from tether.online import train_online
+    from tether.report.runs import EVALUATION_FILE
 
     n_seeds = seeds or mode.seeds
     data = load_any(CARTPOLE_DATASET)
@@ -247,6 +250,7 @@ def cartpole(folder: Path, mode: Mode, *, seeds: int | None, seed: int, progress
         r = train(ds, name, CARTPOLE_CONFIG, steps=mode.steps, seeds=n, seed=seed, batch_size=256,
                   chunk_size=1000, checkpoint_every=mode.steps, out=out, progress=progress)
         ev = evaluate(r, "CartPole-v1", episodes=mode.eval_episodes, seed=eval_seed)
+        atomic_write(out / EVALUATION_FILE, json.dumps(ev.to_dict(), indent=2).encode())
         return summarize(r, ev.mean.tolist(), str(out))
 
     methods = {name: offline(name, data, n_seeds, folder / name) for name in CARTPOLE_ALGOS}
@@ -291,6 +295,9 @@ def summarize(run, returns: list[float], path: str | None) -> dict:
         if key in by_seed[seeds[0]][-1]:
             out[f"final_{key}"] = [by_seed[s][-1][key] for s in seeds]
             out["curves"][key] = [[m[key] for m in by_seed[s]] for s in seeds]
+    if run.diagnostics is not None and "q_above_bound" in by_seed[seeds[0]][-1]:
+        alarm = run.diagnostics["alarm"]
+        out["alarm_steps"] = [(alarm.get(str(s)) or {}).get("step") for s in seeds]
     return out
 
 
@@ -311,6 +318,16 @@ def cartpole_findings(res: dict) -> list[str]:
     ]
     if above < n and worse < n:
         lines.append("The naive failure did not show in every seed here: see the per-seed numbers.")
+    fired = {name: sum(a is not None for a in r.get("alarm_steps", [])) for name, r in m.items()}
+    steps_fired = [a for a in dqn.get("alarm_steps", []) if a is not None]
+    quiet = [name for name in m if name != "dqn" and "alarm_steps" in m[name] and not fired[name]]
+    lines.append(
+        f"Divergence alarm: it fired for naive dqn in {fired.get('dqn', 0)} of {n} seeds"
+        + (f" (at update {_range(steps_fired)})" if steps_fired else "")
+        + (f"; for none of {', '.join(quiet)}" if quiet else "")
+        + "".join(f"; for {name} in {fired[name]} seeds" for name in m if name != "dqn" and fired[name])
+        + "."
+    )
     for name in ("bcq", "cql", "iql"):
         r = m[name]
         verdict = "at least" if r["return_mean"] >= bc["return_mean"] - bc["return_std"] else "below"

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tether import algos
+from tether import diagnostics as diag
 from tether.algos.core import Algorithm, Batch, Spec
 from tether.atomic import atomic_write
 from tether.data.dataset import Dataset
@@ -27,6 +28,7 @@ from tether.errors import ConfigError, DatasetError
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
 PARAMS_FILE = "params.msgpack"
+DIAGNOSTICS_FILE = "diagnostics.json"
 CHECKPOINT_DIR = "checkpoints"
 KEEP_CHECKPOINTS = 2
 
@@ -87,6 +89,7 @@ class Run:
     metrics: list[dict] = field(default_factory=list)
     path: Path | None = None
     info: dict = field(default_factory=dict)
+    diagnostics: dict | None = None  # what diagnostics.json holds: the bound, the probe, the alarm
 
     @property
     def seeds(self) -> list[int]:
@@ -132,7 +135,9 @@ class Run:
         if source is None:
             raise ConfigError(f"{path} holds no parameters yet (no {PARAMS_FILE}, no checkpoint)")
         step, (state, _) = _read_state(source, template)
-        return cls(algo, config, spec, settings, state, step, read_metrics(path), path, saved)
+        diag_file = path / DIAGNOSTICS_FILE
+        diagnostics = _read_config(diag_file) if diag_file.is_file() else None
+        return cls(algo, config, spec, settings, state, step, read_metrics(path), path, saved, diagnostics)
 
 
 @partial(jax.jit, static_argnums=(0, 1, 2))
@@ -160,11 +165,17 @@ def train(
     resume: bool = False,
     progress: bool = True,
     dataset_path: str | None = None,
+    diagnostics: bool = True,
+    stop_on_divergence: bool = False,
 ) -> Run:
     """Train `seeds` independent runs of `algo` on `dataset` for `steps` updates each.
 
-    With `out`, the run folder gets config.json, metrics.jsonl, checkpoints/ and params.msgpack;
-    `resume=True` continues from the latest checkpoint there, with bit-identical results.
+    With `out`, the run folder gets config.json, metrics.jsonl, checkpoints/, diagnostics.json and
+    params.msgpack; `resume=True` continues from the latest checkpoint there, with bit-identical
+    results. `diagnostics` measures every seed on a probe of dataset states after each chunk (see
+    tether.diagnostics); `stop_on_divergence` stops at the first chunk where any seed's divergence
+    alarm fires and keeps every seed's parameters from the end of the chunk before (the last
+    healthy state), as params.msgpack and as the latest checkpoint.
     """
     algorithm = algos.get(algo)
     kind = dataset.action_space.kind
@@ -201,7 +212,10 @@ def train(
             "metadata": dataset.metadata,
             "reward_min": float(dataset.rewards.min()),
             "reward_max": float(dataset.rewards.max()),
+            "behavior_return": float(dataset.episode_returns.mean()),
+            "behavior_return_std": float(dataset.episode_returns.std()),
         },
+        "diagnostics": {"enabled": bool(diagnostics), "stop_on_divergence": bool(stop_on_divergence)},
         "tether_version": _version(),
     }
 
@@ -213,24 +227,45 @@ def train(
 
     data = DeviceData.from_dataset(dataset)
     chunk_fn = chunk_runner(algorithm, cfg, spec, settings.batch_size)
+    monitor = diag.make_monitor(algorithm, cfg, spec, dataset) if diagnostics else None
+    alarm = diag.Alarm(monitor.scale) if monitor else None
+    for line in metrics if alarm else ():  # a resumed run's alarm, rebuilt from its metrics
+        alarm.observe(line)
+    stopped = None
     every = max(1, -(-settings.checkpoint_every // settings.chunk_size)) * settings.chunk_size
     with progress_bar(progress, algorithm.name, settings, done) as advance:
         while done < settings.steps:
             # chunks end on multiples of chunk_size, also after resuming from a run's last step
             length = min(settings.chunk_size - done % settings.chunk_size, settings.steps - done)
+            healthy = jax.tree.map(np.array, carry) if stop_on_divergence else None  # a host copy
             carry, chunk_metrics = chunk_fn(carry, data, length)
             before, done = done, done + length
-            lines = metric_lines(chunk_metrics, done, settings)
+            measured = monitor.check(carry[0]) if monitor else {}
+            lines = metric_lines({**chunk_metrics, **measured}, done, settings)
             metrics.extend(lines)
+            fired = [line["seed"] for line in lines if alarm and alarm.observe(line)]
+            if fired and stop_on_divergence:
+                carry = jax.tree.map(jnp.asarray, healthy)
+                stopped = {"step": done, "kept_step": before, "seeds": fired}
             if out_dir is not None:
                 _append_lines(out_dir / METRICS_FILE, lines)
-                if done // every > before // every or done == settings.steps:
+                if stopped:
+                    _clear_checkpoints_after(out_dir, before)
+                    _write_checkpoint(out_dir, before, carry)
+                elif done // every > before // every or done == settings.steps:
                     _write_checkpoint(out_dir, done, carry)
+                if monitor:
+                    report = diag.summary(monitor.info, alarm, _seed_values(settings), stopped)
+                    atomic_write(out_dir / DIAGNOSTICS_FILE, json.dumps(report, indent=2).encode())
             advance(length)
+            if stopped:
+                done = before
+                break
     state = carry[0]
     if out_dir is not None:
         atomic_write(out_dir / PARAMS_FILE, _serialize(done, carry))
-    return Run(algorithm, cfg, spec, settings, state, done, metrics, out_dir, record)
+    report = diag.summary(monitor.info, alarm, _seed_values(settings), stopped) if monitor else None
+    return Run(algorithm, cfg, spec, settings, state, done, metrics, out_dir, record, report)
 
 
 def chunk_runner(algorithm: Algorithm, cfg, spec: Spec, batch_size: int, data_axis: int | None = None):
@@ -306,8 +341,8 @@ def _open_run_folder(out: Path, record: dict, carry, resume: bool):
     (out / CHECKPOINT_DIR).mkdir(exist_ok=True)
     for stale in (out / CHECKPOINT_DIR).glob("step_*.msgpack"):  # a fresh start owns the folder
         stale.unlink()
-    (out / PARAMS_FILE).unlink(missing_ok=True)
-    (out / METRICS_FILE).unlink(missing_ok=True)
+    for stale in (PARAMS_FILE, METRICS_FILE, DIAGNOSTICS_FILE):
+        (out / stale).unlink(missing_ok=True)
     atomic_write(cfg_path, json.dumps(record, indent=2).encode())
     atomic_write(out / METRICS_FILE, b"")
     return 0, carry, []
@@ -360,6 +395,12 @@ def _write_checkpoint(out: Path, step: int, carry) -> None:
     atomic_write(folder / f"step_{step:010d}.msgpack", _serialize(step, carry))
     for old in sorted(folder.glob("step_*.msgpack"))[:-KEEP_CHECKPOINTS]:
         old.unlink()
+
+
+def _clear_checkpoints_after(out: Path, step: int) -> None:
+    for ckpt in (out / CHECKPOINT_DIR).glob("step_*.msgpack"):
+        if int(ckpt.stem.split("_")[1]) > step:
+            ckpt.unlink()
 
 
 def _latest_checkpoint(out: Path) -> Path | None:

@@ -1,4 +1,5 @@
-"""The lesson's figures (PNG) and its markdown summary, from the numbers in lesson.json."""
+"""The lesson as a report: lesson.html (self-contained) and lesson.md with its PNG figures, from the
+numbers in lesson.json and the lesson's own run folders."""
 
 from __future__ import annotations
 
@@ -6,45 +7,42 @@ from pathlib import Path
 
 import numpy as np
 
-from tether.atomic import atomic_open, atomic_write
+from tether.report.document import Document
 
 COLORS = {"dqn": "#c0392b", "bc": "#7f8c8d", "bcq": "#2980b9", "cql": "#27ae60", "iql": "#8e44ad",
           "online": "#e67e22"}
 
 
 def lesson_report(result: dict, out: Path) -> list[Path]:
-    """Write OUT/lesson.md and its figures; returns the files written."""
+    """Write OUT/lesson.html (self-contained) and its twin OUT/lesson.md with the figures beside it;
+    the CartPole runs get the run report's comparison, verdicts against BC included."""
     import matplotlib
 
     matplotlib.use("Agg")
-    written = []
-    md = ["# tether lesson: offline RL, the problem", ""]
+    doc = Document("tether lesson: offline RL, the problem")
     if "two_state" in result:
-        written.append(_two_state_figure(result["two_state"], out / "two_state_values.png"))
-        md += _two_state_md(result["two_state"])
+        _two_state_md(doc, result["two_state"])
+        doc.figure("two_state_values.png", _two_state_figure(result["two_state"]),
+                   "Two-state MDP: the true value of each learned policy")
     if "cartpole" in result:
         cp = result["cartpole"]
-        written += [
-            _q_curves(cp, out / "cartpole_q.png"),
-            _returns(cp, out / "cartpole_returns.png"),
-            _online(cp, out / "cartpole_online.png"),
-            _sizes(cp, out / "cartpole_sizes.png"),
-        ]
-        md += _cartpole_md(cp)
-    atomic_write(out / "lesson.md", "\n".join(md).encode())
-    return [*written, out / "lesson.md"]
+        _cartpole_md(doc, cp)
+        for name, fig, caption in (
+            ("cartpole_q.png", _q_curves(cp), "Q at logged actions (solid) and at the others (dashed)"),
+            ("cartpole_returns.png", _returns(cp), "returns of each learned policy"),
+            ("cartpole_online.png", _online(cp), "online vs offline dqn"),
+            ("cartpole_sizes.png", _sizes(cp), "a large dataset does not solve it"),
+        ):
+            doc.figure(name, fig, caption)
+        folders = [m["run"] for m in cp["methods"].values() if m.get("run")]
+        if folders:
+            from tether.report.runs import comparison, read_run_folder
+
+            comparison(doc, [read_run_folder(f) for f in folders], prefix="Part 3: the evidence. ")
+    return doc.write(out / "lesson.html", out / "lesson.md", figure_dir=out)
 
 
-def _save(fig, path: Path) -> Path:
-    import matplotlib.pyplot as plt
-
-    with atomic_open(path) as f:
-        fig.savefig(f, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
-
-
-def _two_state_figure(res: dict, path: Path) -> Path:
+def _two_state_figure(res: dict):
     import matplotlib.pyplot as plt
 
     labels = ["optimal", "behaviour", "naive Q-iter.", *[f"dqn s{d['seed']}" for d in res["naive_dqn"]["seeds"]], "bc"]
@@ -56,14 +54,14 @@ def _two_state_figure(res: dict, path: Path) -> Path:
     ax.set_ylabel("exact V(s1)")
     ax.set_title("Two-state MDP: the true value of each learned policy")
     ax.tick_params(axis="x", rotation=30)
-    return _save(fig, path)
+    return fig
 
 
 def _mean_curve(curves: list[list[float]]) -> np.ndarray:
     return np.mean(np.asarray(curves, dtype=float), axis=0)
 
 
-def _q_curves(cp: dict, path: Path) -> Path:
+def _q_curves(cp: dict):
     import matplotlib.pyplot as plt
 
     methods = [m for m in cp["methods"] if "q_ood" in cp["methods"][m]["curves"]]
@@ -81,10 +79,10 @@ def _q_curves(cp: dict, path: Path) -> Path:
     np.atleast_1d(axes)[0].set_ylabel("mean Q (symlog)")
     np.atleast_1d(axes)[0].legend(fontsize=7)
     fig.suptitle(f"{cp['dataset']}: Q at logged actions (solid) and at the others (dashed)", y=1.03)
-    return _save(fig, path)
+    return fig
 
 
-def _returns(cp: dict, path: Path) -> Path:
+def _returns(cp: dict):
     import matplotlib.pyplot as plt
 
     names = list(cp["methods"])
@@ -98,10 +96,10 @@ def _returns(cp: dict, path: Path) -> Path:
     ax.set_ylabel("return (per seed)")
     ax.set_title("CartPole-v1 return of each learned policy")
     ax.legend(fontsize=8)
-    return _save(fig, path)
+    return fig
 
 
-def _online(cp: dict, path: Path) -> Path:
+def _online(cp: dict):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.2))
@@ -115,10 +113,10 @@ def _online(cp: dict, path: Path) -> Path:
     ax.set_xlabel("update (online: environment steps, one update each)")
     ax.set_title("Off-policy is not offline: the same dqn, online vs offline")
     ax.legend(fontsize=7)
-    return _save(fig, path)
+    return fig
 
 
-def _sizes(cp: dict, path: Path) -> Path:
+def _sizes(cp: dict):
     import matplotlib.pyplot as plt
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(8, 3.2))
@@ -137,47 +135,40 @@ def _sizes(cp: dict, path: Path) -> Path:
     b.set_ylabel("dqn return")
     b.legend(fontsize=8)
     fig.suptitle(f"A large dataset does not solve it (naive dqn, {len(steps)} sizes)")
-    return _save(fig, path)
+    return fig
 
 
-def _two_state_md(res: dict) -> list[str]:
+def _two_state_md(doc: Document, res: dict) -> None:
+    doc.heading("Part 1: the two-state MDP (exact values from s1, γ = 0.9)")
     rows = [
-        "## Part 1: the two-state MDP (exact values from s1, γ = 0.9)",
-        "",
-        "| policy | V(s1) | Q(s2, a2) | action at s2 |",
-        "|---|---|---|---|",
-        f"| optimal | {res['optimal']['v_s1']:.3f} | {res['optimal']['q'][1][1]:g} (true) | a1 |",
-        f"| behaviour | {res['behavior']['v_s1']:.3f} | — | a1 |",
-        f"| naive Q-iteration | {res['naive_q']['v_s1']:.3f} | {res['naive_q']['q_s2_a2']:.2f} | {res['naive_q']['action_at_s2']} |",
+        ["optimal", f"{res['optimal']['v_s1']:.3f}", f"{res['optimal']['q'][1][1]:g} (true)", "a1"],
+        ["behaviour", f"{res['behavior']['v_s1']:.3f}", "—", "a1"],
+        ["naive Q-iteration", f"{res['naive_q']['v_s1']:.3f}", f"{res['naive_q']['q_s2_a2']:.2f}",
+         res["naive_q"]["action_at_s2"]],
     ]
-    rows += [f"| naive dqn seed {d['seed']} | {d['v_s1']:.3f} | {d['q_s2_a2']:.2f} | {d['action_at_s2']} |"
+    rows += [[f"naive dqn seed {d['seed']}", f"{d['v_s1']:.3f}", f"{d['q_s2_a2']:.2f}", d["action_at_s2"]]
              for d in res["naive_dqn"]["seeds"]]
-    rows += [f"| bc (mean of seeds) | {res['bc']['v_s1']:.3f} | — | a1 |", ""]
-    rows += [f"- {line}" for line in res["findings"]]
-    return [*rows, "", "![values](two_state_values.png)", ""]
+    rows.append(["bc (mean of seeds)", f"{res['bc']['v_s1']:.3f}", "—", "a1"])
+    doc.table(["policy", "V(s1)", "Q(s2, a2)", "action at s2"], rows)
+    doc.bullets(res["findings"])
 
 
-def _cartpole_md(cp: dict) -> list[str]:
+def _cartpole_md(doc: Document, cp: dict) -> None:
     cfg = cp["config"]
-    rows = [
-        f"## Part 2: CartPole-v1 on `{cp['dataset']}`",
-        "",
-        f"{cp['steps']} steps, {cp['episodes']} episodes, behaviour return {cp['behavior_return']:.1f}; "
-        f"every method: MLP {tuple(cfg['hidden'])}, batch {cfg['batch_size']}, {cfg['train_steps']} "
-        f"updates, {cfg['seeds']} seeds, {cfg['eval_episodes']} evaluation episodes per seed.",
-        "",
-        "| method | return (mean ± std over seeds) | final q_data | final q_ood |",
-        "|---|---|---|---|",
-    ]
+    doc.heading(f"Part 2: CartPole-v1 on {cp['dataset']}")
+    doc.para(f"{cp['steps']} steps, {cp['episodes']} episodes, behaviour return {cp['behavior_return']:.1f}; "
+             f"every method: MLP {tuple(cfg['hidden'])}, batch {cfg['batch_size']}, {cfg['train_steps']} "
+             f"updates, {cfg['seeds']} seeds, {cfg['eval_episodes']} evaluation episodes per seed.")
+    rows = []
     for name, m in cp["methods"].items():
         qd = f"{np.mean(m['final_q_data']):.3g}" if "final_q_data" in m else "—"
         qo = f"{np.mean(m['final_q_ood']):.3g}" if "final_q_ood" in m else "—"
-        rows.append(f"| {name} | {m['return_mean']:.1f} ± {m['return_std']:.1f} | {qd} | {qo} |")
+        alarm = m.get("alarm_steps")
+        fired = "—" if alarm is None else f"{sum(a is not None for a in alarm)}/{len(alarm)} seeds"
+        rows.append([name, f"{m['return_mean']:.1f} ± {m['return_std']:.1f}", qd, qo, fired])
     on = cp["online_dqn"]
-    rows.append(f"| dqn online ({on['env_steps']} env steps) | {on['return_mean']:.1f} ± {on['return_std']:.1f} | "
-                f"{np.mean(on['final_q_data']):.3g} | {np.mean(on['final_q_ood']):.3g} |")
-    rows += ["", f"Value bound r_max/(1−γ) = {cp['value_bound']:.0f}.", ""]
-    rows += [f"- {line}" for line in cp["findings"]]
-    rows += ["", "![q curves](cartpole_q.png)", "", "![returns](cartpole_returns.png)", "",
-             "![online vs offline](cartpole_online.png)", "", "![sizes](cartpole_sizes.png)", ""]
-    return rows
+    rows.append([f"dqn online ({on['env_steps']} env steps)", f"{on['return_mean']:.1f} ± {on['return_std']:.1f}",
+                 f"{np.mean(on['final_q_data']):.3g}", f"{np.mean(on['final_q_ood']):.3g}", "—"])
+    doc.table(["method", "return (mean ± std over seeds)", "final q_data", "final q_ood", "divergence alarm"], rows)
+    doc.para(f"Value bound r_max/(1−γ) = {cp['value_bound']:.0f}.")
+    doc.bullets(cp["findings"])

@@ -1,0 +1,236 @@
+"""Coverage of a dataset before any training: what the data can support, and where a learned policy
+would be extrapolating. `tether audit` prints it; the training monitors reuse `nearest` and
+`neighbour_action_shares` for their policy-to-data distance."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tether.data.dataset import Dataset
+from tether.data.summary import describe
+
+NEIGHBOURS = 50  # k of the k-nearest-neighbour coverage: enough to estimate a share of 2%
+AUDIT_STATES = 2_000  # states at which state-conditional coverage is measured
+RARE_SHARE = 0.05  # an action below this share of a state's neighbours is "rarely taken there"
+RARE_ACTION = 0.01  # an action below this share of all steps gets a warning of its own
+_BLOCK = 16_384  # dataset rows per distance block: bounds memory at P × _BLOCK floats
+
+
+def standardize(obs: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Observations scaled per dimension by the reference's mean and std (constant dims kept at 0)."""
+    mean = reference.mean(axis=0)
+    std = reference.std(axis=0)
+    return ((obs - mean) / np.where(std > 0, std, 1.0)).astype(np.float32)
+
+
+def nearest(queries: np.ndarray, points: np.ndarray, k: int) -> np.ndarray:
+    """Indices [Q, k] of each query's k nearest points (Euclidean), by blocks of points."""
+    k = min(k, len(points))
+    q = queries.astype(np.float32)
+    q_sq = (q * q).sum(axis=1, keepdims=True)
+    best_d = np.full((len(q), 0), np.inf, dtype=np.float32)
+    best_i = np.zeros((len(q), 0), dtype=np.int64)
+    for start in range(0, len(points), _BLOCK):
+        block = points[start:start + _BLOCK].astype(np.float32)
+        d = q_sq - 2.0 * q @ block.T + (block * block).sum(axis=1)[None, :]
+        kk = min(k, block.shape[0])
+        part = np.argpartition(d, kk - 1, axis=1)[:, :kk]
+        cand_d = np.concatenate([best_d, np.take_along_axis(d, part, axis=1)], axis=1)
+        cand_i = np.concatenate([best_i, part + start], axis=1)
+        keep = np.argsort(cand_d, axis=1, kind="stable")[:, :k]
+        best_d = np.take_along_axis(cand_d, keep, axis=1)
+        best_i = np.take_along_axis(cand_i, keep, axis=1)
+    return best_i
+
+
+def neighbour_action_shares(ds: Dataset, rows: np.ndarray, k: int = NEIGHBOURS) -> np.ndarray:
+    """[len(rows), n]: per queried step, the share of each action among its k nearest logged steps
+    (standardized observations; the step itself counts as one of them). Discrete only."""
+    obs = standardize(ds.observations, ds.observations)
+    idx = nearest(obs[rows], obs, k)
+    n = ds.action_space.n
+    counts = np.zeros((len(rows), n))
+    np.add.at(counts, (np.repeat(np.arange(len(rows)), idx.shape[1]), ds.actions[idx].ravel()), 1.0)
+    return counts / idx.shape[1]
+
+
+def audit_rows(num_steps: int, size: int = AUDIT_STATES) -> np.ndarray:
+    """A fixed, evenly spread set of step indices: the same dataset always gets the same rows."""
+    return np.unique(np.linspace(0, num_steps - 1, min(size, num_steps)).round().astype(np.int64))
+
+
+def audit(ds: Dataset, k: int = NEIGHBOURS) -> dict:
+    """Everything `tether audit` reports, in plain Python types; `warnings` in plain words."""
+    info = describe(ds)
+    gamma = dataset_gamma(ds)
+    r_min, r_max = info["reward"]["min"], info["reward"]["max"]
+    low, high = value_range(r_min, r_max, gamma, horizon=int(ds.episode_lengths.max()))
+    returns = ds.episode_returns
+    out = {
+        "steps": info["steps"],
+        "episodes": info["episodes"],
+        "obs_dim": info["obs_dim"],
+        "action_space": info["action_space"],
+        "return": {**info["return"], **{f"p{q}": float(np.percentile(returns, q)) for q in (10, 50, 90)}},
+        "episode_length": {**info["episode_length"],
+                           "p50": float(np.percentile(ds.episode_lengths, 50))},
+        "reward": {**info["reward"], "mean": float(ds.rewards.mean()),
+                   "distinct": int(min(len(np.unique(ds.rewards)), 1_000_000))},
+        "gamma": gamma,
+        "value_bound": [low, high],
+        "terminals": info["terminals"],
+        "timeouts": info["timeouts"],
+        "unfinished_last_episode": info["unfinished_last_episode"],
+        "behavior_probs": info["behavior_probs"],
+        "neighbours": min(k, ds.num_steps),
+        "warnings": [],
+    }
+    rows = audit_rows(ds.num_steps)
+    out["coverage_states"] = int(len(rows))
+    warn = out["warnings"]
+    if ds.discrete:
+        _discrete_coverage(ds, rows, k, out, warn)
+    else:
+        _continuous_coverage(ds, rows, k, out, warn)
+    if info["terminals"] == 0 and info["timeouts"] > 0:
+        warn.append("no step is terminal: every episode was cut by a time limit, so values "
+                    "bootstrap everywhere and only the discount keeps them bounded")
+    if ds.num_episodes < 10:
+        warn.append(f"only {ds.num_episodes} episodes: returns and coverage estimates are rough")
+    if r_min == r_max:
+        warn.append(f"every reward is {r_min:g}: rewards alone cannot tell good actions from bad ones; "
+                    "only terminations can")
+    return out
+
+
+def _discrete_coverage(ds: Dataset, rows: np.ndarray, k: int, out: dict, warn: list[str]) -> None:
+    n = ds.action_space.n
+    counts = np.bincount(ds.actions, minlength=n)
+    freq = counts / ds.num_steps
+    out["action_counts"] = counts.tolist()
+    out["action_freq"] = freq.tolist()
+    out["action_entropy"] = _entropy(freq)
+    shares = neighbour_action_shares(ds, rows, k)
+    # behaviour entropy estimated per state from its neighbours' actions (a k-NN policy estimate)
+    out["behavior_entropy"] = float(np.mean([_entropy(s) for s in shares]))
+    out["behavior_entropy_max"] = float(np.log(n))
+    if ds.behavior_probs is not None:
+        # logged probabilities give an unbiased estimate of the entropy: E[−log π(a|s)]
+        out["behavior_entropy_logged"] = float(-np.log(ds.behavior_probs).mean())
+    rare = shares < RARE_SHARE
+    out["rare_share"] = RARE_SHARE
+    out["rare_at_states"] = rare.mean(axis=0).tolist()  # per action: share of states where it is rare
+    out["supported_actions_per_state"] = float((~rare).sum(axis=1).mean())
+    out["single_action_states"] = float(((~rare).sum(axis=1) == 1).mean())
+    for a in range(n):
+        if freq[a] < RARE_ACTION:
+            warn.append(f"action {a} appears in {100 * freq[a]:.2g}% of steps (under {100 * RARE_ACTION:g}%): "
+                        f"a policy that chooses it is extrapolating")
+        elif out["rare_at_states"][a] > 0.5:
+            warn.append(f"action {a} is rare (under {100 * RARE_SHARE:g}% of the {k} nearest logged "
+                        f"steps) at {100 * out['rare_at_states'][a]:.0f}% of states: choosing it there "
+                        f"is extrapolating")
+    if out["single_action_states"] > 0.5:
+        warn.append(f"at {100 * out['single_action_states']:.0f}% of states the data shows essentially one "
+                    f"action: the behaviour is near-deterministic, so the value of any other action "
+                    f"there is a guess")
+
+
+def _continuous_coverage(ds: Dataset, rows: np.ndarray, k: int, out: dict, warn: list[str]) -> None:
+    a = ds.actions.astype(np.float64)
+    space = ds.action_space
+    width = np.asarray(space.high, dtype=np.float64) - np.asarray(space.low, dtype=np.float64)
+    out["action_stats"] = {
+        "min": a.min(axis=0).tolist(), "max": a.max(axis=0).tolist(),
+        "mean": a.mean(axis=0).tolist(), "std": a.std(axis=0).tolist(),
+    }
+    obs = standardize(ds.observations, ds.observations)
+    idx = nearest(obs[rows], obs, k)
+    local_std = a[idx].std(axis=1)  # [rows, dims]: spread of the neighbours' actions
+    out["local_action_std"] = local_std.mean(axis=0).tolist()
+    out["local_action_std_of_range"] = (local_std.mean(axis=0) / width).tolist()
+    # differential entropy of a diagonal Gaussian fitted to each state's neighbours' actions
+    var = np.maximum(local_std ** 2, 1e-12)
+    out["behavior_entropy"] = float(np.mean(0.5 * np.log(2 * np.pi * np.e * var).sum(axis=1)))
+    used = (a.max(axis=0) - a.min(axis=0)) / width
+    out["range_used"] = used.tolist()
+    for d in range(a.shape[1]):
+        if out["local_action_std_of_range"][d] < 0.02:
+            warn.append(f"action dimension {d}: at similar states the logged actions spread over under "
+                        f"2% of its range: actions away from them are extrapolation")
+        if used[d] < 0.5:
+            warn.append(f"action dimension {d} uses {100 * used[d]:.0f}% of its declared range")
+
+
+def _entropy(p: np.ndarray) -> float:
+    p = np.asarray(p, dtype=np.float64)
+    p = p[p > 0]
+    return float(-(p * np.log(p)).sum())
+
+
+def dataset_gamma(ds: Dataset, default: float = 0.99) -> float:
+    """The discount the dataset's metadata declares, else the default."""
+    g = ds.metadata.get("gamma")
+    return float(g) if isinstance(g, (int, float)) and 0.0 < g <= 1.0 else default
+
+
+def value_range(r_min: float, r_max: float, gamma: float, horizon: int | None = None) -> tuple[float, float]:
+    """The values a discounted return can take with rewards in [r_min, r_max] and episodes of any
+    length ≥ 1 (a terminal may end them early): r_min/(1−γ) ≤ Q ≤ r_max/(1−γ) where the sign makes
+    the long episode the extreme, else one step's reward. Undiscounted (γ = 1) needs a horizon."""
+    if gamma < 1.0:
+        longest = 1.0 / (1.0 - gamma)
+    elif horizon is not None:
+        longest = float(horizon)
+    else:
+        return -float("inf"), float("inf")
+    low = r_min * longest if r_min < 0 else r_min
+    high = r_max * longest if r_max > 0 else r_max
+    return float(low), float(high)
+
+
+def render(report: dict, title: str):
+    """The audit as a rich table, with the warnings underneath."""
+    from rich import box
+    from rich.console import Group
+    from rich.table import Table
+    from rich.text import Text
+
+    t = Table(title=Text(title), show_header=False, box=box.SIMPLE, title_justify="left")
+    t.add_column(style="bold")
+    t.add_column()
+    r, ln, rw = report["return"], report["episode_length"], report["reward"]
+    t.add_row("steps / episodes", f"{report['steps']:,} / {report['episodes']:,}")
+    t.add_row("return", f"mean {r['mean']:.4g} ± {r['std']:.4g}; p10 {r['p10']:.4g}, median "
+                        f"{r['p50']:.4g}, p90 {r['p90']:.4g}; range [{r['min']:.4g}, {r['max']:.4g}]")
+    t.add_row("episode length", f"mean {ln['mean']:.4g}, median {ln['p50']:.4g}, range [{ln['min']}, {ln['max']}]")
+    t.add_row("reward", f"mean {rw['mean']:.4g}, range [{rw['min']:.4g}, {rw['max']:.4g}], "
+                        f"{rw['distinct']:,} distinct values")
+    lo, hi = report["value_bound"]
+    t.add_row("value bound", f"[{lo:.4g}, {hi:.4g}] (γ = {report['gamma']:g})")
+    t.add_row("ends", f"{report['terminals']:,} terminal, {report['timeouts']:,} timeout")
+    k = report["neighbours"]
+    if report["action_space"]["kind"] == "discrete":
+        lines = []
+        for a, (c, f) in enumerate(zip(report["action_counts"], report["action_freq"], strict=True)):
+            rare = report["rare_at_states"][a]
+            lines.append(f"{a:>3}  {c:>10,}  {100 * f:5.1f}%  rare at {100 * rare:3.0f}% of states")
+        t.add_row("actions", "\n".join(lines))
+        ent = f"{report['behavior_entropy']:.3g} nats (k-NN estimate; max {report['behavior_entropy_max']:.3g})"
+        if "behavior_entropy_logged" in report:
+            ent += f", {report['behavior_entropy_logged']:.3g} from logged probabilities"
+        t.add_row("behaviour entropy", ent)
+        t.add_row("coverage", f"{report['supported_actions_per_state']:.2f} actions per state taken in at "
+                              f"least {100 * report['rare_share']:g}% of its {k} nearest steps "
+                              f"({report['coverage_states']:,} states)")
+    else:
+        stats = report["action_stats"]
+        lines = [f"{d:>3}  mean {stats['mean'][d]:.3g} ± {stats['std'][d]:.3g}, local ± "
+                 f"{report['local_action_std'][d]:.3g} ({100 * report['local_action_std_of_range'][d]:.1f}% "
+                 f"of range), range used {100 * report['range_used'][d]:.0f}%"
+                 for d in range(len(stats["mean"]))]
+        t.add_row("actions", "\n".join(lines))
+        t.add_row("behaviour entropy", f"{report['behavior_entropy']:.3g} nats (Gaussian fit to the {k} "
+                                       f"nearest steps' actions)")
+    warnings = [Text("warning: " + w, style="yellow") for w in report["warnings"]] or [Text("no warnings")]
+    return Group(t, *warnings)

@@ -1,0 +1,210 @@
+"""Extrapolation-error monitors and the divergence alarm.
+
+After every chunk the engine measures each seed on a fixed probe of dataset states, through the
+algorithm's own `q_values` and `act` (nothing algorithm-specific):
+
+- `q_above_bound`, `q_below_bound`: share of the probe's Q-values (every action) outside the value
+  bound [r_min/(1−γ), r_max/(1−γ)] of the dataset's rewards, widened by BOUND_MARGIN of its width;
+- `ood_gap`: mean over probe states of max Q over the actions not logged there minus Q at the logged
+  one; `probe_q_data`, `probe_q_ood` are its two terms;
+- `overestimation`: Q at the logged (s, a) minus the discounted return the data actually shows from
+  there, over probe steps whose return is known (episodes that terminate, or timeout episodes where
+  γ^(steps left) ≤ RETURN_TAIL);
+- `policy_unsupported` (discrete): share of probe states where the policy picks an action taken in
+  under RARE_SHARE of the NEIGHBOURS nearest logged steps; `policy_distance` (continuous): distance
+  from the policy's action to the nearest action logged at those neighbours, per unit of action range.
+
+The alarm (documented in README, "Diagnostics"): a seed's alarm fires at the first check where
+(a) more than ALARM_BOUND_SHARE of its probe Q-values lie above the bound — the max in the backup
+copies overestimates forward, so they are the failure; values below the bound are reported, not
+alarmed — or (b) its OOD gap has grown for a sustained stretch: over the last GAP_WINDOW checks it
+rose at all but at most one of the steps between them, by more than GAP_RISE of the bound's width
+in all, and stands above GAP_RISE of the width.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tether.algos.core import Algorithm, Spec, ood_q, take
+from tether.data.audit import (
+    NEIGHBOURS,
+    RARE_SHARE,
+    dataset_gamma,
+    nearest,
+    neighbour_action_shares,
+    standardize,
+    value_range,
+)
+from tether.data.dataset import Dataset
+
+PROBE_STATES = 1024
+RETURN_TAIL = 0.01
+BOUND_MARGIN = 0.05
+ALARM_BOUND_SHARE = 0.01
+GAP_WINDOW = 5
+GAP_RISE = 0.10
+KEYS = ("q_above_bound", "q_below_bound", "ood_gap", "probe_q_data", "probe_q_ood", "q_max",
+        "overestimation", "policy_unsupported", "policy_distance")
+
+
+class Probe(NamedTuple):
+    """The probe states as the device holds them."""
+
+    observations: jax.Array  # [P, obs_dim]
+    actions: jax.Array  # [P] or [P, act_dim]: the logged actions
+    returns: jax.Array  # [P]: discounted return observed from the step (0 where unknown)
+    has_return: jax.Array  # [P] float32: 1 where the return is known
+    support: jax.Array  # discrete: [P, n] neighbour action shares; continuous: [P, k, act_dim]
+
+
+def discounted_returns(ds: Dataset, gamma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per step, the discounted return to the episode's end, and whether it is the whole return:
+    true in terminating episodes, and in cut ones where γ^(steps left) ≤ RETURN_TAIL."""
+    g = np.zeros(ds.num_steps)
+    known = np.zeros(ds.num_steps, dtype=bool)
+    ends = np.append(ds.episode_starts[1:], ds.num_steps)
+    for start, end in zip(ds.episode_starts, ends, strict=True):
+        acc = 0.0
+        for t in range(end - 1, start - 1, -1):
+            acc = float(ds.rewards[t]) + gamma * acc
+            g[t] = acc
+        left = np.arange(end - start, 0, -1)
+        known[start:end] = True if ds.terminals[end - 1] else gamma ** left <= RETURN_TAIL
+    return g, known
+
+
+def _probe_rows(num_steps: int, size: int) -> np.ndarray:
+    # fixed and evenly spread: every run on a dataset is measured on the same states
+    return np.unique(np.linspace(0, num_steps - 1, min(size, num_steps)).round().astype(np.int64))
+
+
+@dataclass
+class Monitor:
+    """Measures every seed's state on the probe; `check(states) -> {key: [S] array}`."""
+
+    bound: tuple[float, float]
+    info: dict
+    check: callable = field(repr=False)
+
+    @property
+    def scale(self) -> float:
+        return bound_scale(self.bound)
+
+
+def bound_scale(bound) -> float:
+    lo, hi = bound
+    width = hi - lo
+    return float(width if np.isfinite(width) and width > 0 else max(abs(lo), abs(hi), 1.0))
+
+
+def make_monitor(algorithm: Algorithm, cfg, spec: Spec, ds: Dataset, size: int = PROBE_STATES,
+                 k: int = NEIGHBOURS) -> Monitor:
+    gamma = float(getattr(cfg, "gamma", dataset_gamma(ds)))
+    bound = value_range(float(ds.rewards.min()), float(ds.rewards.max()), gamma,
+                        horizon=int(ds.episode_lengths.max()))
+    rows = _probe_rows(ds.num_steps, size)
+    returns, known = discounted_returns(ds, gamma)
+    if ds.discrete:
+        support = neighbour_action_shares(ds, rows, k).astype(np.float32)
+    else:
+        obs = standardize(ds.observations, ds.observations)
+        support = ds.actions[nearest(obs[rows], obs, k)].astype(np.float32)
+    probe = Probe(jnp.asarray(ds.observations[rows]),
+                  jnp.asarray(ds.actions[rows].astype(np.int32 if ds.discrete else np.float32)),
+                  jnp.asarray(returns[rows].astype(np.float32)),
+                  jnp.asarray(known[rows].astype(np.float32)), jnp.asarray(support))
+    lo, hi = bound
+    margin = BOUND_MARGIN * bound_scale(bound)
+    has_q = algorithm.q_values is not None and spec.action_space.kind == "discrete"
+    if not ds.discrete:
+        width = jnp.asarray(np.asarray(ds.action_space.high) - np.asarray(ds.action_space.low), jnp.float32)
+
+    def measure(state):
+        out = {}
+        if has_q:
+            q = algorithm.q_values(state, probe.observations, cfg, spec)
+            q_log, q_other = take(q, probe.actions), ood_q(q, probe.actions)
+            n_known = jnp.maximum(probe.has_return.sum(), 1.0)
+            out.update(
+                q_above_bound=jnp.mean(q > hi + margin), q_below_bound=jnp.mean(q < lo - margin),
+                ood_gap=jnp.mean(q_other - q_log), probe_q_data=q_log.mean(), probe_q_ood=q_other.mean(),
+                q_max=q.max(),
+                overestimation=jnp.sum((q_log - probe.returns) * probe.has_return) / n_known,
+            )
+        a = algorithm.act(state, probe.observations, cfg, spec)
+        if ds.discrete:
+            share = take(probe.support, a.astype(jnp.int32))
+            out["policy_unsupported"] = jnp.mean(share < RARE_SHARE)
+        else:
+            d = jnp.linalg.norm((a[:, None, :] - probe.support) / width, axis=-1) / np.sqrt(width.shape[0])
+            out["policy_distance"] = d.min(axis=1).mean()
+        return out
+
+    check = jax.jit(jax.vmap(measure))
+    info = {
+        "bound": [lo, hi],
+        "gamma": gamma,
+        "probe_states": int(len(rows)),
+        "probe_returns_known": int(known[rows].sum()),
+        "neighbours": int(min(k, ds.num_steps)),
+        "rule": ALARM_RULE,
+    }
+    return Monitor(bound, info, lambda states: {key: np.asarray(v) for key, v in check(states).items()})
+
+
+ALARM_RULE = (
+    f"fires at the first check where more than {100 * ALARM_BOUND_SHARE:g}% of the probe's Q-values lie "
+    f"above the value bound r_max/(1−γ) (plus {100 * BOUND_MARGIN:g}% of its width), or where the OOD gap "
+    f"(max Q at unlogged actions − Q at the logged one) rose at {GAP_WINDOW - 2} or more of the last "
+    f"{GAP_WINDOW - 1} steps between checks, by over {100 * GAP_RISE:g}% of the bound's width in all, and "
+    f"exceeds {100 * GAP_RISE:g}% of that width"
+)
+
+
+@dataclass
+class Alarm:
+    """The divergence rule over a run's metric lines, seed by seed. Fed the same lines in the same
+    order it reaches the same verdict, so a resumed run rebuilds it from metrics.jsonl."""
+
+    scale: float
+    gaps: dict = field(default_factory=dict)  # seed -> recent ood_gap values
+    fired: dict = field(default_factory=dict)  # seed -> {"step", "reason"}
+
+    def observe(self, line: dict) -> dict | None:
+        """Take one metric line; returns the alarm if this line fired it (once per seed)."""
+        seed = line["seed"]
+        if seed in self.fired or "q_above_bound" not in line:
+            return None
+        reason = None
+        if line["q_above_bound"] > ALARM_BOUND_SHARE:
+            reason = (f"{100 * line['q_above_bound']:.1f}% of probe Q-values above the value bound "
+                      f"(largest {line['q_max']:.4g})")
+        gaps = self.gaps.setdefault(seed, [])
+        gaps.append(line["ood_gap"])
+        del gaps[:-GAP_WINDOW]
+        if reason is None and len(gaps) == GAP_WINDOW:
+            rises = sum(b > a for a, b in zip(gaps, gaps[1:], strict=False))
+            grown = gaps[-1] - gaps[0]
+            if rises >= GAP_WINDOW - 2 and grown > GAP_RISE * self.scale and gaps[-1] > GAP_RISE * self.scale:
+                reason = (f"OOD gap grew from {gaps[0]:.4g} to {gaps[-1]:.4g} over the last "
+                          f"{GAP_WINDOW} checks")
+        if reason is None:
+            return None
+        self.fired[seed] = {"step": int(line["step"]), "reason": reason}
+        return self.fired[seed]
+
+
+def summary(monitor_info: dict, alarm: Alarm, seeds: list[int], stopped: dict | None = None) -> dict:
+    """What diagnostics.json holds."""
+    return {
+        **monitor_info,
+        "alarm": {str(s): alarm.fired.get(s) for s in seeds},
+        "fired": sorted(alarm.fired),
+        "stopped": stopped,
+    }
