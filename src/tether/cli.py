@@ -119,6 +119,42 @@ def convert(src: str, dst: str) -> None:
     console.print(f"wrote {dst} ({ds.num_steps} steps, {ds.num_episodes} episodes)")
 
 
+@dataset.command("import-table")
+@click.argument("file", required=False, type=click.Path())
+@click.option("--mapping", type=click.Path(dir_okay=False), help="TOML file naming the columns.")
+@click.option("--sql", help="Read the table from this SELECT instead of FILE (with --db).")
+@click.option("--db", help="sqlite:///PATH or postgresql://USER@HOST:PORT/NAME for --sql.")
+@click.option("--episode", help="Column of episode ids.")
+@click.option("--step", help="Column of step numbers within an episode (consecutive integers).")
+@click.option("--obs", help="Observation columns, comma-separated.")
+@click.option("--categorical", help="Observation columns of categories to one-hot encode.")
+@click.option("--action", help="Action column: integers 0..n-1 or labels.")
+@click.option("--reward", help="Reward column.")
+@click.option("--reward-at-end", is_flag=True, default=None,
+              help="Rewards arrive only on each episode's last row (blank elsewhere).")
+@click.option("--terminal", help="Flag column, true on the last row of an episode that really ended.")
+@click.option("--timeout", help="Episodes cut by the log's window: all, a flag column, or COL>=VALUE.")
+@click.option("--behavior-prob", help="Column of the logged action's probability.")
+@click.option("--num-actions", type=click.IntRange(1), help="Size of the action set if some never appear.")
+@click.option("--meta", multiple=True, metavar="KEY=VALUE", help="Metadata, e.g. --meta gamma=0.99.")
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="Dataset file (.parquet, .npz).")
+def import_table(file, mapping, sql, db, out, meta, **columns) -> None:
+    """An event-log table (CSV, Parquet or a SQL query; one row per step, any order) as a dataset."""
+    from tether.data.formats import save
+    from tether.data.formats.sql import import_sql
+    from tether.data.formats.table import import_table as from_table
+
+    if (file is None) == (sql is None) or (sql is None) != (db is None):
+        raise click.UsageError("give either FILE or both --sql and --db")
+    if meta:
+        columns["metadata"] = _parse_set(meta)
+    ds = from_table(file, mapping, **columns) if sql is None else import_sql(sql, db, mapping, **columns)
+    save(ds, out)
+    for note in ds.metadata["import"]["notes"]:
+        console.print(f"note: {note}", highlight=False)
+    console.print(f"wrote {out} ({ds.num_steps} steps, {ds.num_episodes} episodes)")
+
+
 # ---------------------------------------------------------------------- training
 
 

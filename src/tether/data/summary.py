@@ -88,9 +88,13 @@ def render(info: dict, title: str) -> Table:
         table.add_row("action space", f"discrete, {space['n']} actions")
         counts, freq = info["action_counts"], info["action_freq"]
         width = len(f"{max(counts):,}")
+        # an imported event log keeps its action labels: show them next to the integers
+        labels = [str(v) for v in info["metadata"].get("action_labels", [])]
+        labels += [""] * (len(counts) - len(labels))
+        lw = max(map(len, labels), default=0)
         lines = [
-            f"{a:>3}  {c:>{width},}  {100 * f:5.1f}%  {'█' * round(20 * f)}"
-            for a, (c, f) in enumerate(zip(counts, freq, strict=True))
+            f"{a:>3}{'  ' + label.ljust(lw) if lw else ''}  {c:>{width},}  {100 * f:5.1f}%  {'█' * round(20 * f)}"
+            for a, (c, f, label) in enumerate(zip(counts, freq, labels, strict=True))
         ][:MAX_ACTIONS_SHOWN]
         if len(counts) > MAX_ACTIONS_SHOWN:
             lines.append(f"… {len(counts) - MAX_ACTIONS_SHOWN} more actions")
@@ -107,6 +111,13 @@ def render(info: dict, title: str) -> Table:
         table.add_row("actions", "\n".join(lines))
 
     for key, value in info["metadata"].items():
-        shown = value if isinstance(value, str) else json.dumps(value, default=str)
+        if key == "categories" and isinstance(value, dict):  # one-hot columns of an event log
+            shown = "\n".join(f"{c}: {', '.join(map(str, v))}" for c, v in value.items())
+        elif key == "import" and isinstance(value, dict):
+            shown = "\n".join([f"from {value.get('from')}", *value.get("notes", [])])
+        elif key in ("observation_columns", "action_labels") and isinstance(value, list):
+            shown = ", ".join(map(str, value))
+        else:
+            shown = value if isinstance(value, str) else json.dumps(value, default=str)
         table.add_row(Text(f"meta: {key}"), Text(shown))
     return table
