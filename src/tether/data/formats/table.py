@@ -240,10 +240,12 @@ def dataset_from_table(table: pa.Table, mapping: TableMapping, origin: str, csv:
     gap = np.flatnonzero(same & (diff != 1))
     if len(gap):
         i = int(gap[0])
+        a, b = int(s[i - 1]) + 1, int(s[i]) - 1
+        missing = f"step {a} is missing" if a == b else f"steps {a}..{b} are missing"
         raise DatasetError(
             f"column {m.step} jumps from {int(s[i - 1])} to {int(s[i])} in episode "
             f"{_show(ep_sorted[i])} ({where.row(int(order[i - 1]))} then {where.row(int(order[i]))}): "
-            f"steps {int(s[i - 1]) + 1}..{int(s[i]) - 1} are missing in {origin}"
+            f"{missing} in {origin}"
         )
     starts = np.flatnonzero(~same).astype(np.int64)
     last = np.append(starts[1:], n) - 1  # sorted index of each episode's last row
