@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-dev
 
-.PHONY: demo test test-slow lint bench clean
+.PHONY: demo test test-slow lint bench clean system-deps
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -24,8 +24,13 @@ demo: $(VENV)/.installed
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 
+# Debian packages the tests use (CI starts from a bare machine): PostgreSQL for the SQL import
+# test. Installed only where missing; where that cannot be done the test skips and says why.
+system-deps:
+	@bash .ci/apt-install.sh postgresql
+
 # pytest exits 5 when it collects nothing; that is a failure here, not a pass.
-test: lint
+test: system-deps lint
 	$(BIN)/python -m pytest -q
 
 test-slow: $(STAMP)

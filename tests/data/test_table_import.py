@@ -268,3 +268,82 @@ def test_error_truncated_parquet(tmp_path):
 def test_error_usage_without_source(tmp_path):
     proc = tether("dataset", "import-table", *FLAGS, "--out", tmp_path / "o.parquet")
     assert_one_line_error(proc, "give either FILE or both --sql and --db")
+
+
+# ---------------------------------------------------------------- SQL
+
+
+def _same_steps(a, b):
+    for name in ("observations", "actions", "rewards", "terminals", "timeouts", "episode_starts",
+                 "final_observations", "behavior_probs"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert a.metadata["action_labels"] == b.metadata["action_labels"]
+    assert a.metadata["categories"] == b.metadata["categories"]
+
+
+def _sqlite_db(path, rows=ROWS, order=SHUFFLE):
+    import sqlite3
+
+    con = sqlite3.connect(path)
+    con.execute("CREATE TABLE steps (patient TEXT, day INTEGER, age INTEGER, hr REAL, ward TEXT, "
+                "drug TEXT, outcome REAL, p REAL, site TEXT)")
+    con.executemany("INSERT INTO steps VALUES (?, ?, ?, ?, ?, ?, ?, ?, 'x')", [rows[i] for i in order])
+    con.commit()
+    con.close()
+    return path
+
+
+QUERY = "SELECT patient, day, age, hr, ward, drug, outcome, p FROM steps"
+
+
+def test_sqlite_query_equals_the_csv(tmp_path, log_csv):
+    db = _sqlite_db(tmp_path / "logs.db")
+    out = tmp_path / "sql.parquet"
+    proc = tether("dataset", "import-table", "--sql", QUERY + " WHERE site = 'x'", "--db",
+                  f"sqlite:///{db}", *FLAGS, "--out", out)
+    assert proc.returncode == 0, proc.stderr
+    _same_steps(load(out), import_table(log_csv, **MAPPING))
+
+
+def test_sqlite_errors_name_the_row(tmp_path):
+    rows = list(ROWS)
+    rows[2] = ("a", 2, 51, "n/a", "icu", "drug", 1.0, 0.25)  # SQLite keeps the text in a REAL column
+    db = _sqlite_db(tmp_path / "logs.db", rows, order=list(range(6)))
+    proc = tether("dataset", "import-table", "--sql", QUERY, "--db", f"sqlite:///{db}", *FLAGS,
+                  "--out", tmp_path / "o.parquet")
+    assert_one_line_error(proc, "column hr has the non-numeric value 'n/a' at row 2 in the query "
+                                f"result from sqlite:///{db}")
+    proc = tether("dataset", "import-table", "--sql", "SELECT nope FROM steps", "--db",
+                  f"sqlite:///{db}", *FLAGS, "--out", tmp_path / "o.parquet")
+    assert_one_line_error(proc, "the query failed", "no such column: nope")
+    proc = tether("dataset", "import-table", "--sql", QUERY, "--db", "mysql://h/db", *FLAGS,
+                  "--out", tmp_path / "o.parquet")
+    assert_one_line_error(proc, "--db must start with one of sqlite:///, postgresql://")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["logs.db"]
+
+
+def test_postgresql_query_equals_the_csv(tmp_path, log_csv, postgres_url):
+    import psycopg
+
+    with psycopg.connect(postgres_url, autocommit=True) as con:
+        con.execute("DROP TABLE IF EXISTS steps")
+        # NUMERIC arrives as Decimal and BOOLEAN as bool: both must convert like the CSV's numbers
+        con.execute("CREATE TABLE steps (patient TEXT, day INTEGER, age INTEGER, hr NUMERIC, "
+                    "ward TEXT, drug TEXT, outcome DOUBLE PRECISION, p REAL, ended BOOLEAN)")
+        with con.cursor() as cur:
+            cur.executemany("INSERT INTO steps VALUES (%s, %s, %s, %s, %s, %s, %s, %s, %s)",
+                            [(*ROWS[i], ROWS[i][6] is not None) for i in SHUFFLE])
+    out = tmp_path / "pg.parquet"
+    proc = tether("dataset", "import-table", "--sql",
+                  "SELECT patient, day, age, hr, ward, drug, outcome, p, ended FROM steps",
+                  "--db", postgres_url, *FLAGS, "--terminal", "ended", "--out", out)
+    assert proc.returncode == 0, proc.stderr
+    ds = load(out)
+    _same_steps(ds, import_table(log_csv, **MAPPING))
+    assert ds.metadata["import"]["terminals_inferred"] is False
+
+    proc = tether("dataset", "import-table", "--sql", "SELECT * FROM no_such_table", "--db",
+                  postgres_url, *FLAGS, "--out", tmp_path / "bad.parquet")
+    assert_one_line_error(proc, "the query failed in postgresql://tether@127.0.0.1",
+                          'relation "no_such_table" does not exist')
+    assert not (tmp_path / "bad.parquet").exists()
