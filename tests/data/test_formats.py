@@ -210,7 +210,7 @@ def test_unknown_extension(tmp_path, tiny_discrete):
     (tmp_path / "d.csv").write_text("a,b\n")
     with pytest.raises(
         DatasetError,
-        match=r"^unknown dataset format '\.csv' for d\.csv; supported: \.parquet, \.npz$",
+        match=r"^unknown dataset format '\.csv' for d\.csv; supported: \.parquet, \.npz, \.hdf5, \.h5$",
     ):
         load(tmp_path / "d.csv")
     with pytest.raises(DatasetError, match=r"^unknown dataset format '\(no extension\)' for d;"):

@@ -18,7 +18,8 @@ from tether.errors import DatasetError
 FORMAT_VERSION = 1
 
 # Imported on first use so that reading an .npz never pays for importing pyarrow.
-_MODULES = {".parquet": "tether.data.formats.parquet", ".npz": "tether.data.formats.npz"}
+_MODULES = {".parquet": "tether.data.formats.parquet", ".npz": "tether.data.formats.npz",
+            ".hdf5": "tether.data.formats.d4rl", ".h5": "tether.data.formats.d4rl"}
 
 
 def _format(path: Path):
@@ -49,6 +50,9 @@ def save(dataset: Dataset, path: str | os.PathLike) -> Path:
     """Write a dataset atomically: a crash leaves either the old file or the new one, never half."""
     path = Path(path)
     fmt = _format(path)
+    if not hasattr(fmt, "write"):
+        raise DatasetError(f"tether reads {path.suffix} files (D4RL HDF5) but does not write them; "
+                           f"save {path.name} as .parquet or .npz")
     # A file that load() would refuse is not worth writing.
     dataset.validate()
     try:
