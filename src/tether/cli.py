@@ -155,6 +155,39 @@ def import_table(file, mapping, sql, db, out, meta, **columns) -> None:
     console.print(f"wrote {out} ({ds.num_steps} steps, {ds.num_episodes} episodes)")
 
 
+
+@dataset.command("import-minari")
+@click.argument("ref", metavar="ID|FOLDER")
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="Dataset file (.parquet, .npz).")
+def import_minari(ref: str, out: str) -> None:
+    """A local Minari dataset (an id under MINARI_DATASETS_PATH, or its folder) as a dataset file."""
+    from tether.data.formats import save
+    from tether.data.formats.minari import read_minari
+
+    ds = read_minari(ref)
+    save(ds, out)
+    for note in ds.metadata.get("notes", []):
+        console.print(f"note: {note}", highlight=False)
+    console.print(f"wrote {out} ({ds.num_steps} steps, {ds.num_episodes} episodes)")
+
+
+@dataset.command("export-minari")
+@click.argument("src", metavar="SRC|NAME", type=click.Path())
+@click.option("--out", type=click.Path(file_okay=False), help="Folder of the new Minari dataset.")
+@click.option("--id", "dataset_id", help="Minari dataset id, e.g. tether/cartpole-v0; without --out "
+              "it is written under MINARI_DATASETS_PATH.")
+def export_minari(src: str, out: str | None, dataset_id: str | None) -> None:
+    """Write a dataset as a Minari dataset (HDF5), readable by minari.load_dataset."""
+    from tether import load
+    from tether.data.formats.minari import write_minari
+
+    if out is None and dataset_id is None:
+        raise click.UsageError("give --out FOLDER, --id ID, or both")
+    ds = load(src)
+    dest = write_minari(ds, out, dataset_id=dataset_id)
+    console.print(f"wrote Minari dataset {dest} ({ds.num_steps} steps, {ds.num_episodes} episodes)")
+
+
 # ---------------------------------------------------------------------- training
 
 

@@ -1,0 +1,228 @@
+"""Minari datasets: read one (by id under MINARI_DATASETS_PATH, or by folder) into a Dataset,
+and write a Dataset as one, through Minari's own storage classes.
+
+Minari keeps each episode's observations with one row more than its steps (the last is what
+followed the last step): that row is tether's final observation. terminations are terminals,
+truncations timeouts; an episode that ends with neither was cut when recording stopped, and is
+read as a timeout unless it is the last one (then it stays unfinished, as tether writes it).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from tether.data.dataset import Dataset
+from tether.data.spaces import Box, Discrete, space_from_gymnasium
+from tether.errors import DatasetError
+
+_ID = re.compile(r"^[\w.-]+(/[\w.-]+){0,2}$")
+_VERSIONED_ID = re.compile(r"^[\w.-]+(/[\w.-]+){0,2}-v\d+$")
+
+
+def datasets_root() -> Path:
+    """Where Minari keeps local datasets: $MINARI_DATASETS_PATH, else ~/.minari/datasets."""
+    root = os.environ.get("MINARI_DATASETS_PATH")
+    return Path(root) if root else Path.home() / ".minari" / "datasets"
+
+
+def data_folder(ref: str | os.PathLike) -> Path:
+    """The folder holding metadata.json of a Minari dataset given by folder or by id."""
+    p = Path(ref)
+    if p.is_dir():
+        for candidate in (p, p / "data"):
+            if (candidate / "metadata.json").is_file():
+                return candidate
+        raise DatasetError(f"{p} is a folder but not a Minari dataset: no metadata.json in it "
+                           f"or in {p / 'data'}")
+    if not _ID.match(str(ref)):
+        raise DatasetError(f"no such Minari dataset folder: {ref}")
+    folder = datasets_root() / str(ref) / "data"
+    if not (folder / "metadata.json").is_file():
+        raise DatasetError(f"no Minari dataset {str(ref)!r} in {datasets_root()} (set "
+                           f"MINARI_DATASETS_PATH, or give the dataset's folder)")
+    return folder
+
+
+# ---------------------------------------------------------------------- reading
+
+
+def read_minari(ref: str | os.PathLike) -> Dataset:
+    """A local Minari dataset, by id or folder, as a validated Dataset."""
+    import gymnasium as gym
+    import minari
+
+    folder = data_folder(ref)
+    origin = f"Minari dataset {ref}"
+    try:
+        md = minari.MinariDataset(folder)
+        episodes = list(md.iterate_episodes())
+    except (ValueError, KeyError, OSError, AssertionError) as e:
+        raise DatasetError(f"{origin} cannot be read by Minari: {' '.join(str(e).split()) or type(e).__name__}") from None
+    if not episodes:
+        raise DatasetError(f"the dataset is empty (0 episodes) in {origin}")
+    obs_space, act_space = md.observation_space, md.action_space
+    try:
+        space = space_from_gymnasium(act_space)
+    except ValueError as e:
+        raise DatasetError(f"{origin}: {e}") from None
+    if not isinstance(obs_space, gym.spaces.Box | gym.spaces.Discrete):
+        raise DatasetError(f"{origin} has a {type(obs_space).__name__} observation space; tether "
+                           f"reads Box and Discrete observations only")
+    start = int(getattr(act_space, "start", 0))
+
+    def flat(o):
+        o = np.asarray(o)
+        if isinstance(obs_space, gym.spaces.Discrete):
+            return np.eye(int(obs_space.n), dtype=np.float32)[o.reshape(-1) - int(obs_space.start)]
+        return o.reshape(len(o), -1)
+
+    obs, final, acts, rews, terms, touts, probs, starts = [], [], [], [], [], [], [], []
+    row, notes, cut = 0, [], 0
+    for k, ep in enumerate(episodes):
+        o = flat(ep.observations)
+        t = len(ep.rewards)
+        if len(o) != t + 1:
+            raise DatasetError(f"episode {ep.id} has {len(o)} observations for {t} steps (Minari "
+                               f"stores one more) in {origin}")
+        starts.append(row)
+        row += t
+        obs.append(o[:-1])
+        final.append(o[-1:])
+        a = np.asarray(ep.actions)
+        acts.append(a.reshape(t) - start if isinstance(space, Discrete) else a.reshape(t, -1))
+        rews.append(np.asarray(ep.rewards).reshape(t))
+        term = np.asarray(ep.terminations, dtype=bool).reshape(t)
+        trunc = np.asarray(ep.truncations, dtype=bool).reshape(t).copy()
+        if not (term[-1] or trunc[-1]) and k < len(episodes) - 1:
+            trunc[-1] = True
+            cut += 1
+        terms.append(term)
+        touts.append(trunc)
+        info = ep.infos or {}
+        probs.append(np.asarray(info["behavior_prob"]).reshape(t) if "behavior_prob" in info else None)
+    if cut:
+        notes.append(f"{cut} episodes end with neither termination nor truncation: read as "
+                     f"timeouts (recording stopped)")
+
+    raw = md.storage.metadata
+    meta = {"source": "minari", "minari": _minari_meta(raw)}
+    if md.env_spec is not None:
+        meta["env_id"] = md.env_spec.id
+    if "tether" in raw and isinstance(raw["tether"], dict):  # written by write_minari below
+        meta = {**raw["tether"]}
+    if notes:
+        meta["notes"] = notes
+    ds = Dataset(
+        observations=np.concatenate(obs).astype(np.float32),
+        actions=np.concatenate(acts).astype(np.int64 if isinstance(space, Discrete) else np.float32),
+        rewards=np.concatenate(rews).astype(np.float32),
+        terminals=np.concatenate(terms),
+        timeouts=np.concatenate(touts),
+        episode_starts=np.asarray(starts, dtype=np.int64),
+        final_observations=np.concatenate(final).astype(np.float32),
+        action_space=space,
+        behavior_probs=None if any(p is None for p in probs) else np.concatenate(probs).astype(np.float32),
+        metadata=meta,
+        origin=origin,
+    )
+    return ds.validate()
+
+
+def _minari_meta(raw: dict) -> dict:
+    keep = ("dataset_id", "algorithm_name", "author", "author_email", "code_permalink",
+            "description", "minari_version", "total_episodes", "total_steps")
+    out = {}
+    for k in keep:
+        if k in raw:
+            v = raw[k]
+            out[k] = sorted(v) if isinstance(v, set) else v
+    return json.loads(json.dumps(out, default=str))
+
+
+# ---------------------------------------------------------------------- writing
+
+
+def write_minari(ds: Dataset, out: str | os.PathLike | None = None, dataset_id: str | None = None,
+                 data_format: str = "hdf5") -> Path:
+    """Write ds as a Minari dataset folder (OUT/data/...); by id under MINARI_DATASETS_PATH when
+    out is None. Atomic: built beside the destination and renamed into place."""
+    import gymnasium as gym
+    import minari
+    from minari.data_collector.episode_buffer import EpisodeBuffer
+    from minari.dataset.minari_storage import MinariStorage
+
+    ds.validate()
+    if out is None and dataset_id is None:
+        raise DatasetError("give the Minari dataset's folder or its id")
+    if dataset_id is not None and not _VERSIONED_ID.match(dataset_id):
+        raise DatasetError(f"{dataset_id!r} is not a Minari dataset id: "
+                           f"[namespace/]name-vN, e.g. tether/cartpole-v0")
+    dest = Path(out) if out is not None else datasets_root() / dataset_id
+    dataset_id = dataset_id or (dest.name if re.search(r"-v\d+$", dest.name) else f"{dest.name}-v0")
+    if dest.exists():
+        raise DatasetError(f"{dest} already exists; Minari datasets are never overwritten")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(f".{dest.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+
+    obs_space = gym.spaces.Box(-np.inf, np.inf, shape=(ds.obs_dim,), dtype=np.float32)
+    if isinstance(ds.action_space, Discrete):
+        act_space = gym.spaces.Discrete(ds.action_space.n)
+    else:
+        assert isinstance(ds.action_space, Box)
+        act_space = gym.spaces.Box(np.array(ds.action_space.low, np.float32),
+                                   np.array(ds.action_space.high, np.float32), dtype=np.float32)
+    env_spec = None
+    if ds.metadata.get("env_id"):
+        try:
+            env_spec = gym.spec(ds.metadata["env_id"])
+        except gym.error.Error:
+            env_spec = None  # an id this gymnasium does not know is kept in the metadata only
+    try:
+        tmp.mkdir()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            storage = MinariStorage.new(tmp / "data", observation_space=obs_space,
+                                        action_space=act_space, env_spec=env_spec,
+                                        data_format=data_format, jpeg_encoding=False)
+        storage.update_metadata({
+            "dataset_id": dataset_id,
+            "minari_version": minari.__version__,
+            "algorithm_name": str(ds.metadata.get("algorithm", ds.metadata.get("source", "tether"))),
+            "description": str(ds.metadata.get("description", f"written by tether from {ds.origin}")),
+            "tether": json.loads(json.dumps(ds.metadata)),
+        })
+        storage.update_episodes(_buffers(ds, EpisodeBuffer))
+        if out is None:  # Minari lists a namespaced id only under a namespace it knows
+            from minari.dataset.minari_dataset import parse_dataset_id
+            from minari.namespace import create_namespace, list_local_namespaces
+
+            namespace = parse_dataset_id(dataset_id)[0]
+            if namespace is not None and namespace not in list_local_namespaces():
+                create_namespace(namespace)
+        os.rename(tmp, dest)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return dest
+
+
+def _buffers(ds: Dataset, EpisodeBuffer):
+    for k, (s, e) in enumerate(zip(ds.episode_starts, ds.episode_ends, strict=True)):
+        infos = {} if ds.behavior_probs is None else {"behavior_prob": ds.behavior_probs[s:e]}
+        yield EpisodeBuffer(
+            id=k,
+            observations=np.concatenate([ds.observations[s:e], ds.final_observations[k:k + 1]]),
+            actions=ds.actions[s:e],
+            rewards=ds.rewards[s:e],
+            terminations=ds.terminals[s:e],
+            truncations=ds.timeouts[s:e],
+            infos=infos,
+        )
