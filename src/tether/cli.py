@@ -151,7 +151,7 @@ def import_table(file, mapping, sql, db, out, meta, **columns) -> None:
     ds = from_table(file, mapping, **columns) if sql is None else import_sql(sql, db, mapping, **columns)
     save(ds, out)
     for note in ds.metadata["import"]["notes"]:
-        console.print(f"note: {note}", highlight=False)
+        console.print(f"note: {note}", highlight=False, soft_wrap=True)
     console.print(f"wrote {out} ({ds.num_steps} steps, {ds.num_episodes} episodes)")
 
 
@@ -167,7 +167,7 @@ def import_minari(ref: str, out: str) -> None:
     ds = read_minari(ref)
     save(ds, out)
     for note in ds.metadata.get("notes", []):
-        console.print(f"note: {note}", highlight=False)
+        console.print(f"note: {note}", highlight=False, soft_wrap=True)
     console.print(f"wrote {out} ({ds.num_steps} steps, {ds.num_episodes} episodes)")
 
 

@@ -119,6 +119,11 @@ def test_export_by_id_then_minari_load_dataset(tiny_discrete, tmp_path, minari_r
                            "tether/tiny-v0"], capture_output=True, text=True, timeout=120,
                           env={**os.environ, "MINARI_DATASETS_PATH": str(minari_root)})
     assert proc.returncode == 0, proc.stderr
+    # a relative --out, from another folder
+    proc2 = subprocess.run([sys.executable, "-m", "tether", "dataset", "export-minari", src, "--out",
+                            "rel"], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert proc2.returncode == 0, proc2.stderr
+    assert read_minari(tmp_path / "rel").num_steps == 7
     md = minari.load_dataset("tether/tiny-v0")
     assert md.total_steps == 7 and md.action_space == gym.spaces.Discrete(3)
     assert "tether/tiny-v0" in minari.list_local_datasets()

@@ -164,7 +164,8 @@ def write_minari(ds: Dataset, out: str | os.PathLike | None = None, dataset_id: 
     if dataset_id is not None and not _VERSIONED_ID.match(dataset_id):
         raise DatasetError(f"{dataset_id!r} is not a Minari dataset id: "
                            f"[namespace/]name-vN, e.g. tether/cartpole-v0")
-    dest = Path(out) if out is not None else datasets_root() / dataset_id
+    # absolute: Minari joins a relative data path onto itself
+    dest = (Path(out) if out is not None else datasets_root() / dataset_id).absolute()
     dataset_id = dataset_id or (dest.name if re.search(r"-v\d+$", dest.name) else f"{dest.name}-v0")
     if dest.exists():
         raise DatasetError(f"{dest} already exists; Minari datasets are never overwritten")

@@ -312,8 +312,9 @@ def dataset_from_table(table: pa.Table, mapping: TableMapping, origin: str, csv:
         cut = cut | open_
     else:
         ended = ~cut
-        notes.append(f"no terminal column: the last row of each episode is taken as terminal "
-                     f"({int(ended.sum())} of {len(ended)} episodes)")
+        which = " not cut by the window" if cut.any() else ""
+        notes.append(f"no terminal column: the last row of each episode{which} is taken as "
+                     f"terminal ({int(ended.sum())} of {len(ended)} episodes)")
 
     # A cut episode's last row has no logged successor, so its action cannot be learned from;
     # its observation is what the step before it bootstraps from (as D4RL does at timeouts).
