@@ -172,6 +172,19 @@ def test_integer_actions_and_num_actions():
         import_table(t, MAPPING, num_actions=2)
 
 
+def test_behavior_prob_of_zero_names_the_table_row():
+    t = log_table().set_column(7, "p", pa.array([0.5, 0.5, 0.0, 0.5, 0.5, 0.5]))
+    with pytest.raises(DatasetError, match=r"column p is 0 at row 2; the probability .* in \(0, 1\]"):
+        import_table(t, MAPPING)
+
+
+def test_urls_are_shown_without_their_password():
+    from tether.data.formats.sql import shown
+
+    assert shown("postgresql://me:s3cret@db:5432/clinic") == "postgresql://me:***@db:5432/clinic"
+    assert shown("postgresql://me@db/clinic") == "postgresql://me@db/clinic"
+
+
 def test_mapping_mistakes_are_config_errors(tmp_path):
     with pytest.raises(ConfigError, match="unknown key 'obsv'"):
         TableMapping.from_dict({**MAPPING, "obsv": ["x"]})

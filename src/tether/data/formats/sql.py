@@ -64,7 +64,7 @@ def _sqlite(query: str, db: str):
     if not path.is_file():
         raise DatasetError(f"no such SQLite database: {path} (from --db {db})")
     try:
-        con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+        con = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
     except sqlite3.Error as e:
         raise DatasetError(f"cannot open the SQLite database {path}: {e}") from None
     try:

@@ -161,7 +161,7 @@ def read_table_file(path: str | os.PathLike, columns: list[str] | None = None) -
 def _read_csv(path: Path) -> pa.Table:
     from pyarrow import csv
 
-    with open(path, newline="", encoding="utf-8", errors="replace") as f:
+    with open(path, newline="", encoding="utf-8-sig", errors="replace") as f:
         header = f.readline()
     if not header.strip():
         raise DatasetError(f"{path.name} is empty (no header line)")
@@ -205,6 +205,13 @@ def dataset_from_table(table: pa.Table, mapping: TableMapping, origin: str, csv:
 
     The notes of what was inferred are in ``metadata["import"]["notes"]``.
     """
+    try:
+        return _dataset_from_table(table, mapping, origin, csv)
+    except pa.ArrowException as e:  # a column type no check above foresaw (lists, structs, ...)
+        raise DatasetError(f"cannot convert {origin}: {' '.join(str(e).split())}") from None
+
+
+def _dataset_from_table(table: pa.Table, mapping: TableMapping, origin: str, csv: bool) -> Dataset:
     m, where, notes = mapping, _Where(origin, csv), []
     for role, col in m.columns():
         if col not in table.column_names:
@@ -322,9 +329,10 @@ def dataset_from_table(table: pa.Table, mapping: TableMapping, origin: str, csv:
     keep[last[cut]] = False
     final_obs = obs[last]
     if cut.any():
+        lost = int(np.count_nonzero(rewards[last[cut]]))
         notes.append(f"{int(cut.sum())} cut episodes: the observation of each one's last row is "
                      f"the final observation to bootstrap from; that row's action and reward are "
-                     f"not a step")
+                     f"not a step" + (f" ({lost} of those rewards were not 0)" if lost else ""))
     lengths = np.diff(np.append(starts, n)) - cut
     empty = lengths == 0
     if empty.all():
@@ -342,8 +350,13 @@ def dataset_from_table(table: pa.Table, mapping: TableMapping, origin: str, csv:
 
     probs = None
     if m.behavior_prob is not None:
-        probs = _numbers(table[m.behavior_prob], m.behavior_prob, where,
-                         "behavior_prob").astype(np.float32)[order][keep]
+        p = _numbers(table[m.behavior_prob], m.behavior_prob, where, "behavior_prob")
+        bad = (p <= 0) | (p > 1) if isinstance(space, Discrete) else p <= 0
+        if bad.any():
+            r = _first(bad)
+            raise DatasetError(f"column {m.behavior_prob} is {p[r]:g} at {where.row(r)}; the "
+                               f"probability of a logged action must be in (0, 1] in {origin}")
+        probs = p.astype(np.float32)[order][keep]
 
     metadata = {
         "source": "table",
