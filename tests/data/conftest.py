@@ -54,8 +54,9 @@ def postgres_url():
     data, port = base / "data", _free_port()
 
     def run(*args):
-        return subprocess.run([str(a) for a in args], user=user, cwd=base, capture_output=True,
-                              text=True, timeout=120)
+        ids = {} if user is None else {"user": user, "group": pw.pw_gid, "extra_groups": []}
+        return subprocess.run([str(a) for a in args], cwd=base, capture_output=True, text=True,
+                              timeout=120, **ids)
 
     started = False
     try:

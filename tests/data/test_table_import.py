@@ -188,7 +188,7 @@ def test_urls_are_shown_without_their_password():
 def test_mapping_mistakes_are_config_errors(tmp_path):
     with pytest.raises(ConfigError, match="unknown key 'obsv'"):
         TableMapping.from_dict({**MAPPING, "obsv": ["x"]})
-    with pytest.raises(ConfigError, match="does not name the reward column"):
+    with pytest.raises(ConfigError, match="no reward column is given in the mapping .*--reward"):
         TableMapping.from_dict({k: v for k, v in MAPPING.items() if k != "reward"})
     with pytest.raises(ConfigError, match="categorical column 'x' .* is not one of the obs"):
         TableMapping.from_dict({**MAPPING, "categorical": ["x"]})
@@ -276,6 +276,16 @@ def test_error_truncated_parquet(tmp_path):
     cut.write_bytes(data[: len(data) // 2])
     whole.unlink()
     _bad(tmp_path, cut, "logs.parquet is not a readable Parquet file")
+
+
+def test_error_ragged_csv_names_the_line(tmp_path):
+    bad = tmp_path / "logs.csv"
+    write_csv(bad, log_table())
+    lines = bad.read_text().splitlines()
+    lines[3] = lines[3].rsplit(",", 1)[0]  # one cell short
+    bad.write_text("\n".join(lines) + "\n")
+    _bad(tmp_path, bad, "logs.csv is not a readable CSV file", "Expected 8 columns, got 7",
+         "(line 4, row 2)")
 
 
 def test_error_usage_without_source(tmp_path):

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from tether.data.dataset import Dataset
+from tether.data.formats import header_json
 from tether.data.spaces import Box, Discrete, space_from_gymnasium
 from tether.errors import DatasetError
 
@@ -198,7 +199,7 @@ def write_minari(ds: Dataset, out: str | os.PathLike | None = None, dataset_id: 
             "minari_version": minari.__version__,
             "algorithm_name": str(ds.metadata.get("algorithm", ds.metadata.get("source", "tether"))),
             "description": str(ds.metadata.get("description", f"written by tether from {ds.origin}")),
-            "tether": json.loads(json.dumps(ds.metadata)),
+            "tether": json.loads(header_json(ds))["metadata"],
         })
         storage.update_episodes(_buffers(ds, EpisodeBuffer))
         if out is None:  # Minari lists a namespaced id only under a namespace it knows

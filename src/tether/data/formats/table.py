@@ -63,7 +63,8 @@ class TableMapping:
             raise ConfigError(f"unknown key {unknown[0]!r} in {origin}; known keys: {', '.join(sorted(known))}")
         missing = [k for k in ("episode", "step", "obs", "action", "reward") if d.get(k) in (None, "", [], ())]
         if missing:
-            raise ConfigError(f"{origin} does not name the {missing[0]} column (key {missing[0]!r})")
+            k = missing[0]
+            raise ConfigError(f"no {k} column is given in {origin} (key {k!r}, option --{k})")
         out = dict(d)
         for key in ("obs", "categorical"):
             value = out.get(key, ())
@@ -155,7 +156,21 @@ def read_table_file(path: str | os.PathLike, columns: list[str] | None = None) -
     except (pa.ArrowException, OSError) as e:
         kind = "CSV" if ext == ".csv" else "Parquet"
         detail = " ".join(str(e).split()) or type(e).__name__
+        if ext == ".csv":
+            detail += _csv_line_of(path, str(e))
         raise DatasetError(f"{path.name} is not a readable {kind} file: {detail}") from None
+
+
+def _csv_line_of(path: Path, message: str) -> str:
+    """" (line L)" for a CSV parse error that quotes the offending line, as Arrow's do."""
+    m = re.search(r"Expected \d+ columns, got \d+: (.*)$", message.strip())
+    if not m:
+        return ""
+    with open(path, encoding="utf-8-sig", errors="replace") as f:
+        for number, line in enumerate(f, start=1):
+            if line.rstrip("\r\n") == m[1]:
+                return f" (line {number}, row {number - 2})"
+    return ""
 
 
 def _read_csv(path: Path) -> pa.Table:
