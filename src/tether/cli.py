@@ -52,7 +52,8 @@ def lesson(out: str, quick: bool, full: bool, seeds: int | None, episodes: int, 
 
 @cli.group()
 def dataset() -> None:
-    """Inspect, validate and convert datasets: files (.parquet, .npz) or benchmark names."""
+    """Inspect, validate, convert and import datasets: files (.parquet, .npz; D4RL .hdf5 read
+    only) or benchmark names; event-log tables, SQL queries and Minari datasets."""
 
 
 @dataset.command("list")

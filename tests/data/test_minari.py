@@ -134,3 +134,9 @@ def test_export_by_id_then_minari_load_dataset(tiny_discrete, tmp_path, minari_r
     (tmp_path / "empty").mkdir()
     with pytest.raises(DatasetError, match="is a folder but not a Minari dataset"):
         read_minari(tmp_path / "empty")
+
+
+def test_a_failed_write_leaves_nothing(tiny_discrete, tmp_path):
+    with pytest.raises(DatasetError, match="cannot be stored as JSON"):
+        write_minari(tiny_discrete.with_metadata(when=object()), tmp_path / "out")
+    assert list(tmp_path.iterdir()) == []
