@@ -52,7 +52,8 @@ def lesson(out: str, quick: bool, full: bool, seeds: int | None, episodes: int, 
 
 @cli.group()
 def dataset() -> None:
-    """Inspect, validate and convert datasets: files (.parquet, .npz) or benchmark names."""
+    """Inspect, validate, convert and import datasets: files (.parquet, .npz; D4RL .hdf5 read
+    only) or benchmark names; event-log tables, SQL queries and Minari datasets."""
 
 
 @dataset.command("list")
@@ -117,6 +118,75 @@ def convert(src: str, dst: str) -> None:
     ds = load(src)
     save(ds, dst)
     console.print(f"wrote {dst} ({ds.num_steps} steps, {ds.num_episodes} episodes)")
+
+
+@dataset.command("import-table")
+@click.argument("file", required=False, type=click.Path())
+@click.option("--mapping", type=click.Path(dir_okay=False), help="TOML file naming the columns.")
+@click.option("--sql", help="Read the table from this SELECT instead of FILE (with --db).")
+@click.option("--db", help="sqlite:///PATH or postgresql://USER@HOST:PORT/NAME for --sql.")
+@click.option("--episode", help="Column of episode ids.")
+@click.option("--step", help="Column of step numbers within an episode (consecutive integers).")
+@click.option("--obs", help="Observation columns, comma-separated.")
+@click.option("--categorical", help="Observation columns of categories to one-hot encode.")
+@click.option("--action", help="Action column: integers 0..n-1 or labels.")
+@click.option("--reward", help="Reward column.")
+@click.option("--reward-at-end", is_flag=True, default=None,
+              help="Rewards arrive only on each episode's last row (blank elsewhere).")
+@click.option("--terminal", help="Flag column, true on the last row of an episode that really ended.")
+@click.option("--timeout", help="Episodes cut by the log's window: all, a flag column, or COL>=VALUE.")
+@click.option("--behavior-prob", help="Column of the logged action's probability.")
+@click.option("--num-actions", type=click.IntRange(1), help="Size of the action set if some never appear.")
+@click.option("--meta", multiple=True, metavar="KEY=VALUE", help="Metadata, e.g. --meta gamma=0.99.")
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="Dataset file (.parquet, .npz).")
+def import_table(file, mapping, sql, db, out, meta, **columns) -> None:
+    """An event-log table (CSV, Parquet or a SQL query; one row per step, any order) as a dataset."""
+    from tether.data.formats import save
+    from tether.data.formats.sql import import_sql
+    from tether.data.formats.table import import_table as from_table
+
+    if (file is None) == (sql is None) or (sql is None) != (db is None):
+        raise click.UsageError("give either FILE or both --sql and --db")
+    if meta:
+        columns["metadata"] = _parse_set(meta)
+    ds = from_table(file, mapping, **columns) if sql is None else import_sql(sql, db, mapping, **columns)
+    save(ds, out)
+    for note in ds.metadata["import"]["notes"]:
+        console.print(f"note: {note}", highlight=False, soft_wrap=True)
+    console.print(f"wrote {out} ({ds.num_steps} steps, {ds.num_episodes} episodes)")
+
+
+
+@dataset.command("import-minari")
+@click.argument("ref", metavar="ID|FOLDER")
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="Dataset file (.parquet, .npz).")
+def import_minari(ref: str, out: str) -> None:
+    """A local Minari dataset (an id under MINARI_DATASETS_PATH, or its folder) as a dataset file."""
+    from tether.data.formats import save
+    from tether.data.formats.minari import read_minari
+
+    ds = read_minari(ref)
+    save(ds, out)
+    for note in ds.metadata.get("notes", []):
+        console.print(f"note: {note}", highlight=False, soft_wrap=True)
+    console.print(f"wrote {out} ({ds.num_steps} steps, {ds.num_episodes} episodes)")
+
+
+@dataset.command("export-minari")
+@click.argument("src", metavar="SRC|NAME", type=click.Path())
+@click.option("--out", type=click.Path(file_okay=False), help="Folder of the new Minari dataset.")
+@click.option("--id", "dataset_id", help="Minari dataset id, e.g. tether/cartpole-v0; without --out "
+              "it is written under MINARI_DATASETS_PATH.")
+def export_minari(src: str, out: str | None, dataset_id: str | None) -> None:
+    """Write a dataset as a Minari dataset (HDF5), readable by minari.load_dataset."""
+    from tether import load
+    from tether.data.formats.minari import write_minari
+
+    if out is None and dataset_id is None:
+        raise click.UsageError("give --out FOLDER, --id ID, or both")
+    ds = load(src)
+    dest = write_minari(ds, out, dataset_id=dataset_id)
+    console.print(f"wrote Minari dataset {dest} ({ds.num_steps} steps, {ds.num_episodes} episodes)")
 
 
 @cli.command()
