@@ -25,9 +25,10 @@ lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 
 # Debian packages the tests use (CI starts from a bare machine): PostgreSQL for the SQL import
-# test. Installed only where missing; where that cannot be done the test skips and says why.
+# test, Chromium for the report's browser test. Installed only where missing; where that cannot
+# be done the tests that need them skip and say why.
 system-deps:
-	@bash .ci/apt-install.sh postgresql
+	@bash .ci/apt-install.sh postgresql chromium
 
 # pytest exits 5 when it collects nothing; that is a failure here, not a pass.
 test: system-deps lint

@@ -1,6 +1,7 @@
 """Training throughput of every algorithm on synthetic data, through the engine's own chunk runner.
 
 steps/s is the median of 3 timed chunks after a compile chunk; compile time is reported apart.
+The diagnostics' cost is one probe check per 1000-update chunk, as a share of the chunk's time.
 Shapes follow the foundation issue: obs 8, 4 discrete actions, 256×256 MLPs, batch 256, 1 seed.
 This machine's speed varies from run to run, so each algorithm is also given as a ratio to a
 reference measured in the same run: one Adam regression step of the same MLP on the same batch,
@@ -21,6 +22,7 @@ import numpy as np
 import optax
 
 from tether import algos
+from tether import diagnostics as diag
 from tether.algos.core import Spec
 from tether.algos.nets import MLP
 from tether.atomic import atomic_write
@@ -29,6 +31,7 @@ from tether.data.spaces import Discrete
 from tether.train import DeviceData, Settings, chunk_runner, init_keys, init_states
 
 DISCRETE = {"obs_dim": 8, "num_actions": 4, "steps": 100_000}
+ENGINE_CHUNK = 1000  # train()'s default chunk_size: the monitors run once per chunk
 
 
 def synthetic_discrete(obs_dim: int, num_actions: int, steps: int, seed: int = 0) -> Dataset:
@@ -50,7 +53,27 @@ def measure(name: str, ds: Dataset, batch_size: int, chunk: int, repeats: int = 
     settings = Settings(steps=chunk, seeds=1, batch_size=batch_size, chunk_size=chunk)
     run = chunk_runner(algo, cfg, spec, batch_size)
     carry = (init_states(algo, spec, cfg, settings), init_keys(settings))
-    return timed(run, carry, DeviceData.from_dataset(ds), chunk, repeats)
+    result = timed(run, carry, DeviceData.from_dataset(ds), chunk, repeats)
+    states = init_states(algo, spec, cfg, settings)  # the timed carry was donated to the runner
+    result["diagnostics"] = diagnostics_cost(algo, cfg, spec, ds, states, result["steps_per_s"])
+    return result
+
+
+def diagnostics_cost(algo, cfg, spec: Spec, ds: Dataset, states, steps_per_s: float) -> dict:
+    """What the engine's monitors add: one probe check per chunk of ENGINE_CHUNK updates (the
+    default --chunk-size), as a share of that chunk's training time; the probe is built once."""
+    t0 = time.perf_counter()
+    monitor = diag.make_monitor(algo, cfg, spec, ds)
+    build = time.perf_counter() - t0
+    monitor.check(states)  # compile
+    times = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        monitor.check(states)
+        times.append(time.perf_counter() - t0)
+    check = statistics.median(times)
+    return {"probe_build_s": build, "check_ms": 1000 * check,
+            "overhead": check / (ENGINE_CHUNK / steps_per_s)}
 
 
 def reference(ds: Dataset, batch_size: int, chunk: int, repeats: int = 3) -> dict:
@@ -114,8 +137,11 @@ def main() -> None:
     for name in (n.strip() for n in args.algos.split(",")):
         r = results[name] = measure(name, ds, args.batch_size, args.chunk)
         r["ratio_to_reference"] = r["steps_per_s"] / ref["steps_per_s"]
+        d = r["diagnostics"]
         print(f"{name:10s} {r['steps_per_s']:6.0f} steps/s  ({r['ratio_to_reference']:.2f}× reference; "
-              f"min {r['min']:.0f}, max {r['max']:.0f}, compile {r['compile_s']:.1f} s)", flush=True)
+              f"min {r['min']:.0f}, max {r['max']:.0f}, compile {r['compile_s']:.1f} s); diagnostics "
+              f"{d['check_ms']:.1f} ms per {ENGINE_CHUNK}-update chunk = {100 * d['overhead']:.2f}% "
+              f"(probe built once in {d['probe_build_s']:.1f} s)", flush=True)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     results["peak_rss_mb"] = peak_mb
     print(f"peak RSS {peak_mb:.0f} MB; jax {jax.__version__} on {jax.devices()[0].platform}, "

@@ -52,8 +52,9 @@ def test_train_then_evaluate(cartpole_file, tmp_path):
     proc = tether("train", "--algo", "dqn", "--dataset", cartpole_file, "--steps", 200, "--seeds", 2,
                   "--out", run, "--chunk-size", 100, "--batch-size", 32, "--set", "hidden=16,16")
     assert proc.returncode == 0, proc.stderr
-    assert "q_ood" in proc.stdout
+    assert "q_ood" in proc.stdout and "no divergence alarm (value bound [1, 100])" in proc.stdout
     assert (run / "params.msgpack").is_file() and (run / "config.json").is_file()
+    assert json.loads((run / "diagnostics.json").read_text())["alarm"] == {"0": None, "1": None}
     resumed = tether("train", "--algo", "dqn", "--dataset", cartpole_file, "--steps", 300, "--seeds", 2,
                      "--out", run, "--chunk-size", 100, "--batch-size", 32, "--set", "hidden=16,16",
                      "--resume")
@@ -63,6 +64,7 @@ def test_train_then_evaluate(cartpole_file, tmp_path):
     assert ev.returncode == 0, ev.stderr
     assert "±" in ev.stdout
     assert len(json.loads((tmp_path / "ev.json").read_text())["seeds"]) == 2
+    assert (run / "evaluation.json").read_text() == (tmp_path / "ev.json").read_text()  # for the report
 
 
 def test_bad_input_is_one_line_and_exit_2(cartpole_file, tmp_path):
@@ -75,6 +77,9 @@ def test_bad_input_is_one_line_and_exit_2(cartpole_file, tmp_path):
     assert_one_line_error(tether("train", "--algo", "bc", "--dataset", cartpole_file, "--steps", 1,
                                  "--out", tmp_path / "r", "--set", "lr=1"), "bc has no option lr")
     assert_one_line_error(tether("evaluate", tmp_path, "--env", "CartPole-v1"), "not a run folder")
+    assert_one_line_error(tether("train", "--algo", "dqn", "--dataset", cartpole_file, "--steps", 1,
+                                 "--out", tmp_path / "r", "--stop-on-divergence", "--no-diagnostics"),
+                          "--stop-on-divergence needs the diagnostics")
 
     ds = rollouts("CartPole-v1", episodes=2, seed=0)
     ds.rewards[3] = np.nan

@@ -149,3 +149,16 @@ def test_diagnostics_can_be_switched_off(tiny_discrete, tmp_path):
                 diagnostics=False, progress=False)
     assert run.diagnostics is None and not (tmp_path / "r" / "diagnostics.json").exists()
     assert "ood_gap" not in run.metrics[-1]
+
+
+@pytest.mark.slow
+def test_alarm_on_the_lessons_own_runs(narrow):
+    """The lesson's default CartPole setting (64×64, 25k updates, 5 seeds): dqn's alarm fires in
+    every seed, and never for cql, iql or bc on the same data."""
+    from tether.lesson import CARTPOLE_CONFIG, MODES
+
+    steps, seeds = MODES["default"].steps, MODES["default"].seeds
+    for name in ("dqn", "cql", "iql", "bc"):
+        run = train(narrow, name, CARTPOLE_CONFIG, steps=steps, seeds=seeds, progress=False)
+        fired = run.diagnostics["fired"]
+        assert fired == (list(range(seeds)) if name == "dqn" else []), (name, run.diagnostics["alarm"])

@@ -50,3 +50,17 @@ def test_figures_and_markdown(lesson_out):
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000, png
         assert f"({png})" in md
     assert "Part 2: CartPole-v1" in md and "Off-policy is not offline" in md
+
+
+def test_the_lesson_is_also_a_report(lesson_out):
+    html = (lesson_out / "lesson.html").read_text()
+    assert html.count('src="data:image/png;base64,') >= 9  # its 5 figures and the runs' 4
+    assert "Part 3: the evidence. Runs on cartpole-narrow-v0" in html and "Beats BC?" in html
+    md = (lesson_out / "lesson.md").read_text()
+    assert "divergence alarm" in md and "Beats BC?" in md
+    m = json.loads((lesson_out / "lesson.json").read_text())["cartpole"]["methods"]
+    for name in ("bcq", "cql", "iql"):  # the fixes never trip the alarm
+        assert m[name]["alarm_steps"] == [None, None, None], name
+    assert "alarm_steps" not in m["bc"]  # no Q-values: nothing to alarm on
+    for name in m:
+        assert (lesson_out / "cartpole" / name / "evaluation.json").is_file(), name

@@ -38,6 +38,7 @@ from tether.data.audit import (
     dataset_gamma,
     nearest,
     neighbour_action_shares,
+    reference_rows,
     standardize,
     value_range,
 )
@@ -114,7 +115,8 @@ def make_monitor(algorithm: Algorithm, cfg, spec: Spec, ds: Dataset, size: int =
         support = neighbour_action_shares(ds, rows, k).astype(np.float32)
     else:
         obs = standardize(ds.observations, ds.observations)
-        support = ds.actions[nearest(obs[rows], obs, k)].astype(np.float32)
+        ref = reference_rows(ds.num_steps)
+        support = ds.actions[ref[nearest(obs[rows], obs[ref], k)]].astype(np.float32)
     probe = Probe(jnp.asarray(ds.observations[rows]),
                   jnp.asarray(ds.actions[rows].astype(np.int32 if ds.discrete else np.float32)),
                   jnp.asarray(returns[rows].astype(np.float32)),

@@ -11,6 +11,7 @@ from tether.data.summary import describe
 
 NEIGHBOURS = 50  # k of the k-nearest-neighbour coverage: enough to estimate a share of 2%
 AUDIT_STATES = 2_000  # states at which state-conditional coverage is measured
+NEIGHBOUR_POOL = 200_000  # at most this many logged steps are searched for neighbours
 RARE_SHARE = 0.05  # an action below this share of a state's neighbours is "rarely taken there"
 RARE_ACTION = 0.01  # an action below this share of all steps gets a warning of its own
 _BLOCK = 16_384  # dataset rows per distance block: bounds memory at P × _BLOCK floats
@@ -24,34 +25,67 @@ def standardize(obs: np.ndarray, reference: np.ndarray) -> np.ndarray:
 
 
 def nearest(queries: np.ndarray, points: np.ndarray, k: int) -> np.ndarray:
-    """Indices [Q, k] of each query's k nearest points (Euclidean), by blocks of points."""
+    """Indices [Q, k] of each query's k nearest points (Euclidean), nearest first, by blocks of
+    points so memory stays at Q × _BLOCK distances; the top-k runs compiled."""
+    import jax.numpy as jnp
+
     k = min(k, len(points))
-    q = queries.astype(np.float32)
-    q_sq = (q * q).sum(axis=1, keepdims=True)
-    best_d = np.full((len(q), 0), np.inf, dtype=np.float32)
-    best_i = np.zeros((len(q), 0), dtype=np.int64)
-    for start in range(0, len(points), _BLOCK):
-        block = points[start:start + _BLOCK].astype(np.float32)
-        d = q_sq - 2.0 * q @ block.T + (block * block).sum(axis=1)[None, :]
-        kk = min(k, block.shape[0])
-        part = np.argpartition(d, kk - 1, axis=1)[:, :kk]
-        cand_d = np.concatenate([best_d, np.take_along_axis(d, part, axis=1)], axis=1)
-        cand_i = np.concatenate([best_i, part + start], axis=1)
-        keep = np.argsort(cand_d, axis=1, kind="stable")[:, :k]
-        best_d = np.take_along_axis(cand_d, keep, axis=1)
-        best_i = np.take_along_axis(cand_i, keep, axis=1)
-    return best_i
+    q = jnp.asarray(queries, jnp.float32)
+    best_d = jnp.full((len(q), k), jnp.inf, jnp.float32)
+    best_i = jnp.zeros((len(q), k), jnp.int32)
+    pts = np.asarray(points, np.float32)
+    for start in range(0, len(pts), _BLOCK):
+        block = pts[start:start + _BLOCK]
+        valid = len(block)
+        if valid < _BLOCK and len(pts) > _BLOCK:  # pad the last block: one compiled shape
+            block = np.concatenate([block, np.zeros((_BLOCK - valid, pts.shape[1]), np.float32)])
+        best_d, best_i = _merge_block(q, jnp.asarray(block), best_d, best_i, start, valid, k)
+    return np.asarray(best_i, dtype=np.int64)
+
+
+def _merge_block_impl(q, block, best_d, best_i, start, valid, k):
+    import jax
+    import jax.numpy as jnp
+
+    d = (q * q).sum(1, keepdims=True) - 2.0 * q @ block.T + (block * block).sum(1)[None, :]
+    d = jnp.where(jnp.arange(block.shape[0])[None, :] < valid, d, jnp.inf)
+    cand_d = jnp.concatenate([best_d, d], axis=1)
+    cand_i = jnp.concatenate([best_i, start + jnp.arange(block.shape[0], dtype=jnp.int32)[None, :]
+                              .repeat(q.shape[0], 0)], axis=1)
+    neg, pos = jax.lax.top_k(-cand_d, k)
+    return -neg, jnp.take_along_axis(cand_i, pos, axis=1)
+
+
+def _merge_block(q, block, best_d, best_i, start, valid, k):
+    global _merge_jit
+    if _merge_jit is None:
+        import jax
+
+        _merge_jit = jax.jit(_merge_block_impl, static_argnums=6)
+    return _merge_jit(q, block, best_d, best_i, start, valid, k)
+
+
+_merge_jit = None
 
 
 def neighbour_action_shares(ds: Dataset, rows: np.ndarray, k: int = NEIGHBOURS) -> np.ndarray:
     """[len(rows), n]: per queried step, the share of each action among its k nearest logged steps
     (standardized observations; the step itself counts as one of them). Discrete only."""
     obs = standardize(ds.observations, ds.observations)
-    idx = nearest(obs[rows], obs, k)
+    ref = reference_rows(ds.num_steps)
+    idx = ref[nearest(obs[rows], obs[ref], k)]
     n = ds.action_space.n
     counts = np.zeros((len(rows), n))
     np.add.at(counts, (np.repeat(np.arange(len(rows)), idx.shape[1]), ds.actions[idx].ravel()), 1.0)
     return counts / idx.shape[1]
+
+
+def reference_rows(num_steps: int, size: int = NEIGHBOUR_POOL) -> np.ndarray:
+    """The logged steps neighbours are searched among: all of them up to NEIGHBOUR_POOL, else an
+    evenly spread subset of that size (the search costs queries × pool)."""
+    if num_steps <= size:
+        return np.arange(num_steps)
+    return np.unique(np.linspace(0, num_steps - 1, size).round().astype(np.int64))
 
 
 def audit_rows(num_steps: int, size: int = AUDIT_STATES) -> np.ndarray:
@@ -145,7 +179,8 @@ def _continuous_coverage(ds: Dataset, rows: np.ndarray, k: int, out: dict, warn:
         "mean": a.mean(axis=0).tolist(), "std": a.std(axis=0).tolist(),
     }
     obs = standardize(ds.observations, ds.observations)
-    idx = nearest(obs[rows], obs, k)
+    ref = reference_rows(ds.num_steps)
+    idx = ref[nearest(obs[rows], obs[ref], k)]
     local_std = a[idx].std(axis=1)  # [rows, dims]: spread of the neighbours' actions
     out["local_action_std"] = local_std.mean(axis=0).tolist()
     out["local_action_std_of_range"] = (local_std.mean(axis=0) / width).tolist()
