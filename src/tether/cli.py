@@ -9,6 +9,7 @@ from pathlib import Path
 import click
 from rich.console import Console
 
+from tether import runconfig
 from tether.errors import TetherError
 
 console = Console()
@@ -166,16 +167,23 @@ def _value(raw: str):
               help="Steps between checkpoints (rounded up to whole chunks).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Algorithm option, e.g. --set learning_rate=1e-3 --set hidden=128,128.")
+@runconfig.option
 def train(algo, dataset_path, steps, seeds, seed, out, resume, batch_size, chunk_size,
           checkpoint_every, overrides) -> None:
-    """Train an algorithm on a dataset into a run folder."""
+    """Train an algorithm on a dataset into a run folder.
+
+    Every option can come from --config FILE instead (TOML, or a run's config.json to repeat that
+    run); options given on the command line override the file's.
+    """
     from tether import algos as registry
     from tether import load
     from tether.train import train as run_training
 
     registry.get(algo)  # an unknown name fails before the dataset is read
+    options = {**runconfig.algo_options(algo), **_parse_set(overrides)}
     ds = load(dataset_path)
-    run = run_training(ds, algo, _parse_set(overrides), steps=steps, seeds=seeds, seed=seed,
+    runconfig.check_dataset(ds)
+    run = run_training(ds, algo, options, steps=steps, seeds=seeds, seed=seed,
                        batch_size=batch_size, chunk_size=chunk_size,
                        checkpoint_every=checkpoint_every, out=out, resume=resume,
                        progress=_interactive(), dataset_path=str(Path(dataset_path).resolve())
@@ -204,6 +212,24 @@ def evaluate(run_dir, env_id, episodes, seed, json_path) -> None:
     console.print(f"over seeds: {result.mean.mean():.2f} ± {result.mean.std():.2f}")
     if json_path:
         atomic_write(Path(json_path), json.dumps(result.to_dict(), indent=2).encode())
+
+
+@cli.command("export")
+@click.argument("run_dir", metavar="RUN", type=click.Path())
+@click.option("--seed", type=int, default=None, help="Which of the run's seeds [default: its first].")
+@click.option("--format", "fmt", required=True, type=click.Choice(["numpy", "onnx"]),
+              help="numpy: one .npz of weights for tether/export_loader.py (NumPy only); "
+                   "onnx: an ONNX graph, checked with onnxruntime.")
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="File to write.")
+def export_(run_dir, seed, fmt, out) -> None:
+    """Write one seed's greedy policy for use without JAX: action and the logits or Q-values
+    it takes the argmax of (observation normalisation included). Checked against the JAX policy
+    on random observations before it is written."""
+    from tether.export import export
+
+    r = export(run_dir, out, fmt, seed=seed)
+    click.echo(f"wrote {out}: {r.algo} seed {r.seed} at step {r.step}, outputs {', '.join(r.outputs)}; "
+               f"matches the JAX policy (largest difference {r.max_abs_diff:.1e})")
 
 
 def _print_table(title: str, columns: list[str], rows: list[list]) -> None:

@@ -12,8 +12,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from tether.algos.core import Algorithm, Batch, Metrics, Spec
-from tether.algos.nets import MLP
+from tether.algos.core import Algorithm, Batch, Metrics, PolicyGraph, Spec
+from tether.algos.nets import MLP, mlp_layers
 
 
 @dataclass(frozen=True)
@@ -67,6 +67,10 @@ def act(state: BCState, obs: jax.Array, cfg: BCConfig, spec: Spec) -> jax.Array:
     return jnp.argmax(_net(spec, cfg).apply(state.params, obs), axis=-1)
 
 
+def policy(state: BCState, cfg: BCConfig, spec: Spec) -> PolicyGraph:
+    return PolicyGraph({"logits": mlp_layers(state.params)}, rule="argmax", score="logits")
+
+
 ALGORITHM = Algorithm(
     name="bc",
     config=BCConfig,
@@ -76,4 +80,5 @@ ALGORITHM = Algorithm(
     act=act,
     action_probs=action_probs,
     summary="behavioural cloning, categorical policy (the safe, bounded baseline)",
+    policy=policy,
 )

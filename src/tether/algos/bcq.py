@@ -10,8 +10,18 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from tether.algos.core import Algorithm, Batch, Metrics, Spec, masked_max, ood_q, polyak, take
-from tether.algos.nets import Ensemble
+from tether.algos.core import (
+    Algorithm,
+    Batch,
+    Metrics,
+    PolicyGraph,
+    Spec,
+    masked_max,
+    ood_q,
+    polyak,
+    take,
+)
+from tether.algos.nets import Ensemble, mlp_layers
 
 
 @dataclass(frozen=True)
@@ -102,6 +112,13 @@ def q_values(state: BCQState, obs: jax.Array, cfg: BCQConfig, spec: Spec) -> jax
     return _net(spec, cfg).apply(state.params, obs)[0]
 
 
+def policy(state: BCQState, cfg: BCQConfig, spec: Spec) -> PolicyGraph:
+    nets = {"q_values": mlp_layers(state.params, member=0),
+            "behavior_logits": mlp_layers(state.params, member=1)}
+    return PolicyGraph(nets, rule="constrained_argmax", score="q_values", behavior="behavior_logits",
+                       threshold=cfg.threshold)
+
+
 ALGORITHM = Algorithm(
     name="bcq",
     config=BCQConfig,
@@ -112,4 +129,5 @@ ALGORITHM = Algorithm(
     action_probs=action_probs,
     q_values=q_values,
     summary="batch-constrained Q-learning (behaviour-model threshold on the max)",
+    policy=policy,
 )

@@ -9,6 +9,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from tether.data.spaces import ActionSpace, Box, Discrete
 
@@ -46,6 +47,40 @@ class Spec:
         return {"obs_dim": self.obs_dim, "action_space": self.action_space.to_dict()}
 
 
+POLICY_RULES = ("argmax", "constrained_argmax")
+
+
+@dataclass(frozen=True)
+class PolicyGraph:
+    """A greedy policy as plain arrays and one of a few fixed rules: what `tether export` writes.
+
+    x = (obs − obs_mean) / obs_std when a normaliser is given (obs_std already holds any ε), else
+    obs. Each net is an MLP on x: (kernel [in, out], bias [out]) pairs with ReLU between them, and
+    its output is one of the exported outputs, under its name. Rules:
+      argmax:             action = argmax_a nets[score](x)
+      constrained_argmax: action = argmax of nets[score](x) over the actions a with
+                          softmax(nets[behavior](x))_a / max_a' softmax(...)_a' > threshold
+    Names the export checks against the JAX policy: "q_values" equals the algorithm's q_values,
+    and softmax("logits") its action_probs.
+    """
+
+    nets: dict[str, list[tuple[np.ndarray, np.ndarray]]]
+    rule: str
+    score: str
+    behavior: str | None = None
+    threshold: float | None = None
+    obs_mean: np.ndarray | None = None
+    obs_std: np.ndarray | None = None
+
+    def __post_init__(self):
+        assert self.rule in POLICY_RULES, self.rule
+        assert self.score in self.nets and (self.rule == "argmax" or self.behavior in self.nets)
+
+    def with_normalizer(self, mean, std) -> PolicyGraph:
+        return dataclasses.replace(self, obs_mean=np.asarray(mean, np.float32),
+                                   obs_std=np.asarray(std, np.float32))
+
+
 @dataclass(frozen=True)
 class Algorithm:
     """One algorithm file's public face.
@@ -56,6 +91,7 @@ class Algorithm:
     action_probs(state, obs, cfg, spec) -> [B, n] (discrete only): the policy's distribution,
     for exact evaluation on tabular problems and for off-policy evaluation.
     q_values(state, obs, cfg, spec) -> [B, n] (discrete value-based only): the learned Q.
+    policy(state, cfg, spec) -> PolicyGraph: one seed's `act` as plain arrays, for export.
     """
 
     name: str
@@ -67,6 +103,7 @@ class Algorithm:
     action_probs: Callable[[Any, jax.Array, Any, Spec], jax.Array] | None = None
     q_values: Callable[[Any, jax.Array, Any, Spec], jax.Array] | None = None
     summary: str = ""
+    policy: Callable[[Any, Any, Spec], PolicyGraph] | None = None
 
     def make_config(self, overrides: dict | None = None):
         """The config with overrides applied; unknown keys are refused by name."""

@@ -54,4 +54,5 @@ ALGORITHM = Algorithm(
     action_probs=dqn.action_probs,
     q_values=dqn.q_values,
     summary="conservative Q-learning (logsumexp penalty on double DQN)",
+    policy=dqn.policy,
 )

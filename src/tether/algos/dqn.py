@@ -12,8 +12,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from tether.algos.core import Algorithm, Batch, Metrics, Spec, ood_q, take
-from tether.algos.nets import MLP
+from tether.algos.core import Algorithm, Batch, Metrics, PolicyGraph, Spec, ood_q, take
+from tether.algos.nets import MLP, mlp_layers
 
 
 @dataclass(frozen=True)
@@ -101,6 +101,10 @@ def q_values(state: DQNState, obs: jax.Array, cfg: DQNConfig, spec: Spec) -> jax
     return q_net(spec, cfg).apply(state.params, obs)
 
 
+def policy(state: DQNState, cfg: DQNConfig, spec: Spec) -> PolicyGraph:
+    return PolicyGraph({"q_values": mlp_layers(state.params)}, rule="argmax", score="q_values")
+
+
 ALGORITHM = Algorithm(
     name="dqn",
     config=DQNConfig,
@@ -111,4 +115,5 @@ ALGORITHM = Algorithm(
     action_probs=action_probs,
     q_values=q_values,
     summary="naive offline double DQN (no constraint: the lesson's failure case)",
+    policy=policy,
 )

@@ -11,8 +11,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from tether.algos.core import Algorithm, Batch, Metrics, Spec, ood_q, polyak, take
-from tether.algos.nets import MLP, Ensemble
+from tether.algos.core import Algorithm, Batch, Metrics, PolicyGraph, Spec, ood_q, polyak, take
+from tether.algos.nets import MLP, Ensemble, mlp_layers
 
 
 @dataclass(frozen=True)
@@ -108,6 +108,10 @@ def q_values(state: IQLState, obs: jax.Array, cfg: IQLConfig, spec: Spec) -> jax
     return _nets(spec, cfg)[0].apply(state.params["q"], obs).min(axis=0)
 
 
+def policy(state: IQLState, cfg: IQLConfig, spec: Spec) -> PolicyGraph:
+    return PolicyGraph({"logits": mlp_layers(state.params["pi"])}, rule="argmax", score="logits")
+
+
 ALGORITHM = Algorithm(
     name="iql",
     config=IQLConfig,
@@ -118,4 +122,5 @@ ALGORITHM = Algorithm(
     action_probs=action_probs,
     q_values=q_values,
     summary="implicit Q-learning (expectile V, advantage-weighted categorical policy)",
+    policy=policy,
 )

@@ -6,6 +6,7 @@ from collections.abc import Sequence
 
 import flax.linen as nn
 import jax.numpy as jnp
+import numpy as np
 
 
 class MLP(nn.Module):
@@ -41,3 +42,16 @@ class Ensemble(nn.Module):
             axis_size=self.size,
         )
         return stacked(hidden=self.hidden, out=self.out)(x)
+
+
+def mlp_layers(params, member: int | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The (kernel, bias) pairs of an MLP's parameters in order, or of one member of an
+    Ensemble's: the form a PolicyGraph holds."""
+    tree = params["params"]
+    if member is not None:
+        (tree,) = tree.values()  # the single vmapped MLP
+    layers = []
+    for i in range(len(tree)):
+        kernel, bias = np.asarray(tree[f"Dense_{i}"]["kernel"]), np.asarray(tree[f"Dense_{i}"]["bias"])
+        layers.append((kernel, bias) if member is None else (kernel[member], bias[member]))
+    return layers
