@@ -36,13 +36,31 @@ class Exported:
     max_abs_diff: float  # over every output but the action, on CHECK_ROWS random observations
 
 
+def _missing_seed(where, seeds: list[int], seed: int) -> ConfigError:
+    listed = ", ".join(map(str, seeds))
+    return ConfigError(f"{where} has no seed {seed}; its seeds are {listed}")
+
+
+def _refuse_missing_seed(run_dir: Path, seed: int | None) -> None:
+    """A seed the run does not have is refused from its config.json alone, before the networks
+    are built; anything unreadable there is left for Run.load to name."""
+    from tether.train import CONFIG_FILE
+
+    try:
+        settings = json.loads((run_dir / CONFIG_FILE).read_text())["settings"]
+        seeds = [int(settings["seed"]) + i for i in range(int(settings["seeds"]))]
+    except (OSError, ValueError, KeyError, TypeError):
+        return
+    if seed is not None and seed not in seeds:
+        raise _missing_seed(run_dir, seeds, seed)
+
+
 def policy_graph(run, seed: int | None = None) -> tuple[int, PolicyGraph]:
     """(seed, graph) of one seed of `run`: by default its first seed."""
     seeds = run.seeds
     seed = seeds[0] if seed is None else seed
     if seed not in seeds:
-        listed = ", ".join(map(str, seeds))
-        raise ConfigError(f"{run.path or 'the run'} has no seed {seed}; its seeds are {listed}")
+        raise _missing_seed(run.path or "the run", seeds, seed)
     if run.algo.policy is None:
         raise ConfigError(f"{run.algo.name} cannot be exported yet (it defines no policy graph)")
     graph = run.algo.policy(run.seed_state(seeds.index(seed)), run.config, run.spec)
@@ -59,13 +77,14 @@ def export(run, out: str | Path, format: str, seed: int | None = None) -> Export
 
     if format not in FORMATS:
         raise ConfigError(f"unknown export format {format!r}; known: {', '.join(FORMATS)}")
-    if not isinstance(run, Run):
-        run = Run.load(run)
     out = Path(out)
     if out.is_dir():
         raise ConfigError(f"--out {out} is a folder; give a file name")
     if not out.parent.is_dir():
         raise ConfigError(f"--out {out}: folder {out.parent} does not exist")
+    if not isinstance(run, Run):
+        _refuse_missing_seed(Path(run), seed)
+        run = Run.load(run)
     seed, graph = policy_graph(run, seed)
     meta = {
         "format": NPZ_FORMAT,
