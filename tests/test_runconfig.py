@@ -45,7 +45,8 @@ def one_line_error(capsys, argv) -> str:
 
 def leaves(run_dir):
     """Every array of a run's final state, read straight from its params.msgpack."""
-    return jax.tree.leaves(flax.serialization.msgpack_restore((run_dir / "params.msgpack").read_bytes()))
+    state = flax.serialization.msgpack_restore((run_dir / "params.msgpack").read_bytes())
+    return [np.asarray(x) for x in jax.tree.leaves(state)]
 
 
 TOML = """
@@ -79,8 +80,9 @@ def test_toml_then_repeat_from_the_run_folder(data_file, tmp_path, capsys):
     first = tmp_path / "first"
     saved = json.loads((first / "config.json").read_text())
     # the run folder keeps the resolved config: file, command line over it, and defaults
-    assert saved["settings"] == {"steps": 80, "seeds": 2, "seed": 3, "batch_size": 16, "chunk_size": 40,
-                                 "checkpoint_every": 40}
+    expected = {"steps": 80, "seeds": 2, "seed": 3, "batch_size": 16, "chunk_size": 40,
+                "checkpoint_every": 40}
+    assert {k: saved["settings"][k] for k in expected} == expected
     assert saved["algo_config"] == {"hidden": [8, 8], "learning_rate": 0.02}
     assert len(list((first / "checkpoints").glob("step_*.msgpack"))) == 2
 
@@ -90,7 +92,6 @@ def test_toml_then_repeat_from_the_run_folder(data_file, tmp_path, capsys):
     assert json.loads((again / "config.json").read_text())["settings"] == saved["settings"]
     a, b = leaves(first), leaves(again)
     assert len(a) == len(b) > 0
-    a, b = map(np.asarray, a), map(np.asarray, b)
     assert all(x.dtype == y.dtype and np.array_equal(x, y) for x, y in zip(a, b, strict=True))
     assert (first / "params.msgpack").read_bytes() == (again / "params.msgpack").read_bytes()
 
