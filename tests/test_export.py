@@ -25,7 +25,8 @@ from tether.export import export, policy_graph
 from tether.export_loader import Policy
 from tether.train import Run, Settings, train
 
-ALGOS = ["bc", "dqn", "cql", "bcq", "iql"]
+# every discrete algorithm must export; a new one without a policy graph fails here
+ALGOS = [name for name in algos.names() if algos.get(name).action_kind == "discrete"]
 SMALL = {"hidden": (16, 16), "learning_rate": 3e-3}
 TINY = {"steps": 150, "seeds": 2, "batch_size": 32, "chunk_size": 150, "progress": False}
 TOL = {"rtol": 1e-5, "atol": 1e-5}
@@ -52,7 +53,7 @@ def runs(data, tmp_path_factory) -> dict[str, Run]:
     most of this file's time, and their graphs do not depend on training)."""
     runs = {"bcq": train(data, "bcq", {**SMALL, "threshold": 0.6},
                          out=tmp_path_factory.mktemp("runs") / "bcq", **TINY)}
-    for name in ("bc", "dqn", "cql", "iql"):
+    for name in sorted(set(ALGOS) - {"bcq"}):
         algo = algos.get(name)
         cfg, spec = algo.make_config(SMALL), Spec(data.obs_dim, data.action_space)
         states = [algo.init(jax.random.PRNGKey(s), spec, cfg) for s in (0, 1)]  # eager: no compile
@@ -97,9 +98,8 @@ def test_exported_policy_equals_the_jax_policy(runs, algo, fmt, tmp_path):
     assert (result.seed, result.algo, result.step) == (1, algo, 150)
     got = exported_outputs(out, fmt, obs)
     assert set(got) == set(result.outputs)
-    expected_outputs = {"bc": "logits", "iql": "logits", "dqn": "q_values", "cql": "q_values",
-                        "bcq": "q_values"}[algo]
-    assert expected_outputs in got
+    assert ("q_values" in got) == (algo in ("dqn", "cql", "bcq"))  # value-based: the Q it maxes
+    assert ("logits" in got) == (algo in ("bc", "iql"))  # categorical policies: their logits
     assert_matches_jax(run, 1, got, obs)
     # the second seed's policy, not the first's: their outputs differ
     if "q_values" in got:
