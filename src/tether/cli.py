@@ -9,6 +9,7 @@ from pathlib import Path
 import click
 from rich.console import Console
 
+from tether import runconfig
 from tether.errors import TetherError
 
 console = Console()
@@ -262,6 +263,7 @@ def _value(raw: str):
 @click.option("--stop-on-divergence", is_flag=True,
               help="Stop when a seed's divergence alarm fires; keep the last healthy parameters.")
 @click.option("--no-diagnostics", is_flag=True, help="Skip the extrapolation monitors (and the alarm).")
+@runconfig.option
 def train(algo, dataset_path, steps, seeds, seed, out, resume, batch_size, chunk_size,
           checkpoint_every, overrides, stop_on_divergence, no_diagnostics) -> None:
     """Train an algorithm on a dataset into a run folder.
@@ -269,6 +271,9 @@ def train(algo, dataset_path, steps, seeds, seed, out, resume, batch_size, chunk
     After every chunk each seed is measured on a fixed probe of dataset states: Q-values outside
     the value bound, the OOD gap, overestimation against observed returns and how often the policy
     picks actions the data rarely takes there. The divergence alarm's rule is in diagnostics.json.
+
+    Every option can come from --config FILE instead (TOML, or a run's config.json to repeat that
+    run); options given on the command line override the file's.
     """
     if stop_on_divergence and no_diagnostics:
         raise click.UsageError("--stop-on-divergence needs the diagnostics; drop --no-diagnostics")
@@ -277,8 +282,10 @@ def train(algo, dataset_path, steps, seeds, seed, out, resume, batch_size, chunk
     from tether.train import train as run_training
 
     registry.get(algo)  # an unknown name fails before the dataset is read
+    options = {**runconfig.algo_options(algo), **_parse_set(overrides)}
     ds = load(dataset_path)
-    run = run_training(ds, algo, _parse_set(overrides), steps=steps, seeds=seeds, seed=seed,
+    runconfig.check_dataset(ds)
+    run = run_training(ds, algo, options, steps=steps, seeds=seeds, seed=seed,
                        batch_size=batch_size, chunk_size=chunk_size,
                        checkpoint_every=checkpoint_every, out=out, resume=resume,
                        progress=_interactive(), dataset_path=str(Path(dataset_path).resolve())
@@ -347,6 +354,24 @@ def report(run_dirs, out, episodes, env_id) -> None:
         for m in r.missing:
             console.print(f"{r.label}: missing {m}", highlight=False)
     console.print(f"wrote {written[-1]} and {written[-2]}", highlight=False)
+
+
+@cli.command("export")
+@click.argument("run_dir", metavar="RUN", type=click.Path())
+@click.option("--seed", type=int, default=None, help="Which of the run's seeds [default: its first].")
+@click.option("--format", "fmt", required=True, type=click.Choice(["numpy", "onnx"]),
+              help="numpy: one .npz of weights for tether/export_loader.py (NumPy only); "
+                   "onnx: an ONNX graph, checked with onnxruntime.")
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="File to write.")
+def export_(run_dir, seed, fmt, out) -> None:
+    """Write one seed's greedy policy for use without JAX: action and the logits or Q-values
+    it takes the argmax of (observation normalisation included). Checked against the JAX policy
+    on random observations before it is written."""
+    from tether.export import export
+
+    r = export(run_dir, out, fmt, seed=seed)
+    click.echo(f"wrote {out}: {r.algo} seed {r.seed} at step {r.step}, outputs {', '.join(r.outputs)}; "
+               f"matches the JAX policy (largest difference {r.max_abs_diff:.1e})")
 
 
 def _print_table(title: str, columns: list[str], rows: list[list]) -> None:
