@@ -1,0 +1,42 @@
+"""Off-policy evaluation: estimate a policy's value from logged data alone, with intervals, and
+a gate that recommends a policy only when the evidence supports it. Discrete actions only."""
+
+from tether.ope.behavior import Behavior, behavior_of
+from tether.ope.core import (
+    DEFAULT_BOOTSTRAP,
+    DEFAULT_CONFIDENCE,
+    Estimate,
+    FunctionPolicy,
+    OPEError,
+    Policy,
+    RunPolicy,
+    TabularPolicy,
+    behavior_value,
+    effective_sample_size,
+    run_policies,
+)
+from tether.ope.evaluate import METHODS, Evaluation, estimate, evaluate
+from tether.ope.gate import Recommendation, decide, recommend
+
+__all__ = [
+    "DEFAULT_BOOTSTRAP",
+    "DEFAULT_CONFIDENCE",
+    "METHODS",
+    "Behavior",
+    "Estimate",
+    "Evaluation",
+    "FunctionPolicy",
+    "OPEError",
+    "Policy",
+    "Recommendation",
+    "RunPolicy",
+    "TabularPolicy",
+    "behavior_of",
+    "behavior_value",
+    "decide",
+    "effective_sample_size",
+    "estimate",
+    "evaluate",
+    "recommend",
+    "run_policies",
+]

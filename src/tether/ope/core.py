@@ -1,0 +1,261 @@
+"""What every off-policy estimator shares: the policy it evaluates, the Estimate it returns, the
+episodes as padded [episode, step] arrays, and the checks that refuse what cannot be estimated."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from tether.data.dataset import Dataset
+from tether.data.spaces import ActionSpace, Discrete
+from tether.errors import TetherError
+
+DEFAULT_CONFIDENCE = 0.95
+DEFAULT_BOOTSTRAP = 200  # resamples of the episodes behind every percentile interval
+
+
+class OPEError(TetherError):
+    """An evaluation that cannot be run as asked: mismatched spaces, no overlap, bad probabilities."""
+
+
+class Policy(Protocol):
+    """What an estimator needs from the evaluated policy: its action distribution per observation.
+
+    action_space: the space the policy acts in; action_probs(obs [N, d]) -> [N, n] rows summing to 1.
+    Continuous policies (densities) are not supported yet: every estimator here is discrete.
+    """
+
+    action_space: ActionSpace
+
+    def action_probs(self, observations: np.ndarray) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class TabularPolicy:
+    """pi[s, a] over states that the observations encode one-hot (the two-state MDP) or by
+    `state_of(obs) -> int array`."""
+
+    pi: np.ndarray
+    name: str = "tabular"
+    state_of: object = None
+
+    @property
+    def action_space(self) -> Discrete:
+        return Discrete(int(self.pi.shape[1]))
+
+    def action_probs(self, observations: np.ndarray) -> np.ndarray:
+        obs = np.asarray(observations)
+        states = self.state_of(obs) if self.state_of is not None else np.argmax(obs, axis=1)
+        return np.asarray(self.pi, dtype=np.float64)[states]
+
+
+@dataclass(frozen=True)
+class FunctionPolicy:
+    """A policy given as a function obs [N, d] -> probabilities [N, n] (e.g. a scripted expert)."""
+
+    fn: object
+    n_actions: int
+    name: str = "policy"
+
+    @property
+    def action_space(self) -> Discrete:
+        return Discrete(self.n_actions)
+
+    def action_probs(self, observations: np.ndarray) -> np.ndarray:
+        return np.asarray(self.fn(np.asarray(observations, np.float32)), dtype=np.float64)
+
+
+@dataclass
+class RunPolicy:
+    """One seed of a trained run, as tether deploys it: greedy `act` (one-hot probabilities), or
+    with stochastic=True the algorithm's own action_probs (e.g. BC's softmax)."""
+
+    run: object  # tether.train.Run
+    index: int
+    stochastic: bool = False
+
+    @property
+    def action_space(self) -> ActionSpace:
+        return self.run.spec.action_space
+
+    @property
+    def name(self) -> str:
+        where = self.run.path.name if self.run.path is not None else self.run.algo.name
+        return f"{where}/seed{self.run.seeds[self.index]}"
+
+    def action_probs(self, observations: np.ndarray) -> np.ndarray:
+        obs = np.asarray(observations, np.float32)
+        out = []
+        for start in range(0, len(obs), 65_536):  # bounded device memory on 100k-step sets
+            chunk = obs[start:start + 65_536]
+            if self.stochastic:
+                out.append(self.run.action_probs(chunk)[self.index])
+            else:
+                acts = self.run.act(chunk)[self.index].astype(np.int64)
+                out.append(np.eye(self.run.spec.num_actions)[acts])
+        return np.concatenate(out).astype(np.float64)
+
+
+def run_policies(run, stochastic: bool = False) -> list[RunPolicy]:
+    """Every seed's policy of a run."""
+    return [RunPolicy(run, i, stochastic) for i in range(len(run.seeds))]
+
+
+@dataclass
+class Estimate:
+    """An estimator's answer: value and interval, or an explicit refusal.
+
+    value/lower/upper are None exactly when `unsupported` says why the data cannot tell; never NaN.
+    details: the method's own numbers (effective sample size, bootstrap count, the bound used, ...).
+    """
+
+    method: str
+    value: float | None
+    lower: float | None
+    upper: float | None
+    details: dict = field(default_factory=dict)
+    unsupported: str | None = None
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def supported(self) -> bool:
+        return self.unsupported is None
+
+    def to_dict(self) -> dict:
+        return {"method": self.method, "value": self.value, "lower": self.lower, "upper": self.upper,
+                "supported": self.supported, "unsupported": self.unsupported,
+                "warnings": list(self.warnings), "details": _jsonable(self.details)}
+
+    @classmethod
+    def refused(cls, method: str, reason: str, **details) -> Estimate:
+        return cls(method, None, None, None, dict(details), unsupported=reason)
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        return float(x) if np.isfinite(x) else str(float(x))
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    return x
+
+
+def dataset_gamma(dataset: Dataset, gamma: float | None) -> float:
+    g = dataset.metadata.get("gamma") if gamma is None else gamma
+    if g is None:
+        raise OPEError(f"{dataset.origin} has no gamma in its metadata; pass gamma (--gamma)")
+    if not isinstance(g, (int, float)) or not 0.0 < float(g) <= 1.0:
+        raise OPEError(f"gamma must be a number in (0, 1], got {g!r} for {dataset.origin}")
+    return float(g)
+
+
+def check_policy(policy: Policy, dataset: Dataset) -> None:
+    """Refuse a policy whose action space differs from the dataset's, or continuous actions."""
+    if not dataset.discrete:
+        raise OPEError(f"off-policy evaluation supports discrete actions only for now; {dataset.origin} "
+                       "has continuous actions")
+    space = getattr(policy, "action_space", None)
+    if space != dataset.action_space:
+        have = space.to_dict() if hasattr(space, "to_dict") else space
+        raise OPEError(f"the policy's action space {have} differs from the dataset's "
+                       f"{dataset.action_space.to_dict()} in {dataset.origin}")
+
+
+def policy_probs(policy: Policy, observations: np.ndarray, where: str) -> np.ndarray:
+    """The policy's probabilities at observations, checked: finite, non-negative, rows sum to 1."""
+    p = np.asarray(policy.action_probs(observations), dtype=np.float64)
+    n = int(policy.action_space.n)
+    if p.shape != (len(observations), n):
+        raise OPEError(f"the policy returned probabilities of shape {p.shape} for {len(observations)} "
+                       f"observations of {where}; expected ({len(observations)}, {n})")
+    bad = ~np.isfinite(p).all(axis=1) | (p < 0).any(axis=1) | (np.abs(p.sum(axis=1) - 1) > 1e-4)
+    if bad.any():
+        r = int(np.flatnonzero(bad)[0])
+        raise OPEError(f"the policy's probabilities are not a distribution at {int(bad.sum())} rows of "
+                       f"{where} (first at row {r}: {p[r].tolist()})")
+    return p
+
+
+@dataclass(frozen=True)
+class Episodes:
+    """The dataset's steps as [episode, step] arrays padded after each episode's end.
+
+    After the end the reward is 0 and the weight keeps its last value: an ended episode stays in
+    the weighted estimators' normalisers, as if it sat in an absorbing state.
+    """
+
+    rewards: np.ndarray  # [E, T] float64, 0 after the end
+    mask: np.ndarray  # [E, T] bool, True on real steps
+    rows: np.ndarray  # [E, T] int64 row of each step (0 after the end; use with mask)
+    discount: np.ndarray  # [T] γ^t
+    returns: np.ndarray  # [E] discounted return of each episode
+
+    @property
+    def num_episodes(self) -> int:
+        return int(self.rewards.shape[0])
+
+    def pad(self, per_row: np.ndarray, fill: float = 0.0) -> np.ndarray:
+        out = np.asarray(per_row, dtype=np.float64)[self.rows]
+        return np.where(self.mask, out, fill)
+
+    def cumulative(self, ratios_per_row: np.ndarray) -> np.ndarray:
+        """w[e, t] = Π_{k ≤ t} ρ[e, k], carried unchanged after the end."""
+        rho = np.where(self.mask, np.asarray(ratios_per_row, np.float64)[self.rows], 1.0)
+        return np.cumprod(rho, axis=1)
+
+
+def episodes_of(dataset: Dataset, gamma: float) -> Episodes:
+    lengths = dataset.episode_lengths
+    t = int(lengths.max())
+    steps = np.arange(t)
+    mask = steps[None, :] < lengths[:, None]
+    rows = np.where(mask, dataset.episode_starts[:, None] + steps[None, :], 0)
+    rewards = np.where(mask, dataset.rewards.astype(np.float64)[rows], 0.0)
+    discount = gamma ** steps.astype(np.float64)
+    return Episodes(rewards, mask, rows, discount, rewards @ discount)
+
+
+def behavior_value(dataset: Dataset, gamma: float | None = None, *, bootstrap: int = DEFAULT_BOOTSTRAP,
+                   confidence: float = DEFAULT_CONFIDENCE, seed: int = 0) -> Estimate:
+    """The behaviour's own value: the mean discounted return of the logged episodes, on-policy."""
+    g = dataset_gamma(dataset, gamma)
+    returns = episodes_of(dataset, g).returns
+    counts = resample_counts(len(returns), bootstrap, seed)
+    lo, hi = percentile_interval(counts @ returns / len(returns), confidence)
+    return Estimate("behavior", float(returns.mean()), lo, hi,
+                    {"episodes": len(returns), "bootstrap": bootstrap, "confidence": confidence,
+                     "undiscounted_return": float(dataset.episode_returns.mean()), "gamma": g})
+
+
+# ---------------------------------------------------------------------- bootstrap over episodes
+
+
+def resample_counts(num_episodes: int, bootstrap: int, seed: int) -> np.ndarray:
+    """[bootstrap, E] how often each episode appears in each resample (multinomial, seeded)."""
+    rng = np.random.default_rng(seed)
+    return rng.multinomial(num_episodes, np.full(num_episodes, 1.0 / num_episodes),
+                           size=bootstrap).astype(np.float64)
+
+
+def percentile_interval(samples: np.ndarray, confidence: float) -> tuple[float | None, float | None]:
+    """The percentile bootstrap interval; None when every resample was undefined."""
+    s = np.asarray(samples, np.float64)
+    s = s[np.isfinite(s)]
+    if len(s) == 0:
+        return None, None
+    alpha = 1.0 - confidence
+    return float(np.quantile(s, alpha / 2)), float(np.quantile(s, 1 - alpha / 2))
+
+
+def effective_sample_size(weights: np.ndarray) -> float:
+    """(Σ w)² / Σ w² (Kong 1992): how many on-policy episodes the weights are worth."""
+    w = np.asarray(weights, np.float64)
+    sq = float(np.sum(w * w))
+    return float(np.sum(w) ** 2 / sq) if sq > 0 else 0.0

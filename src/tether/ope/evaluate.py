@@ -1,0 +1,150 @@
+"""Every estimator for every policy on one dataset: what `tether ope` prints and writes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from tether.data.dataset import Dataset
+from tether.ope import dr, fqe, importance, model
+from tether.ope.behavior import Behavior, behavior_of, tabular_states
+from tether.ope.core import (
+    DEFAULT_BOOTSTRAP,
+    DEFAULT_CONFIDENCE,
+    Estimate,
+    OPEError,
+    Policy,
+    behavior_value,
+    check_policy,
+    dataset_gamma,
+)
+from tether.ope.inputs import prepare
+
+METHODS = ("is", "pdis", "wis", "cwpdis", "fqe", "dr", "wdr", "model")
+DESCRIPTIONS = {**importance.NAMES, **dr.NAMES, "fqe": "fitted Q evaluation",
+                "model": "count-based tabular model, exact linear solve"}
+NEEDS_FQE = ("fqe", "dr", "wdr")
+
+
+def parse_methods(text: str | list[str] | tuple[str, ...]) -> list[str]:
+    items = [m.strip().lower() for m in (text.split(",") if isinstance(text, str) else text) if m.strip()]
+    if items == ["all"] or not items:
+        return list(METHODS)
+    unknown = [m for m in items if m not in METHODS]
+    if unknown:
+        raise OPEError(f"unknown OPE method {', '.join(unknown)}; known: all, {', '.join(METHODS)}")
+    return items
+
+
+@dataclass
+class PolicyResult:
+    name: str
+    estimates: dict[str, Estimate]
+    overlap: dict
+
+    def to_dict(self) -> dict:
+        return {"policy": self.name, "overlap": self.overlap,
+                "estimates": {m: e.to_dict() for m, e in self.estimates.items()}}
+
+
+@dataclass
+class Evaluation:
+    dataset: str
+    gamma: float
+    behavior: Estimate  # the behaviour's own discounted return, on-policy
+    behavior_model: str  # where π_b came from, in words
+    policies: list[PolicyResult]
+    settings: dict = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return {"dataset": self.dataset, "gamma": self.gamma, "behavior": self.behavior.to_dict(),
+                "behavior_model": self.behavior_model, "settings": self.settings,
+                "warnings": self.warnings, "policies": [p.to_dict() for p in self.policies]}
+
+
+def evaluate(policies: list[Policy], dataset: Dataset, methods="all", *, names: list[str] | None = None,
+             gamma: float | None = None, behavior: str | Behavior = "auto",
+             bootstrap: int = DEFAULT_BOOTSTRAP, confidence: float = DEFAULT_CONFIDENCE, seed: int = 0,
+             fqe_steps: int = 20_000, fqe_bootstrap: int = 0, fqe_config: dict | None = None) -> Evaluation:
+    """Each method's Estimate for each policy; the behaviour model and FQE are fitted once."""
+    methods = parse_methods(methods)
+    for p in policies:
+        check_policy(p, dataset)
+    g = dataset_gamma(dataset, gamma)
+    names = names or [getattr(p, "name", f"policy {i}") for i, p in enumerate(policies)]
+    tab = tabular_states(dataset)
+    b = behavior
+    if not isinstance(b, Behavior):
+        b = behavior_of(dataset, b, seed=seed, tab=tab, support=True)
+    fitted = None
+    if any(m in NEEDS_FQE for m in methods):
+        fitted = fqe.fit(policies, dataset, gamma=g, steps=fqe_steps, bootstrap=fqe_bootstrap, seed=seed,
+                         config=fqe_config)
+    results = []
+    for i, p in enumerate(policies):
+        inp = prepare(p, dataset, gamma=g, behavior=b, seed=seed)
+        out: dict[str, Estimate] = {}
+        for m in methods:
+            if m in importance.VALUES:
+                out[m] = importance.from_inputs(m, inp, bootstrap=bootstrap, confidence=confidence, seed=seed)
+            elif m == "fqe":
+                est = fqe.estimate_from_fit(fitted, i, confidence)
+                problem = inp.support_problem()
+                if problem:
+                    est = Estimate("fqe", None, None, None,
+                                   {**est.details, "unsupported_value": est.value}, unsupported=problem)
+                out[m] = est
+            elif m in dr.VALUES:
+                out[m] = dr.from_inputs(m, inp, fitted.q[i][0], bootstrap=bootstrap, confidence=confidence,
+                                        seed=seed, model_details={"steps": fitted.steps,
+                                                                  "value": float(fitted.values(i)[0])})
+            elif m == "model":
+                if tab is None:
+                    out[m] = Estimate.refused("model", "not tabular data: the observations take too many "
+                                              "distinct values for a count-based model")
+                else:
+                    out[m] = model.estimate(p, dataset, gamma=g, bootstrap=bootstrap,
+                                            confidence=confidence, seed=seed)
+        results.append(PolicyResult(names[i], out, inp.overlap))
+    return Evaluation(
+        dataset=dataset.origin, gamma=g,
+        behavior=behavior_value(dataset, g, bootstrap=bootstrap, confidence=confidence, seed=seed),
+        behavior_model=b.describe(), policies=results,
+        settings={"methods": methods, "bootstrap": bootstrap, "confidence": confidence, "seed": seed,
+                  "fqe_steps": fqe_steps, "fqe_bootstrap": fqe_bootstrap,
+                  "fqe_config": None if fitted is None else {"hidden": list(fitted.config.hidden),
+                                                             "learning_rate": fitted.config.learning_rate,
+                                                             "target_update_period": fitted.config.target_update_period}},
+        warnings=list(b.warnings),
+    )
+
+
+def estimate(policy: Policy, dataset: Dataset, method: str = "wdr", **kwargs) -> Estimate:
+    """One method's estimate of one policy (see evaluate for the options)."""
+    (m,) = parse_methods([method])
+    return evaluate([policy], dataset, [m], **kwargs).policies[0].estimates[m]
+
+
+def _fmt(x: float | None) -> str:
+    return "—" if x is None else f"{x:.4g}"
+
+
+def rows(ev: Evaluation) -> list[list[str]]:
+    """Table rows: policy, method, value, interval, ESS, note."""
+    out = []
+    for p in ev.policies:
+        for m, e in p.estimates.items():
+            if e.supported:
+                interval = "—" if e.lower is None else f"[{_fmt(e.lower)}, {_fmt(e.upper)}]"
+                ess = e.details.get("ess")
+                note = "; ".join(e.warnings)
+                out.append([p.name, m, _fmt(e.value), interval, "—" if ess is None else f"{ess:.1f}", note])
+            else:
+                out.append([p.name, m, "unsupported", "—", "—", e.unsupported])
+    return out
+
+
+def observed(ev: Evaluation) -> str:
+    b = ev.behavior
+    return (f"behaviour's observed discounted return (γ = {ev.gamma:g}): {b.value:.4g} "
+            f"[{_fmt(b.lower)}, {_fmt(b.upper)}] over {b.details['episodes']} episodes")
