@@ -39,7 +39,7 @@ class FQEConfig:  # Le et al. 2019, Alg. 3, with a periodically copied target ne
     gamma: float = 0.99  # discount γ
     learning_rate: float = 1e-3  # Adam step size
     hidden: tuple[int, ...] = (256, 256)
-    target_update_period: int = 250  # updates per FQE iteration: Q_target ← Q every this many
+    target_update_period: int = 50  # updates per FQE iteration: Q_target ← Q every this many
 
 
 class FQEState(NamedTuple):

@@ -1,0 +1,178 @@
+"""Exactness of the estimators where the truth is a linear solve: the lesson's two-state MDP and
+seeded random MDPs (unbiasedness over many datasets, convergence with more data, coverage)."""
+
+import numpy as np
+import pytest
+
+from tether.envs import tabular
+from tether.envs import two_state as ts
+from tether.ope import TabularPolicy, behavior_value, effective_sample_size, estimate
+from tether.ope import dr, fqe, importance, model
+from tether.ope.inputs import prepare
+
+CONSERVATIVE = np.array([[1.0, 0.0], [1.0, 0.0]])  # a1 everywhere: only what the data shows
+NAIVE = np.array([[1.0, 0.0], [0.0, 1.0]])  # the greedy policy of naive Q-iteration: a2 at s2
+SMALL_FQE = {"hidden": (32, 32)}
+
+
+@pytest.fixture(scope="module")
+def two_state_data():
+    return ts.dataset(100, 0)
+
+
+def test_naive_q_iteration_gives_the_naive_policy(two_state_data):
+    d = two_state_data
+    s, s_next = np.argmax(d.observations, 1), np.argmax(d.next_observations, 1)
+    q_init = np.zeros((2, 2))
+    q_init[ts.S2, ts.A2] = 5.0
+    q, _ = tabular.offline_q_iteration(s, d.actions, d.rewards.astype(float), s_next, d.terminals,
+                                       q_init, ts.GAMMA)
+    assert np.array_equal(tabular.greedy(q), NAIVE)
+
+
+def test_two_state_conservative_is_exact(two_state_data):
+    pol = TabularPolicy(CONSERVATIVE)
+    inp = prepare(pol, two_state_data)
+    assert inp.behavior.source == "counts"  # no behavior_probs logged: counts on tabular data
+    # every episode the policy could produce returns exactly γ: the weighted estimators are exact
+    for m in ("wis", "cwpdis"):
+        e = importance.from_inputs(m, inp)
+        assert e.value == pytest.approx(0.9, abs=1e-12) and e.lower == pytest.approx(0.9, abs=1e-12)
+    e = model.estimate(pol, two_state_data)
+    assert e.value == pytest.approx(0.9, abs=1e-12)
+    # trajectory IS: the share of episodes starting with a1, over the counted p(a1 | s1)
+    n_a1 = int((two_state_data.actions[two_state_data.episode_starts] == ts.A1).sum())
+    at_s1 = np.argmax(two_state_data.observations, 1) == ts.S1
+    p_a1 = int((two_state_data.actions[at_s1] == ts.A1).sum()) / int(at_s1.sum())
+    assert importance.from_inputs("is", inp).value == pytest.approx(0.9 * n_a1 / 100 / p_a1)
+
+
+def test_behavior_on_its_own_data_is_the_observed_return(two_state_data):
+    pol = TabularPolicy(ts.BEHAVIOR)
+    inp = prepare(pol, two_state_data, behavior="counts")
+    observed = behavior_value(two_state_data).value
+    assert importance.from_inputs("wis", inp).value == pytest.approx(observed, rel=1e-2)
+    # the count model's value is the behaviour's exact value in the estimated MDP, near the truth
+    truth = tabular.policy_evaluation(ts.mdp(), ts.BEHAVIOR)[ts.S1]
+    assert model.estimate(pol, two_state_data).value == pytest.approx(truth, abs=0.02)
+
+
+def test_two_state_naive_is_unsupported_or_far_below(two_state_data):
+    pol = TabularPolicy(NAIVE)
+    inp = prepare(pol, two_state_data)
+    assert inp.overlap["unsupported_mass"] == pytest.approx(100 / 229)
+    behavior = behavior_value(two_state_data).value
+    for m in ("is", "wis"):
+        e = importance.from_inputs(m, inp)
+        assert not e.supported and "no overlap" in e.unsupported and e.value is None
+    for m in ("pdis", "cwpdis"):  # the reward at s2 is never reached with weight: 0, far below
+        e = importance.from_inputs(m, inp)
+        assert e.value == 0.0 and e.value < behavior - 0.8
+        assert any("never took" in w for w in e.warnings)
+    m = model.estimate(pol, two_state_data)
+    assert not m.supported and "[0.0, 1.0], action 1" in m.unsupported
+    q = np.zeros((two_state_data.num_steps, 2))
+    assert not dr.from_inputs("wdr", inp, q).supported
+
+
+def test_fqe_on_the_engine_matches_the_count_model(two_state_data):
+    pols = [TabularPolicy(CONSERVATIVE), TabularPolicy(ts.BEHAVIOR)]
+    fitted = fqe.fit(pols, two_state_data, steps=3000, bootstrap=2, config=SMALL_FQE, batch_size=64)
+    for i, p in enumerate(pols):
+        v = fitted.values(i)
+        assert v.shape == (3,)
+        assert v[0] == pytest.approx(model.estimate(p, two_state_data).value, abs=5e-3)
+    est = fqe.estimate_from_fit(fitted, 0)
+    assert est.lower is not None and est.lower <= est.upper
+    assert {"q_data", "q_ood", "td_error", "loss"} <= set(fitted.metrics[0][0])
+
+
+def test_dr_with_exact_model_is_exact_and_with_zero_model_is_pdis(mdp_case):
+    (data,) = mdp_case.sample(mdp_case.mdp, mdp_case.behavior, 1, 300, seed=5)
+    inp = prepare(mdp_case.policy, data, behavior="logged")
+    # a zero model leaves per-decision IS
+    zero = np.zeros((data.num_steps, 2))
+    assert dr.dr_values(inp, zero, np.ones((1, 300)))[0] == pytest.approx(
+        importance.pdis_values(inp, np.ones((1, 300)))[0])
+    # the true Q makes every correction a zero-mean term: DR's spread is far below PDIS's
+    v = tabular.policy_evaluation(mdp_case.mdp, mdp_case.target)
+    q_true = tabular.q_from_v(mdp_case.mdp, v)[np.argmax(data.observations, 1)]
+    c = np.random.default_rng(0).multinomial(300, np.full(300, 1 / 300), size=200).astype(float)
+    assert np.std(dr.dr_values(inp, q_true, c)) < 0.8 * np.std(importance.pdis_values(inp, c))
+    assert dr.wdr_values(inp, q_true, np.ones((1, 300)))[0] == pytest.approx(mdp_case.truth, abs=0.12)
+
+
+def test_is_and_pdis_are_unbiased(mdp_case):
+    datasets = mdp_case.sample(mdp_case.mdp, mdp_case.behavior, 300, 40, seed=1)
+    values = {"is": [], "pdis": []}
+    for d in datasets:
+        inp = prepare(mdp_case.policy, d, behavior="logged")
+        for m in values:
+            values[m].append(importance.from_inputs(m, inp, bootstrap=0).value)
+    for m, v in values.items():
+        v = np.asarray(v)
+        se = v.std() / np.sqrt(len(v))
+        assert se < 0.05  # the test has power: a bias of 0.15 would fail it
+        assert abs(v.mean() - mdp_case.truth) < 3.5 * se, (m, v.mean(), mdp_case.truth, se)
+
+
+def test_weighted_and_model_estimators_converge(mdp_case):
+    small = mdp_case.sample(mdp_case.mdp, mdp_case.behavior, 20, 30, seed=2)
+    large = mdp_case.sample(mdp_case.mdp, mdp_case.behavior, 4, 3000, seed=3)
+
+    def errors(datasets, method):
+        out = []
+        for d in datasets:
+            if method == "model":
+                v = model.estimate(mdp_case.policy, d, bootstrap=0).value
+                if v is None:  # a small dataset that misses a pair the policy takes: refused
+                    continue
+            else:
+                v = importance.from_inputs(method, prepare(mdp_case.policy, d, behavior="logged"),
+                                           bootstrap=0).value
+            out.append(abs(v - mdp_case.truth))
+        assert len(out) >= 0.75 * len(datasets)
+        return float(np.sqrt(np.mean(np.square(out))))
+
+    for m in ("wis", "cwpdis", "model"):
+        big, few = errors(large, m), errors(small, m)
+        assert big < 0.4 * few and big < 0.05, (m, big, few)
+
+
+def test_bootstrap_intervals_cover_near_nominal(mdp_case):
+    datasets = mdp_case.sample(mdp_case.mdp, mdp_case.behavior, 80, 200, seed=4)
+    hits = {"pdis": 0, "wis": 0, "cwpdis": 0}
+    hcope_valid = 0
+    for d in datasets:
+        inp = prepare(mdp_case.policy, d, behavior="logged")
+        for m in hits:
+            e = importance.from_inputs(m, inp, bootstrap=200, seed=1)
+            hits[m] += e.lower <= mdp_case.truth <= e.upper
+        h = importance.hcope_lower_bound(inp, 0.05)
+        hcope_valid += h["lower"] <= mdp_case.truth
+    for m, n in hits.items():
+        assert 0.85 <= n / len(datasets) <= 1.0, (m, n)
+    assert hcope_valid == len(datasets)  # a 95% bound that held in every dataset
+
+
+def test_hcope_bound_is_below_the_estimate_and_informative(mdp_case):
+    (d,) = mdp_case.sample(mdp_case.mdp, mdp_case.behavior, 1, 3000, seed=6)
+    inp = prepare(mdp_case.policy, d, behavior="logged")
+    h = importance.hcope_lower_bound(inp, 0.05)
+    lo, hi = importance.return_range(inp)
+    assert lo < h["lower"] < importance.from_inputs("is", inp, bootstrap=0).value
+    assert h["lower"] > lo + 0.2 * (mdp_case.truth - lo)  # not the trivial bound
+
+
+def test_effective_sample_size():
+    assert effective_sample_size(np.ones(10)) == pytest.approx(10)
+    assert effective_sample_size(np.array([1.0, 0, 0, 0])) == pytest.approx(1)
+    assert effective_sample_size(np.zeros(3)) == 0.0
+
+
+def test_estimate_entry_point_and_json(two_state_data):
+    e = estimate(TabularPolicy(CONSERVATIVE), two_state_data, "model")
+    d = e.to_dict()
+    assert d["supported"] and d["value"] == pytest.approx(0.9)
+    e = estimate(TabularPolicy(NAIVE), two_state_data, "wis")
+    assert e.to_dict()["value"] is None and e.to_dict()["unsupported"]
