@@ -206,6 +206,101 @@ def evaluate(run_dir, env_id, episodes, seed, json_path) -> None:
         atomic_write(Path(json_path), json.dumps(result.to_dict(), indent=2).encode())
 
 
+# ---------------------------------------------------------------------- off-policy evaluation
+
+
+def _ope_options(f):
+    """Options shared by `ope` and `recommend`."""
+    for opt in reversed([
+        click.option("--dataset", "dataset_path", required=True, type=click.Path(),
+                     help="Dataset file, or a benchmark name (see `tether dataset list`)."),
+        click.option("--behavior", default="auto", show_default=True,
+                     type=click.Choice(["auto", "logged", "counts", "bc"]),
+                     help="Behaviour probabilities: logged, else counts (tabular data), else fitted BC."),
+        click.option("--bootstrap", default=200, show_default=True, type=click.IntRange(0),
+                     help="Resamples of the episodes behind each percentile interval."),
+        click.option("--confidence", default=0.95, show_default=True, type=click.FloatRange(0.5, 0.999)),
+        click.option("--fqe-steps", default=20_000, show_default=True, type=click.IntRange(1),
+                     help="FQE updates (FQE is the model of dr and wdr)."),
+        click.option("--fqe-bootstrap", default=0, show_default=True, type=click.IntRange(0),
+                     help="FQE refits on resampled episodes, for FQE's own interval."),
+        click.option("--gamma", type=click.FloatRange(0.0, 1.0, min_open=True), default=None,
+                     help="Discount [default: the dataset's metadata gamma]."),
+        click.option("--stochastic", is_flag=True,
+                     help="Evaluate each run's action probabilities instead of its greedy policy."),
+        click.option("--seed", default=0, show_default=True, type=int),
+        click.option("--env", "env_id", default=None,
+                     help="Also roll the policies out in this environment: true values, rank "
+                          "correlation, regret@k."),
+        click.option("--episodes", default=20, show_default=True, type=click.IntRange(1),
+                     help="Rollouts per policy with --env."),
+        click.option("--json", "json_path", type=click.Path(dir_okay=False),
+                     help="Also write the results as JSON here; '-' prints only JSON."),
+    ]):
+        f = opt(f)
+    return f
+
+
+def _ope_settings(kw: dict) -> dict:
+    return {"behavior": kw["behavior"], "bootstrap": kw["bootstrap"], "confidence": kw["confidence"],
+            "fqe_steps": kw["fqe_steps"], "fqe_bootstrap": kw["fqe_bootstrap"], "gamma": kw["gamma"],
+            "seed": kw["seed"], "stochastic": kw["stochastic"], "env_id": kw["env_id"],
+            "episodes": kw["episodes"]}
+
+
+def _emit_json(json_path: str | None, payload: dict) -> bool:
+    """Write JSON where asked; True when it went to stdout (and the tables should not)."""
+    if not json_path:
+        return False
+    text = json.dumps(payload, indent=2)
+    if json_path == "-":
+        click.echo(text)
+        return True
+    from tether.atomic import atomic_write
+
+    atomic_write(Path(json_path), text.encode())
+    return False
+
+
+@cli.command()
+@click.argument("run_dirs", metavar="RUN [RUN ...]", nargs=-1, required=True, type=click.Path())
+@click.option("--method", default="all", show_default=True,
+              help="all, or a comma list of is, pdis, wis, cwpdis, fqe, dr, wdr, model.")
+@_ope_options
+def ope(run_dirs, method, dataset_path, json_path, **kw) -> None:
+    """Estimate every seed's policy of each RUN from the dataset alone, with intervals."""
+    from tether import load
+    from tether.ope.commands import ope_tables, run_ope
+
+    ev, sel = run_ope(run_dirs, load(dataset_path), methods=method, **_ope_settings(kw))
+    if not _emit_json(json_path, {**ev.to_dict(), "selection": sel}):
+        out = console if console.is_terminal else Console(width=160)
+        for item in ope_tables(ev, sel):
+            out.print(item)
+
+
+@cli.command()
+@click.argument("run_dirs", metavar="RUN [RUN ...]", nargs=-1, required=True, type=click.Path())
+@click.option("--method", default="wdr", show_default=True,
+              help="The estimator whose lower bound decides: is, pdis, wis, cwpdis, fqe, dr, wdr, model.")
+@click.option("--bound", default="bootstrap", show_default=True, type=click.Choice(["bootstrap", "hcope"]),
+              help="hcope: the high-confidence IS bound (with --method is).")
+@click.option("--margin", default=0.0, show_default=True, type=float,
+              help="How far above the behaviour's value the lower bound must be.")
+@_ope_options
+def recommend(run_dirs, method, bound, margin, dataset_path, json_path, **kw) -> None:
+    """Deployment gate: recommend the policy whose lower bound beats the behaviour, or none."""
+    from tether import load
+    from tether.ope.commands import recommend_lines, run_recommend
+
+    rec = run_recommend(run_dirs, load(dataset_path), method=method, bound=bound, margin=margin,
+                        **_ope_settings(kw))
+    if not _emit_json(json_path, rec.to_dict()):
+        out = console if console.is_terminal else Console(width=160)
+        for item in recommend_lines(rec):
+            out.print(item)
+
+
 def _print_table(title: str, columns: list[str], rows: list[list]) -> None:
     from rich.table import Table
 

@@ -6,8 +6,16 @@ import pytest
 
 from tether.envs import tabular
 from tether.envs import two_state as ts
-from tether.ope import TabularPolicy, behavior_value, effective_sample_size, estimate
-from tether.ope import dr, fqe, importance, model
+from tether.ope import (
+    TabularPolicy,
+    behavior_value,
+    dr,
+    effective_sample_size,
+    estimate,
+    fqe,
+    importance,
+    model,
+)
 from tether.ope.inputs import prepare
 
 CONSERVATIVE = np.array([[1.0, 0.0], [1.0, 0.0]])  # a1 everywhere: only what the data shows

@@ -98,8 +98,18 @@ class RunPolicy:
         return np.concatenate(out).astype(np.float64)
 
 
-def run_policies(run, stochastic: bool = False) -> list[RunPolicy]:
-    """Every seed's policy of a run."""
+def run_policies(run, stochastic: bool = False, dataset: Dataset | None = None) -> list[RunPolicy]:
+    """Every seed's policy of a run; with a dataset, refuse a run trained on other spaces."""
+    if dataset is not None:
+        where = run.path if run.path is not None else run.algo.name
+        if run.spec.obs_dim != dataset.obs_dim:
+            raise OPEError(f"run {where} takes observations of {run.spec.obs_dim} values but "
+                           f"{dataset.origin} has {dataset.obs_dim}")
+        if run.spec.action_space != dataset.action_space:
+            raise OPEError(f"run {where} acts in {run.spec.action_space.to_dict()} but {dataset.origin} "
+                           f"logs actions in {dataset.action_space.to_dict()}")
+        if stochastic and run.algo.action_probs is None:
+            raise OPEError(f"run {where} ({run.algo.name}) has no action probabilities; drop --stochastic")
     return [RunPolicy(run, i, stochastic) for i in range(len(run.seeds))]
 
 

@@ -122,6 +122,9 @@ def evaluate(policies: list[Policy], dataset: Dataset, methods="all", *, names: 
 def estimate(policy: Policy, dataset: Dataset, method: str = "wdr", **kwargs) -> Estimate:
     """One method's estimate of one policy (see evaluate for the options)."""
     (m,) = parse_methods([method])
+    if m == "model":  # asked for by name, non-tabular data is an error rather than a table entry
+        keep = {k: v for k, v in kwargs.items() if k in ("gamma", "bootstrap", "confidence", "seed")}
+        return model.estimate(policy, dataset, **keep)
     return evaluate([policy], dataset, [m], **kwargs).policies[0].estimates[m]
 
 

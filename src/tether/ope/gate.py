@@ -88,7 +88,7 @@ def decide(ev: Evaluation, *, method: str = "wdr", bound: str = "bootstrap", mar
         reason = (f"Deploy {best['policy']}: {how} is {best['lower']:.4g}, {best['excess']:.4g} above "
                   f"the behaviour's observed value {base:.4g} (estimate {best['value']:.4g}, interval "
                   f"[{best['lower']:.4g}, {best['upper']:.4g}])"
-                  + (f"; {others} other candidate(s) also passed with smaller margins." if others else "."))
+                  + (f"; {others} other candidate(s) also passed, none by more." if others else "."))
         return Recommendation(best["policy"], reason, method, bound, conf, base, margin, cands, ev)
     supported = [c for c in cands if c["supported"] and c["lower"] is not None and "excess" in c]
     if supported:
