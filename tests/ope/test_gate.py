@@ -153,3 +153,18 @@ def test_box_space_policy_against_discrete_data(data):
 
     with pytest.raises(OPEError, match="action space"):
         evaluate([BoxPolicy()], data, ["wis"])
+
+
+def test_overflowing_weights_are_unsupported_not_nan():
+    # 400 steps with ratio 10 each: the product is 1e400, beyond float64
+    n = 400
+    obs = np.zeros((n, 1), np.float32)
+    term = np.zeros(n, bool)
+    term[-1] = True
+    ds = Dataset.from_transitions(obs, np.zeros(n, np.int64), np.ones(n), obs, term, np.zeros(n, bool),
+                                  Discrete(2), behavior_probs=np.full(n, 0.1), metadata={"gamma": 0.99})
+    always0 = FunctionPolicy(lambda o: np.tile([1.0, 0.0], (len(o), 1)), 2)
+    ev = evaluate([always0], ds, ["is", "pdis", "wis", "cwpdis"], behavior="logged", bootstrap=10)
+    for m, e in ev.policies[0].estimates.items():
+        assert not e.supported and "overflow" in e.unsupported, m
+        assert "NaN" not in str(e.to_dict()) and "nan" not in str(e.to_dict())

@@ -218,7 +218,8 @@ class Episodes:
     def cumulative(self, ratios_per_row: np.ndarray) -> np.ndarray:
         """w[e, t] = Π_{k ≤ t} ρ[e, k], carried unchanged after the end."""
         rho = np.where(self.mask, np.asarray(ratios_per_row, np.float64)[self.rows], 1.0)
-        return np.cumprod(rho, axis=1)
+        with np.errstate(over="ignore", invalid="ignore"):
+            return np.cumprod(rho, axis=1)  # overflow is reported by Inputs.overflow, not hidden
 
 
 def episodes_of(dataset: Dataset, gamma: float) -> Episodes:
@@ -264,8 +265,13 @@ def percentile_interval(samples: np.ndarray, confidence: float) -> tuple[float |
     return float(np.quantile(s, alpha / 2)), float(np.quantile(s, 1 - alpha / 2))
 
 
-def effective_sample_size(weights: np.ndarray) -> float:
+def effective_sample_size(weights: np.ndarray) -> float | None:
     """(Σ w)² / Σ w² (Kong 1992): how many on-policy episodes the weights are worth."""
     w = np.asarray(weights, np.float64)
-    sq = float(np.sum(w * w))
+    if not np.isfinite(w).all():
+        return None  # overflowed weights: reported as unsupported by the estimators
+    with np.errstate(over="ignore"):
+        sq = float(np.sum(w * w))
+    if not np.isfinite(sq):
+        return None
     return float(np.sum(w) ** 2 / sq) if sq > 0 else 0.0

@@ -67,8 +67,9 @@ def from_inputs(method: str, inp: Inputs, q: np.ndarray, *, bootstrap: int = DEF
                "bootstrap": bootstrap, "confidence": confidence,
                "interval": f"percentile bootstrap over episodes, {bootstrap} resamples, model fixed",
                "overlap": inp.overlap}
-    problem = inp.support_problem()
+    problem = inp.support_problem() or inp.overflow()
     if problem:
+        details["ess"] = None
         return Estimate(method, None, None, None, details, unsupported=problem,
                         warnings=inp.behavior.warnings)
     if method == "wdr" and not (inp.weights[:, 0] > 0).any():

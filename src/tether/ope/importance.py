@@ -73,13 +73,16 @@ def from_inputs(method: str, inp: Inputs, *, bootstrap: int = DEFAULT_BOOTSTRAP,
         "ess_first_step": effective_sample_size(first),
         "episodes": e,
         "nonzero_weight_episodes": int((w > 0).sum()),
-        "max_weight": float(w.max()),
+        "max_weight": float(w.max()) if np.isfinite(w).all() else None,
         "bootstrap": bootstrap,
         "confidence": confidence,
         "interval": f"percentile bootstrap over episodes, {bootstrap} resamples",
         "overlap": inp.overlap,
     }
     warnings = inp.warnings()
+    if inp.overflow():
+        details.update(ess=None, ess_first_step=None, max_weight=None)
+        return Estimate(method, None, None, None, details, warnings=warnings, unsupported=inp.overflow())
     if method in ("is", "wis") and not (w > 0).any():
         return Estimate(method, None, None, None, details, warnings=warnings, unsupported=(
             f"no overlap: every one of the {e} logged episodes contains an action the policy never "

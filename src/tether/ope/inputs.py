@@ -35,6 +35,16 @@ class Inputs:
         """w_{0:t−1}, with w_{0:−1} = 1."""
         return np.concatenate([np.ones((self.weights.shape[0], 1)), self.weights[:, :-1]], axis=1)
 
+    def overflow(self) -> str | None:
+        """Why the weights cannot be used at all (a product of ratios beyond float64), or None."""
+        bad = ~np.isfinite(self.weights)
+        if bad.any():
+            e = int(np.flatnonzero(bad.any(axis=1))[0])
+            return (f"importance weights overflow float64 in {int(bad.any(axis=1).sum())} episodes "
+                    f"(first: episode {e}): products of hundreds of ratios above 1; the policy and "
+                    "the behaviour differ too much over these episodes for importance sampling")
+        return None
+
     def support_problem(self) -> str | None:
         """Why models of Q cannot be trusted for this policy on this data, or None."""
         o = self.overlap
