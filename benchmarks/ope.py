@@ -92,10 +92,15 @@ def run_one(name: str, args) -> dict:
                                   if pr.estimates["fqe"].supported else None for pr in ev.policies]}
 
 
-def cell(est: dict) -> str:
+def cell(est: dict, flagged: bool = False) -> str:
     if est["value"] is None:
         return "unsup."
-    return f"{est['value']:.1f} ({100 * est['rel_error']:+.0f}%)"
+    return f"{est['value']:.1f} ({100 * est['rel_error']:+.0f}%){'†' if flagged else ''}"
+
+
+def off_support(row: dict) -> bool:
+    o = row["overlap"]
+    return bool(o.get("checked")) and o["unsupported_mass"] > 0.01
 
 
 def markdown(doc: dict) -> str:
@@ -121,9 +126,20 @@ def markdown(doc: dict) -> str:
                 total += 1
                 hits += abs(fqe["rel_error"]) <= TOLERANCE
             lines.append(f"| `{r['dataset']}` | {row['policy']} | {row['true']:.1f} | "
-                         + " | ".join(cell(row["estimates"][m]) for m in methods) + " |")
-    lines += ["", f"FQE within {100 * TOLERANCE:g}% of the true value in {hits} of {total} supported "
-              f"policy–dataset pairs ({sum(len(r['rows']) for r in doc['results']) - total} refused).", ""]
+                         + " | ".join(cell(row["estimates"][m], off_support(row)) for m in methods) + " |")
+    pairs = sum(len(r["rows"]) for r in doc["results"])
+    lines += ["", "† the policy puts more than 1% of its choices on actions the behaviour (by the BC "
+              "model) takes with probability below 0.001: the IS family still answers, with a warning; "
+              "FQE, DR and WDR refuse.", "",
+              f"FQE within {100 * TOLERANCE:g}% of the true value in {hits} of {total} supported "
+              f"policy–dataset pairs ({pairs - total} refused). Within {100 * TOLERANCE:g}%, by method "
+              "(supported pairs):", ""]
+    counts = []
+    for m in methods:
+        errs = [row["estimates"][m]["rel_error"] for r in doc["results"] for row in r["rows"]]
+        ok = [e for e in errs if e is not None]
+        counts.append(f"{m} {sum(abs(e) <= TOLERANCE for e in ok)}/{len(ok)}")
+    lines += ["- " + ", ".join(counts), ""]
     lines += ["Selection over each dataset's four policies (Spearman ρ between estimate and true value; "
               "regret@1 = true best − true value of the estimator's pick):", "",
               "| dataset | " + " | ".join(f"{m} ρ / regret@1" for m in ("fqe", "wdr", "wis")) + " |",
@@ -146,7 +162,13 @@ def main() -> None:
     ap.add_argument("--train-steps", type=int, default=5_000)
     ap.add_argument("--episodes", type=int, default=30)
     ap.add_argument("--bootstrap", type=int, default=200)
+    ap.add_argument("--markdown", metavar="JSON", help="Only rewrite OUT.md from a finished OUT.json.")
     args = ap.parse_args()
+    if args.markdown:
+        doc = json.loads(Path(args.markdown).read_text())
+        atomic_write(Path(args.out + ".md"), markdown(doc).encode())
+        print(markdown(doc))
+        return
     import jax
 
     start = time.perf_counter()

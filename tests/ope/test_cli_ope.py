@@ -67,3 +67,22 @@ def test_mismatched_run_and_dataset_is_one_line(files):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("tether: error: run ")
     assert "observations of 2 values" in lines[0] and "Traceback" not in proc.stderr
+
+
+def test_ope_with_env_reports_truth_and_selection(files, capsys):
+    cp = files / "cartpole.parquet"
+    train(tether_load(cp), "bc", {"hidden": (8,)}, steps=100, seeds=2, batch_size=32, chunk_size=100,
+          out=files / "cp-bc", progress=False)
+    main(["ope", str(files / "cp-bc"), "--dataset", str(cp), "--method", "pdis,wis", "--bootstrap", "20",
+          "--env", "CartPole-v1", "--episodes", "2", "--json", "-"])
+    out = json.loads(capsys.readouterr().out)
+    sel = out["selection"]
+    assert set(sel["true"]) == {"cp-bc/seed0", "cp-bc/seed1"}
+    assert all(t["episodes"] == 2 and 0 < t["discounted"] <= t["return"] for t in sel["true"].values())
+    assert {"spearman", "regret@1", "ranking"} <= set(sel["methods"]["pdis"])
+
+
+def tether_load(path):
+    from tether import load
+
+    return load(path)

@@ -1,0 +1,43 @@
+"""Learning checks of FQE (slow): convergence on a random MDP as data grows, and accuracy on a
+benchmark dataset against rollouts (the issue's 10 % target)."""
+
+import numpy as np
+import pytest
+
+import tether
+from tether.envs import suite
+from tether.ope import FunctionPolicy, dr, fqe
+from tether.ope.inputs import prepare
+from tether.ope.selection import rollout_values
+
+pytestmark = pytest.mark.slow
+
+
+def test_fqe_and_wdr_converge_on_a_random_mdp(mdp_case):
+    errors = {}
+    for episodes in (30, 3000):
+        datasets = mdp_case.sample(mdp_case.mdp, mdp_case.behavior, 3, episodes, seed=episodes)
+        fqe_err, wdr_err = [], []
+        for d in datasets:
+            fitted = fqe.fit([mdp_case.policy], d, steps=4000, config={"hidden": (32, 32)}, batch_size=128)
+            fqe_err.append(fitted.values(0)[0] - mdp_case.truth)
+            inp = prepare(mdp_case.policy, d, behavior="logged")
+            wdr_err.append(dr.wdr_values(inp, fitted.q[0][0], np.ones((1, d.num_episodes)))[0] - mdp_case.truth)
+        errors[episodes] = (np.sqrt(np.mean(np.square(fqe_err))), np.sqrt(np.mean(np.square(wdr_err))))
+    for i, name in enumerate(("fqe", "wdr")):
+        assert errors[3000][i] < 0.05 and errors[3000][i] < errors[30][i], (name, errors)
+
+
+def test_fqe_within_ten_percent_on_cartpole_medium():
+    ds = tether.load("cartpole-medium-v0")
+    env = suite.get("cartpole-medium-v0").env
+
+    def probs(obs, eps=0.1):
+        p = np.full((len(obs), 2), eps / 2)
+        p[np.arange(len(obs)), env.expert(obs)] += 1 - eps
+        return p
+
+    policy = FunctionPolicy(probs, 2, "expert ε=0.1")
+    fitted = fqe.fit([policy], ds, steps=20_000, config={"hidden": (64, 64)})
+    (truth,) = rollout_values([policy], env.env_id, episodes=20, gamma=0.99, seed=1_000_000)
+    assert abs(fitted.values(0)[0] - truth["discounted"]) < 0.1 * abs(truth["discounted"])
