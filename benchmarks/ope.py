@@ -65,10 +65,8 @@ def run_one(name: str, args) -> dict:
     for algo in ("bc", "cql"):
         run = train(ds, algo, {"hidden": (64, 64)}, steps=args.train_steps, seeds=1, seed=0,
                     chunk_size=1000, progress=False)
-        (p,) = run_policies(run, dataset=ds)
-        p.label = f"{algo} greedy"
-        policies.append(p)
-    names = [getattr(p, "label", None) or p.name for p in policies]
+        policies += run_policies(run, dataset=ds)
+    names = ["expert ε=0.1", "expert ε=0.5", "bc greedy", "cql greedy"]
     t1 = time.perf_counter()
     ev = evaluate(policies, ds, "all", names=names, behavior="logged", bootstrap=args.bootstrap,
                   fqe_steps=args.fqe_steps, fqe_config={"hidden": (64, 64)}, seed=0)

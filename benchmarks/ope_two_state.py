@@ -40,7 +40,8 @@ def main() -> None:
     lines = [f"The lesson's two-state MDP, 100 behaviour episodes (seed 0), γ = 0.9; behaviour "
              f"probabilities {ev.behavior_model}. Behaviour: observed {ev.behavior.value:.4f} "
              f"[{ev.behavior.lower:.4f}, {ev.behavior.upper:.4f}], exact {doc['behavior_exact']:.4f}. "
-             f"FQE {args.fqe_steps:,} updates (MLP 256×256).", "",
+             f"FQE {args.fqe_steps:,} updates (MLP "
+             f"{'×'.join(map(str, ev.settings['fqe_config']['hidden']))}).", "",
              "| policy | exact V(s1) | " + " | ".join(ev.settings["methods"]) + " |",
              "|---|---|" + "---|" * len(ev.settings["methods"])]
     for p in ev.policies:

@@ -76,7 +76,9 @@ def from_inputs(method: str, inp: Inputs, q: np.ndarray, *, bootstrap: int = DEF
         return Estimate(method, None, None, None, details, warnings=inp.warnings(), unsupported=(
             f"no overlap: the policy never takes the first logged action of any of the {e} episodes"))
     value = float(fn(inp, q, np.ones((1, e)))[0])
-    lo, hi = percentile_interval(fn(inp, q, resample_counts(e, bootstrap, seed)), confidence)
+    samples = fn(inp, q, resample_counts(e, bootstrap, seed))
+    lo, hi = percentile_interval(samples, confidence)
+    details["undefined_resamples"] = int((~np.isfinite(samples)).sum())
     return Estimate(method, value, lo, hi, details, warnings=inp.warnings())
 
 

@@ -38,7 +38,7 @@ from tether.train import DeviceData, chunk_runner
 class FQEConfig:  # Le et al. 2019, Alg. 3, with a periodically copied target net for the inner fits
     gamma: float = 0.99  # discount γ
     learning_rate: float = 1e-3  # Adam step size
-    hidden: tuple[int, ...] = (256, 256)
+    hidden: tuple[int, ...] = (64, 64)  # measured in benchmarks/ope.py; 4× cheaper than 256×256
     target_update_period: int = 50  # updates per FQE iteration: Q_target ← Q every this many
 
 

@@ -92,7 +92,9 @@ def from_inputs(method: str, inp: Inputs, *, bootstrap: int = DEFAULT_BOOTSTRAP,
             f"no overlap: the policy never takes the first logged action of any of the {e} episodes"))
     value = float(fn(inp, np.ones((1, e)))[0])
     counts = resample_counts(e, bootstrap, seed)
-    lo, hi = percentile_interval(fn(inp, counts), confidence)
+    samples = fn(inp, counts)
+    lo, hi = percentile_interval(samples, confidence)
+    details["undefined_resamples"] = int((~np.isfinite(samples)).sum())  # every weight 0: left out
     if method == "is":
         details["hcope"] = hcope_lower_bound(inp, 1.0 - confidence, seed=seed)
     vanished = ~(inp.weights > 0).any(axis=0) & inp.episodes.mask.any(axis=0)

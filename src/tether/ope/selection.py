@@ -78,7 +78,7 @@ def rollout_values(policies: list[Policy], env_id: str, *, episodes: int = 20, g
             for i, p in enumerate(policies):
                 pr = p.action_probs(o[i])
                 u = rng.random((episodes, 1))
-                actions.append(np.minimum((u > np.cumsum(pr, axis=1)).sum(axis=1), pr.shape[1] - 1))
+                actions.append(np.minimum((u >= np.cumsum(pr, axis=1)).sum(axis=1), pr.shape[1] - 1))
             obs, r, term, trunc, _ = env.step(np.concatenate(actions).astype(np.int64))
             live = ~done
             disc += np.where(live, gamma ** t * r, 0.0)
