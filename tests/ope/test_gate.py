@@ -168,3 +168,15 @@ def test_overflowing_weights_are_unsupported_not_nan():
     for m, e in ev.policies[0].estimates.items():
         assert not e.supported and "overflow" in e.unsupported, m
         assert "NaN" not in str(e.to_dict()) and "nan" not in str(e.to_dict())
+
+
+def test_diverged_fqe_is_refused(data):
+    from tether.ope import fqe as fqe_mod
+
+    pol = TabularPolicy(CONSERVATIVE)
+    fitted = fqe_mod.fit([pol], data, steps=200, config={"hidden": (8,)})
+    pi = pol.action_probs(data.observations)
+    assert fqe_mod.divergence(fitted, 0, data, pi) is None
+    assert fqe_mod.value_range(data, 0.9) == pytest.approx((0.0, 10.0))  # −10 is never logged
+    fitted.q[0] = fitted.q[0] + 1e4  # what a diverging regression leaves behind
+    assert "FQE diverged" in fqe_mod.divergence(fitted, 0, data, pi)

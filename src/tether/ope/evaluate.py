@@ -83,17 +83,20 @@ def evaluate(policies: list[Policy], dataset: Dataset, methods="all", *, names: 
     results = []
     for i, p in enumerate(policies):
         inp = prepare(p, dataset, gamma=g, behavior=b, seed=seed)
+        diverged = fqe.divergence(fitted, i, dataset, inp.pi) if fitted is not None else None
         out: dict[str, Estimate] = {}
         for m in methods:
             if m in importance.VALUES:
                 out[m] = importance.from_inputs(m, inp, bootstrap=bootstrap, confidence=confidence, seed=seed)
             elif m == "fqe":
                 est = fqe.estimate_from_fit(fitted, i, confidence)
-                problem = inp.support_problem()
+                problem = inp.support_problem() or diverged
                 if problem:
                     est = Estimate("fqe", None, None, None,
                                    {**est.details, "unsupported_value": est.value}, unsupported=problem)
                 out[m] = est
+            elif m in dr.VALUES and diverged:
+                out[m] = Estimate(m, None, None, None, {"model": "fqe"}, unsupported=diverged)
             elif m in dr.VALUES:
                 out[m] = dr.from_inputs(m, inp, fitted.q[i][0], bootstrap=bootstrap, confidence=confidence,
                                         seed=seed, model_details={"steps": fitted.steps,

@@ -212,6 +212,29 @@ def fit(policies: list[Policy], dataset: Dataset, *, gamma: float | None = None,
     )
 
 
+def value_range(dataset: Dataset, gamma: float) -> tuple[float, float]:
+    """The values the logged rewards allow: r_min/(1 − γ) to r_max/(1 − γ) (each side through 0),
+    or with γ = 1 the longest episode's length times the reward bounds."""
+    r = dataset.rewards
+    horizon = 1.0 / (1.0 - gamma) if gamma < 1.0 else float(dataset.episode_lengths.max())
+    return min(0.0, float(r.min())) * horizon, max(0.0, float(r.max())) * horizon
+
+
+def divergence(fitted: FQEFit, p: int, dataset: Dataset, pi: np.ndarray, slack: float = 0.1) -> str | None:
+    """Why FQE's fit for policy p cannot be an estimate: values outside what the rewards allow."""
+    lo, hi = value_range(dataset, fitted.config.gamma)
+    q = fitted.q[p][0]
+    v = np.sum(pi * q, axis=1)
+    q_logged = q[np.arange(dataset.num_steps), dataset.actions]
+    top, bottom = float(max(v.max(), q_logged.max())), float(min(v.min(), q_logged.min()))
+    pad = slack * (hi - lo)
+    if top > hi + pad or bottom < lo - pad:
+        return (f"FQE diverged: its values at the logged states span {bottom:.4g} to {top:.4g}, outside "
+                f"the range {lo:.4g} to {hi:.4g} the rewards allow (the policy's choices lead the "
+                "regression off the data)")
+    return None
+
+
 def estimate_from_fit(fitted: FQEFit, p: int, confidence: float = DEFAULT_CONFIDENCE):
     from tether.ope.core import Estimate
 
