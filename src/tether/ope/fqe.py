@@ -220,18 +220,20 @@ def value_range(dataset: Dataset, gamma: float) -> tuple[float, float]:
     return min(0.0, float(r.min())) * horizon, max(0.0, float(r.max())) * horizon
 
 
-def divergence(fitted: FQEFit, p: int, dataset: Dataset, pi: np.ndarray, slack: float = 0.1) -> str | None:
-    """Why FQE's fit for policy p cannot be an estimate: values outside what the rewards allow."""
+def divergence(fitted: FQEFit, p: int, dataset: Dataset, pi: np.ndarray) -> str | None:
+    """Why FQE's fit for policy p cannot be an estimate: its value, or V̂ at more than 1 % of the
+    logged states (a few outliers at rarely logged states are normal), outside what the rewards
+    allow, with 10 % and 25 % of the range as slack."""
     lo, hi = value_range(dataset, fitted.config.gamma)
-    q = fitted.q[p][0]
-    v = np.sum(pi * q, axis=1)
-    q_logged = q[np.arange(dataset.num_steps), dataset.actions]
-    top, bottom = float(max(v.max(), q_logged.max())), float(min(v.min(), q_logged.min()))
-    pad = slack * (hi - lo)
-    if top > hi + pad or bottom < lo - pad:
-        return (f"FQE diverged: its values at the logged states span {bottom:.4g} to {top:.4g}, outside "
-                f"the range {lo:.4g} to {hi:.4g} the rewards allow (the policy's choices lead the "
-                "regression off the data)")
+    span = hi - lo
+    value = float(fitted.values(p)[0])
+    v = np.sum(pi * fitted.q[p][0], axis=1)
+    outside = float(np.mean((v > hi + 0.25 * span) | (v < lo - 0.25 * span)))
+    if value > hi + 0.1 * span or value < lo - 0.1 * span or outside > 0.01:
+        q01, q99 = np.quantile(v, [0.01, 0.99])
+        return (f"FQE diverged: value {value:.4g}, and {100 * outside:.0f}% of the logged states valued "
+                f"outside the range {lo:.4g} to {hi:.4g} the rewards allow (1st–99th percentile "
+                f"{q01:.4g} to {q99:.4g}): the policy's choices lead the regression off the data")
     return None
 
 
