@@ -180,3 +180,17 @@ def test_diverged_fqe_is_refused(data):
     assert fqe_mod.value_range(data, 0.9) == pytest.approx((0.0, 10.0))  # −10 is never logged
     fitted.q[0] = fitted.q[0] + 1e4  # what a diverging regression leaves behind
     assert "FQE diverged" in fqe_mod.divergence(fitted, 0, data, pi)
+
+
+def test_near_zero_estimated_probabilities_warn_and_say_which_model():
+    n = 2000  # one state, one-step episodes; action 1 logged once: counted probability 0.0005
+    obs = np.ones((n, 1), np.float32)
+    actions = np.zeros(n, np.int64)
+    actions[7] = 1
+    ds = Dataset.from_transitions(obs, actions, np.ones(n), np.zeros((n, 1)), np.ones(n, bool),
+                                  np.zeros(n, bool), Discrete(2), metadata={"gamma": 0.9})
+    ev = evaluate([FunctionPolicy(lambda o: np.full((len(o), 2), 0.5), 2, "uniform")], ds, ["is", "wis"])
+    assert ev.behavior_model.startswith("estimated: action frequencies")
+    assert any("below 0.001" in w and "exceed 1000" in w for w in ev.warnings)
+    e = ev.policies[0].estimates["wis"]
+    assert e.value == pytest.approx(1.0) and e.details["max_weight"] == pytest.approx(1000.0)
