@@ -323,7 +323,7 @@ def cartpole_findings(res: dict) -> list[str]:
     quiet = [name for name in m if name != "dqn" and "alarm_steps" in m[name] and not fired[name]]
     lines.append(
         f"Divergence alarm: it fired for naive dqn in {fired.get('dqn', 0)} of {n} seeds"
-        + (f" (at update {_range(steps_fired)})" if steps_fired else "")
+        + (f" (at update {min(steps_fired):,} to {max(steps_fired):,})" if steps_fired else "")
         + (f"; for none of {', '.join(quiet)}" if quiet else "")
         + "".join(f"; for {name} in {fired[name]} seeds" for name in m if name != "dqn" and fired[name])
         + "."
