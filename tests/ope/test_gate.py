@@ -58,6 +58,18 @@ def test_gate_alone_with_naive_keeps_the_behaviour(data):
     assert d["keep_behavior"] and d["candidates"][0]["supported"] is False
 
 
+def test_gate_refuses_an_estimate_the_rewards_cannot_produce(two_state_evaluation):
+    import copy
+    import dataclasses
+
+    ev = copy.deepcopy(two_state_evaluation)
+    assert ev.value_range == pytest.approx((0.0, 10.0))
+    cons = ev.policies[1]
+    cons.estimates["wdr"] = dataclasses.replace(cons.estimates["wdr"], value=10.5, lower=10.2, upper=10.8)
+    r = decide(ev, method="wdr")
+    assert r.choice is None and "outside the values 0 to 10 the rewards allow" in r.candidates[1]["why"]
+
+
 def test_gate_margin_and_hcope(two_state_evaluation):
     r = decide(two_state_evaluation, method="wdr", margin=0.05)  # 0.9 − 0.874 is less than 0.05
     assert r.choice is None and "by 0.05" in r.reason

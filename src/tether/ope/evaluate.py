@@ -55,9 +55,11 @@ class Evaluation:
     policies: list[PolicyResult]
     settings: dict = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    value_range: tuple[float, float] | None = None  # the values the logged rewards allow
 
     def to_dict(self) -> dict:
-        return {"dataset": self.dataset, "gamma": self.gamma, "behavior": self.behavior.to_dict(),
+        return {"dataset": self.dataset, "gamma": self.gamma, "value_range": self.value_range,
+                "behavior": self.behavior.to_dict(),
                 "behavior_model": self.behavior_model, "settings": self.settings,
                 "warnings": self.warnings, "policies": [p.to_dict() for p in self.policies]}
 
@@ -119,6 +121,7 @@ def evaluate(policies: list[Policy], dataset: Dataset, methods="all", *, names: 
                                                              "learning_rate": fitted.config.learning_rate,
                                                              "target_update_period": fitted.config.target_update_period}},
         warnings=list(b.warnings),
+        value_range=fqe.value_range(dataset, g),
     )
 
 

@@ -213,11 +213,12 @@ def fit(policies: list[Policy], dataset: Dataset, *, gamma: float | None = None,
 
 
 def value_range(dataset: Dataset, gamma: float) -> tuple[float, float]:
-    """The values the logged rewards allow: r_min/(1 − γ) to r_max/(1 − γ) (each side through 0),
-    or with γ = 1 the longest episode's length times the reward bounds."""
-    r = dataset.rewards
-    horizon = 1.0 / (1.0 - gamma) if gamma < 1.0 else float(dataset.episode_lengths.max())
-    return min(0.0, float(r.min())) * horizon, max(0.0, float(r.max())) * horizon
+    """The values the logged rewards allow (tether.data.audit.value_range; with γ = 1 the longest
+    episode bounds the horizon)."""
+    from tether.data.audit import value_range as reward_range
+
+    return reward_range(float(dataset.rewards.min()), float(dataset.rewards.max()), gamma,
+                        horizon=int(dataset.episode_lengths.max()))
 
 
 def divergence(fitted: FQEFit, p: int, dataset: Dataset, pi: np.ndarray) -> str | None:

@@ -68,6 +68,12 @@ def decide(ev: Evaluation, *, method: str = "wdr", bound: str = "bootstrap", mar
             if p.overlap["unsupported_mass"] > MAX_UNSUPPORTED:
                 problem = (f"the policy puts {100 * p.overlap['unsupported_mass']:.1f}% of its choices "
                            "on actions the behaviour (nearly) never took")
+        if problem is None and e.value is not None and ev.value_range is not None:
+            lo, hi = ev.value_range  # a fact of the rewards: an estimate beyond it is biased
+            slack = 0.01 * (hi - lo)
+            if not lo - slack <= e.value <= hi + slack:
+                problem = (f"the estimate {e.value:.4g} lies outside the values {lo:.4g} to {hi:.4g} "
+                           "the rewards allow, so its model is biased here")
         if problem is not None:
             c["why"] = f"refused: the data cannot support an estimate ({problem})"
         elif c["lower"] is None:
