@@ -176,15 +176,15 @@ def verdict(run: RunFolder, bc: RunFolder | None) -> Verdict:
     nums = (f"return {mine.mean():.1f} ± {mine.std():.1f} over {len(mine)} seeds vs bc "
             f"{ref.mean():.1f} ± {ref.std():.1f} over {len(ref)}")
     if len(mine) < 2 or len(ref) < 2:
-        return Verdict("not distinguishable", f"Beats BC? not distinguishable: {nums}; one seed "
+        return Verdict("not distinguishable", f"{run.label} — Beats BC? not distinguishable: {nums}; one seed "
                                               f"shows no spread, so no difference can be told.")
     diff, lo, hi = compare(mine, ref)
     span = f"difference {diff:+.1f}, 95% interval [{lo:+.1f}, {hi:+.1f}]"
     if lo > 0:
-        return Verdict("yes", f"Beats BC? yes: {nums}; {span}.")
+        return Verdict("yes", f"{run.label} — Beats BC? yes: {nums}; {span}.")
     if hi < 0:
-        return Verdict("no", f"Beats BC? no, it is worse: {nums}; {span}.")
-    return Verdict("not distinguishable", f"Beats BC? not distinguishable: {nums}; {span} includes 0.")
+        return Verdict("no", f"{run.label} — Beats BC? no, it is worse: {nums}; {span}.")
+    return Verdict("not distinguishable", f"{run.label} — Beats BC? not distinguishable: {nums}; {span} includes 0.")
 
 
 def build(runs: list[RunFolder], title: str = "tether report") -> Document:
