@@ -220,9 +220,10 @@ def algos() -> None:
     """List the algorithms."""
     from tether import algos as registry
 
-    for name in registry.names():
-        a = registry.get(name)
-        console.print(f"[bold]{name:8s}[/] {a.action_kind:10s} {a.summary}")
+    for kind in registry.KINDS:
+        for name in registry.names(kind):
+            a = registry.get(name, kind)
+            console.print(f"[bold]{name:8s}[/] {a.action_kind:10s} {a.summary}")
 
 
 def _parse_set(values: tuple[str, ...]) -> dict:

@@ -19,10 +19,9 @@ import numpy as np
 
 from tether import algos
 from tether import diagnostics as diag
-from tether.algos.core import Algorithm, Batch, Spec
+from tether.algos.core import Algorithm, Batch, Spec, observation_stats
 from tether.atomic import atomic_write
 from tether.data.dataset import Dataset
-from tether.data.spaces import space_from_dict
 from tether.errors import ConfigError, DatasetError
 
 CONFIG_FILE = "config.json"
@@ -123,9 +122,9 @@ class Run:
             raise ConfigError(f"{path} is not a run folder (no {CONFIG_FILE})")
         saved = _read_config(cfg_path)
         try:
-            algo = algos.get(saved["algo"])
+            spec = Spec.from_dict(saved["spec"])
+            algo = algos.get(saved["algo"], saved.get("action_kind", spec.action_space.kind))
             config = algo.make_config(saved["algo_config"])
-            spec = Spec(saved["spec"]["obs_dim"], space_from_dict(saved["spec"]["action_space"]))
             settings = Settings(**saved["settings"])
         except (KeyError, TypeError, ValueError) as e:
             raise ConfigError(f"{cfg_path} is not a tether run config ({e})") from None
@@ -177,13 +176,13 @@ def train(
     alarm fires and keeps every seed's parameters from the end of the chunk before (the last
     healthy state), as params.msgpack and as the latest checkpoint.
     """
-    algorithm = algos.get(algo)
     kind = dataset.action_space.kind
-    if algorithm.action_kind != kind:
+    if kind not in algos.kinds(algo):
         raise ConfigError(
-            f"algorithm {algo} takes {algorithm.action_kind} actions but dataset "
+            f"algorithm {algo} takes {' or '.join(algos.kinds(algo))} actions but dataset "
             f"{dataset.origin} has {kind} actions"
         )
+    algorithm = algos.get(algo, kind)
     for name, value in (("steps", steps), ("seeds", seeds), ("batch_size", batch_size),
                         ("chunk_size", chunk_size), ("checkpoint_every", checkpoint_every)):
         if int(value) < 1:
@@ -196,10 +195,13 @@ def train(
             raise DatasetError(f"metadata gamma of {dataset.origin} must be a number in (0, 1], got {hint!r}")
         cfg = dataclasses.replace(cfg, gamma=float(hint))  # the dataset's own discount
     spec = Spec(dataset.obs_dim, dataset.action_space)
+    if getattr(cfg, "normalize_observations", False):  # statistics of the data, kept in the run
+        spec = Spec(dataset.obs_dim, dataset.action_space, *observation_stats(dataset.observations))
     settings = Settings(int(steps), int(seeds), int(seed), int(batch_size), int(chunk_size),
                         int(checkpoint_every))
     record = {
         "algo": algorithm.name,
+        "action_kind": algorithm.action_kind,
         "algo_config": dataclasses.asdict(cfg),
         "settings": dataclasses.asdict(settings),
         "spec": spec.to_dict(),

@@ -1,4 +1,9 @@
-"""The algorithms, one file each, found by name."""
+"""The algorithms, one file each, found by name and action kind.
+
+A paper's name (bc, cql, iql, bcq) means the same method for discrete and continuous actions; the
+registry holds one implementation per kind, and the engine picks the one the dataset's actions
+need. Continuous implementations live in tether.algos.continuous.
+"""
 
 from __future__ import annotations
 
@@ -7,24 +12,52 @@ import importlib
 from tether.algos.core import Algorithm, Batch, Spec
 from tether.errors import ConfigError
 
+KINDS = ("discrete", "continuous")
 _MODULES = {
-    "bc": "tether.algos.bc",
-    "bcq": "tether.algos.bcq",
-    "cql": "tether.algos.cql",
-    "dqn": "tether.algos.dqn",
-    "iql": "tether.algos.iql",
+    "discrete": {
+        "bc": "tether.algos.bc",
+        "bcq": "tether.algos.bcq",
+        "cql": "tether.algos.cql",
+        "dqn": "tether.algos.dqn",
+        "iql": "tether.algos.iql",
+    },
+    "continuous": {
+        "bc": "tether.algos.continuous.bc",
+        "cql": "tether.algos.continuous.cql",
+        "iql": "tether.algos.continuous.iql",
+        "sac": "tether.algos.continuous.sac",
+        "td3": "tether.algos.continuous.td3",
+        "td3bc": "tether.algos.continuous.td3bc",
+    },
 }
 
 
-def names() -> list[str]:
-    return sorted(_MODULES)
+def names(kind: str | None = "discrete") -> list[str]:
+    """The names with an implementation for `kind`; kind=None: every name of either kind."""
+    if kind is None:
+        return sorted({n for table in _MODULES.values() for n in table})
+    return sorted(_MODULES[kind])
 
 
-def get(name: str) -> Algorithm:
-    """The algorithm called `name`; an unknown name is refused with the list of known ones."""
-    if name not in _MODULES:
-        raise ConfigError(f"unknown algorithm {name!r}; known: {', '.join(names())}")
-    return importlib.import_module(_MODULES[name]).ALGORITHM
+def kinds(name: str) -> list[str]:
+    """The action kinds `name` has an implementation for; an unknown name is refused."""
+    found = [k for k in KINDS if name in _MODULES[k]]
+    if not found:
+        raise ConfigError(f"unknown algorithm {name!r}; known: {', '.join(names(None))}")
+    return found
 
 
-__all__ = ["Algorithm", "Batch", "Spec", "get", "names"]
+def get(name: str, kind: str | None = None) -> Algorithm:
+    """The algorithm called `name` for actions of `kind`.
+
+    Without a kind: the name's only implementation, or the discrete one where both exist (the
+    registry's original meaning, and what run folders without an action kind hold).
+    """
+    available = kinds(name)
+    kind = kind or available[0]
+    if kind not in available:
+        raise ConfigError(f"algorithm {name} takes {available[0]} actions, not {kind} ones")
+    return importlib.import_module(_MODULES[kind][name]).ALGORITHM
+
+
+__all__ = ["KINDS", "Algorithm", "Batch", "Spec", "get", "kinds", "names"]

@@ -31,6 +31,11 @@ class Spec:
 
     obs_dim: int
     action_space: ActionSpace
+    # Observation statistics of the dataset, set by the engine only for a config with
+    # normalize_observations = True; `normalize` is the identity without them. They are part of
+    # the run's config.json ("spec"), so act/evaluation on a loaded run applies the same ones.
+    obs_mean: tuple[float, ...] | None = None
+    obs_std: tuple[float, ...] | None = None  # the dataset's std plus OBS_STD_EPS
 
     @property
     def num_actions(self) -> int:
@@ -43,7 +48,36 @@ class Spec:
         return self.action_space.dim
 
     def to_dict(self) -> dict:
-        return {"obs_dim": self.obs_dim, "action_space": self.action_space.to_dict()}
+        d = {"obs_dim": self.obs_dim, "action_space": self.action_space.to_dict()}
+        if self.obs_mean is not None:
+            d.update(obs_mean=list(self.obs_mean), obs_std=list(self.obs_std))
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Spec:
+        from tether.data.spaces import space_from_dict
+
+        mean, std = d.get("obs_mean"), d.get("obs_std")
+        return cls(int(d["obs_dim"]), space_from_dict(d["action_space"]),
+                   None if mean is None else tuple(float(x) for x in mean),
+                   None if std is None else tuple(float(x) for x in std))
+
+    def normalize(self, obs: jax.Array) -> jax.Array:
+        """(obs − mean) / std with the dataset's statistics, or obs unchanged without them."""
+        if self.obs_mean is None:
+            return obs
+        return (obs - jnp.asarray(self.obs_mean, jnp.float32)) / jnp.asarray(self.obs_std, jnp.float32)
+
+
+OBS_STD_EPS = 1e-3  # added to each std, as TD3+BC does (Fujimoto & Gu 2021, Eq. 5)
+
+
+def observation_stats(observations) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """The per-dimension mean and std (+ OBS_STD_EPS) of a dataset's observations, for Spec."""
+    import numpy as np
+
+    obs = np.asarray(observations, np.float64)
+    return tuple(obs.mean(0).tolist()), tuple((obs.std(0) + OBS_STD_EPS).tolist())
 
 
 @dataclass(frozen=True)
@@ -56,6 +90,8 @@ class Algorithm:
     action_probs(state, obs, cfg, spec) -> [B, n] (discrete only): the policy's distribution,
     for exact evaluation on tabular problems and for off-policy evaluation.
     q_values(state, obs, cfg, spec) -> [B, n] (discrete value-based only): the learned Q.
+    q_at(state, obs, actions, cfg, spec) -> [B] (continuous value-based only): the learned Q at
+    the given actions (in the action space's own units), as the algorithm's backup uses it.
     """
 
     name: str
@@ -66,6 +102,7 @@ class Algorithm:
     act: Callable[[Any, jax.Array, Any, Spec], jax.Array]
     action_probs: Callable[[Any, jax.Array, Any, Spec], jax.Array] | None = None
     q_values: Callable[[Any, jax.Array, Any, Spec], jax.Array] | None = None
+    q_at: Callable[[Any, jax.Array, jax.Array, Any, Spec], jax.Array] | None = None
     summary: str = ""
 
     def make_config(self, overrides: dict | None = None):
@@ -117,3 +154,16 @@ def polyak(target, online, tau: float):
 def take(q: jax.Array, actions: jax.Array) -> jax.Array:
     """q[i, actions[i]] for each row i."""
     return jnp.take_along_axis(q, actions[:, None], axis=-1)[:, 0]
+
+
+def to_unit(actions: jax.Array, space: Box) -> jax.Array:
+    """Box actions mapped affinely to [−1, 1] per dimension: continuous algorithms learn there,
+    so the papers' noise scales, random-action ranges and tanh policies apply to any bounds."""
+    low, high = jnp.asarray(space.low, jnp.float32), jnp.asarray(space.high, jnp.float32)
+    return 2.0 * (actions - low) / (high - low) - 1.0
+
+
+def from_unit(unit: jax.Array, space: Box) -> jax.Array:
+    """The inverse of to_unit, clipped into the bounds."""
+    low, high = jnp.asarray(space.low, jnp.float32), jnp.asarray(space.high, jnp.float32)
+    return jnp.clip(low + (unit + 1.0) * 0.5 * (high - low), low, high)

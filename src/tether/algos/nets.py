@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
 
@@ -41,3 +42,84 @@ class Ensemble(nn.Module):
             axis_size=self.size,
         )
         return stacked(hidden=self.hidden, out=self.out)(x)
+
+
+# ---------------------------------------------------------------- continuous actions
+# Policies act in [−1, 1]^d (tether.algos.core.to_unit maps the data's bounds there).
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+TANH_CLIP = 1.0 - 1e-6  # where a logged action sits on a bound, its atanh is taken just inside
+
+
+class DeterministicPolicy(nn.Module):
+    """a = tanh(MLP(s)): TD3's actor (Fujimoto et al. 2018)."""
+
+    hidden: Sequence[int]
+    act_dim: int
+
+    @nn.compact
+    def __call__(self, obs: jnp.ndarray) -> jnp.ndarray:
+        return jnp.tanh(MLP(self.hidden, self.act_dim)(obs))
+
+
+class TanhGaussianPolicy(nn.Module):
+    """A Gaussian of state-dependent mean and log std, squashed by tanh: SAC's actor
+    (Haarnoja et al. 2018, Appendix C). Returns (mean, log_std) before the squash."""
+
+    hidden: Sequence[int]
+    act_dim: int
+
+    @nn.compact
+    def __call__(self, obs: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+        out = MLP(self.hidden, 2 * self.act_dim)(obs)
+        mean, log_std = jnp.split(out, 2, axis=-1)
+        return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+
+
+class GaussianPolicy(nn.Module):
+    """A Gaussian with a tanh mean and a state-independent log std, not squashed: the actor of
+    IQL and AWAC's reference code. Returns (mean, log_std broadcast to the mean's shape)."""
+
+    hidden: Sequence[int]
+    act_dim: int
+
+    @nn.compact
+    def __call__(self, obs: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+        mean = jnp.tanh(MLP(self.hidden, self.act_dim)(obs))
+        log_std = self.param("log_std", nn.initializers.zeros, (self.act_dim,))
+        return mean, jnp.broadcast_to(jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX), mean.shape)
+
+
+def gaussian_log_prob(mean: jnp.ndarray, log_std: jnp.ndarray, x: jnp.ndarray) -> jnp.ndarray:
+    """log N(x; mean, exp(log_std)²), summed over the last axis."""
+    z = (x - mean) * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * z**2 - log_std - 0.5 * jnp.log(2.0 * jnp.pi), axis=-1)
+
+
+def tanh_log_prob(mean: jnp.ndarray, log_std: jnp.ndarray, action: jnp.ndarray) -> jnp.ndarray:
+    """log π(a) of a = tanh(u), u ~ N(mean, std): the Gaussian at atanh(a) minus the tanh's
+    log-Jacobian Σ log(1 − a²) (Haarnoja et al. 2018, Eq. 21)."""
+    a = jnp.clip(action, -TANH_CLIP, TANH_CLIP)
+    return gaussian_log_prob(mean, log_std, jnp.arctanh(a)) - jnp.sum(jnp.log1p(-(a**2)), axis=-1)
+
+
+def sample_tanh_gaussian(key, mean: jnp.ndarray, log_std: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """(a, log π(a)): a reparameterised sample a = tanh(mean + std·ε) and its log-probability,
+    with the Jacobian in the numerically stable form 2(log 2 − u − softplus(−2u))."""
+    u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+    log_jac = 2.0 * (jnp.log(2.0) - u - jax.nn.softplus(-2.0 * u))
+    return jnp.tanh(u), gaussian_log_prob(mean, log_std, u) - jnp.sum(log_jac, axis=-1)
+
+
+class Critic(nn.Module):
+    """Q(s, a) for `size` critics as ONE stacked network on concat(s, a): [size, batch].
+
+    Twin critics (size 2) and SAC-N/EDAC ensembles run as batched matmuls (nets.Ensemble).
+    Extra leading axes of obs and actions (several sampled actions per state) are kept."""
+
+    hidden: Sequence[int]
+    size: int = 2
+
+    @nn.compact
+    def __call__(self, obs: jnp.ndarray, actions: jnp.ndarray) -> jnp.ndarray:
+        return Ensemble(self.hidden, 1, self.size)(jnp.concatenate([obs, actions], axis=-1))[..., 0]

@@ -1,0 +1,125 @@
+"""Continuous implicit Q-learning: V is an upper expectile of the twin Q at the logged actions,
+Q regresses on r + γ V(s'), and the Gaussian actor is the logged actions reweighted by
+exp(β advantage): no action outside the data is ever evaluated in a backup."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from tether.algos.continuous.common import (
+    METRIC_ROWS,
+    pairs,
+    prepare,
+    random_actions,
+    value_metrics,
+)
+from tether.algos.core import Algorithm, Batch, Metrics, Spec, from_unit, polyak, to_unit
+from tether.algos.iql import expectile_loss
+from tether.algos.nets import MLP, Critic, GaussianPolicy, gaussian_log_prob
+
+
+@dataclass(frozen=True)
+class IQLConfig:  # Kostrikov et al. 2021, "Offline RL with Implicit Q-Learning", Eqs. 5–7, Appendix B
+    expectile: float = 0.7  # τ in Eq. 5 (locomotion)
+    beta: float = 3.0  # inverse temperature β in Eq. 7 (locomotion)
+    max_weight: float = 100.0  # the clip on exp(β A) in the authors' code
+    gamma: float = 0.99
+    tau: float = 0.005  # Polyak rate of the target critics
+    learning_rate: float = 3e-4  # Adam, for Q, V and the actor
+    hidden: tuple[int, ...] = (256, 256)
+    normalize_observations: bool = False
+
+
+class IQLState(NamedTuple):
+    params: dict  # {"q": twin critics as one stacked network, "v": value, "pi": Gaussian actor}
+    target_q: dict
+    opt_state: optax.OptState
+    key: jax.Array
+
+
+def nets(spec: Spec, cfg: IQLConfig):
+    return Critic(cfg.hidden, 2), MLP(cfg.hidden, 1), GaussianPolicy(cfg.hidden, spec.act_dim)
+
+
+def _optimizer(cfg: IQLConfig) -> optax.GradientTransformation:
+    return optax.adam(cfg.learning_rate)
+
+
+def init(key: jax.Array, spec: Spec, cfg: IQLConfig) -> IQLState:
+    kq, kv, kp, key = jax.random.split(key, 4)
+    q, v, pi = nets(spec, cfg)
+    obs, act = jnp.zeros((1, spec.obs_dim)), jnp.zeros((1, spec.act_dim))
+    params = {"q": q.init(kq, obs, act), "v": v.init(kv, obs), "pi": pi.init(kp, obs)}
+    return IQLState(params, params["q"], _optimizer(cfg).init(params), key)
+
+
+def update(state: IQLState, batch: Batch, cfg: IQLConfig, spec: Spec) -> tuple[IQLState, Metrics]:
+    q_net, v_net, pi_net = nets(spec, cfg)
+    b = prepare(batch, spec)
+    key, k_rand = jax.random.split(state.key)
+    q_target = q_net.apply(state.target_q, b.observations, b.actions).min(0)
+
+    # The three losses touch disjoint parameters, so one gradient of their sum is the paper's
+    # three updates taken at once (Adam is per-parameter); V(s') and A are held constant.
+    def loss_fn(params):
+        v = v_net.apply(params["v"], b.observations)[:, 0]
+        v_loss = expectile_loss(q_target - v, cfg.expectile).mean()
+
+        v_next = jax.lax.stop_gradient(v_net.apply(params["v"], b.next_observations)[:, 0])
+        backup = b.rewards + cfg.gamma * (1.0 - b.terminals) * v_next
+        q_data = q_net.apply(params["q"], b.observations, b.actions)  # [2, B]
+        q_loss = ((q_data - backup) ** 2).mean(axis=1).sum()
+
+        adv = jax.lax.stop_gradient(q_target - v)
+        weight = jnp.minimum(jnp.exp(cfg.beta * adv), cfg.max_weight)
+        mean, log_std = pi_net.apply(params["pi"], b.observations)
+        actor_loss = -(weight * gaussian_log_prob(mean, log_std, b.actions)).mean()
+        return q_loss + v_loss + actor_loss, (q_data, backup, v, adv, mean, q_loss, v_loss, actor_loss)
+
+    (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    q_data, backup, v, adv, mean, q_loss, v_loss, actor_loss = aux
+    updates, opt_state = _optimizer(cfg).update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+
+    # Q at random and at the policy's actions, on METRIC_ROWS rows in one pass: metrics only
+    rows = b.observations[:METRIC_ROWS]
+    off = jnp.stack([random_actions(k_rand, (rows.shape[0], spec.act_dim)), mean[:METRIC_ROWS]])
+    q_random, q_policy = q_net.apply(state.params["q"], *pairs(rows, jax.lax.stop_gradient(off))).min(0)
+    metrics = {
+        "loss": q_loss + v_loss,
+        "q_loss": q_loss,
+        "v_loss": v_loss,
+        "actor_loss": actor_loss,
+        "v": v.mean(),
+        "advantage": adv.mean(),
+        **value_metrics(q_data.min(0), q_random, q_policy, q_data - backup),
+    }
+    return IQLState(params, polyak(state.target_q, params["q"], cfg.tau), opt_state, key), metrics
+
+
+def act(state: IQLState, obs: jax.Array, cfg: IQLConfig, spec: Spec) -> jax.Array:
+    """The actor's mean: the paper's deterministic evaluation policy."""
+    mean, _ = nets(spec, cfg)[2].apply(state.params["pi"], spec.normalize(obs))
+    return from_unit(mean, spec.action_space)
+
+
+def q_at(state: IQLState, obs: jax.Array, actions: jax.Array, cfg: IQLConfig, spec: Spec) -> jax.Array:
+    unit = to_unit(actions, spec.action_space)
+    return nets(spec, cfg)[0].apply(state.params["q"], spec.normalize(obs), unit).min(0)
+
+
+ALGORITHM = Algorithm(
+    name="iql",
+    config=IQLConfig,
+    action_kind="continuous",
+    init=init,
+    update=update,
+    act=act,
+    q_at=q_at,
+    summary="implicit Q-learning (expectile V, twin Q, advantage-weighted Gaussian actor)",
+)
