@@ -6,7 +6,9 @@ algorithm's own `q_values` and `act` (nothing algorithm-specific):
 - `q_above_bound`, `q_below_bound`: share of the probe's Q-values (every action) outside the value
   bound [r_min/(1−γ), r_max/(1−γ)] of the dataset's rewards, widened by BOUND_MARGIN of its width;
 - `ood_gap`: mean over probe states of max Q over the actions not logged there minus Q at the logged
-  one; `probe_q_data`, `probe_q_ood` are its two terms;
+  one; `probe_q_data`, `probe_q_ood` are its two terms. Continuous algorithms with `q_at`: the
+  actions not logged are RANDOM_ACTIONS fixed uniform actions per probe state and the policy's
+  own, and the bound shares count Q at all of them and at the logged one;
 - `overestimation`: Q at the logged (s, a) minus the discounted return the data actually shows from
   there, over probe steps whose return is known (episodes that terminate, or timeout episodes where
   γ^(steps left) ≤ RETURN_TAIL);
@@ -50,6 +52,7 @@ BOUND_MARGIN = 0.05
 ALARM_BOUND_SHARE = 0.01
 GAP_WINDOW = 5
 GAP_RISE = 0.10
+RANDOM_ACTIONS = 10  # continuous: uniform actions per probe state at which Q is measured
 KEYS = ("q_above_bound", "q_below_bound", "ood_gap", "probe_q_data", "probe_q_ood", "q_max",
         "overestimation", "policy_unsupported", "policy_distance")
 
@@ -126,20 +129,32 @@ def make_monitor(algorithm: Algorithm, cfg, spec: Spec, ds: Dataset, size: int =
     has_q = algorithm.q_values is not None and spec.action_space.kind == "discrete"
     if not ds.discrete:
         width = jnp.asarray(np.asarray(ds.action_space.high) - np.asarray(ds.action_space.low), jnp.float32)
+        has_q_at = algorithm.q_at is not None
+        low, high = np.asarray(ds.action_space.low), np.asarray(ds.action_space.high)
+        random_acts = jnp.asarray(np.random.default_rng(0).uniform(
+            low, high, (RANDOM_ACTIONS, len(rows), ds.action_space.dim)).astype(np.float32))
+
+    def q_report(q_log, q_other, q_all):  # q_all: every Q measured, for the bound shares
+        n_known = jnp.maximum(probe.has_return.sum(), 1.0)
+        return dict(
+            q_above_bound=jnp.mean(q_all > hi + margin), q_below_bound=jnp.mean(q_all < lo - margin),
+            ood_gap=jnp.mean(q_other - q_log), probe_q_data=q_log.mean(), probe_q_ood=q_other.mean(),
+            q_max=q_all.max(),
+            overestimation=jnp.sum((q_log - probe.returns) * probe.has_return) / n_known,
+        )
 
     def measure(state):
         out = {}
         if has_q:
             q = algorithm.q_values(state, probe.observations, cfg, spec)
-            q_log, q_other = take(q, probe.actions), ood_q(q, probe.actions)
-            n_known = jnp.maximum(probe.has_return.sum(), 1.0)
-            out.update(
-                q_above_bound=jnp.mean(q > hi + margin), q_below_bound=jnp.mean(q < lo - margin),
-                ood_gap=jnp.mean(q_other - q_log), probe_q_data=q_log.mean(), probe_q_ood=q_other.mean(),
-                q_max=q.max(),
-                overestimation=jnp.sum((q_log - probe.returns) * probe.has_return) / n_known,
-            )
+            out.update(q_report(take(q, probe.actions), ood_q(q, probe.actions), q))
         a = algorithm.act(state, probe.observations, cfg, spec)
+        if not ds.discrete and has_q_at:
+            def q_of(actions):
+                return algorithm.q_at(state, probe.observations, actions, cfg, spec)
+            q_other = jnp.concatenate([jax.vmap(q_of)(random_acts), q_of(a)[None]])  # [R + 1, P]
+            q_log = q_of(probe.actions)
+            out.update(q_report(q_log, q_other.max(axis=0), jnp.concatenate([q_other, q_log[None]])))
         if ds.discrete:
             share = take(probe.support, a.astype(jnp.int32))
             out["policy_unsupported"] = jnp.mean(share < RARE_SHARE)

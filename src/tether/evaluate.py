@@ -85,7 +85,8 @@ def evaluate(run: Run, env_id: str, episodes: int = 10, seed: int = 0, max_steps
         finished = np.zeros(n_seeds * episodes, dtype=bool)
         for _ in range(max_steps):
             batch = np.asarray(obs, dtype=np.float32).reshape(n_seeds, episodes, -1)
-            actions = run.act(batch).reshape(-1)
+            actions = run.act(batch)
+            actions = actions.reshape((-1,) + actions.shape[2:])  # [S·E] or [S·E, act_dim]
             if isinstance(run.spec.action_space, Discrete):
                 actions = actions.astype(np.int64)
             obs, reward, terminated, truncated, _ = env.step(actions)

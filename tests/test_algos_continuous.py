@@ -1,0 +1,242 @@
+"""The continuous-action algorithms: each update on tiny data, the pieces of the losses that have
+an exact answer, the registry's names across action kinds, runs that keep their observation
+statistics, and (slow) learning on a small Pendulum-v1 set."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tether import algos
+from tether.algos.core import Batch, Spec, from_unit, observation_stats, to_unit
+from tether.algos.nets import (
+    Critic,
+    gaussian_log_prob,
+    sample_tanh_gaussian,
+    tanh_log_prob,
+)
+from tether.data import Box
+from tether.errors import ConfigError
+from tether.train import Run, train
+
+BOX = Box(low=(-1.0, -1.0), high=(1.0, 2.0))  # the tiny_continuous fixture's space
+SPEC = Spec(obs_dim=3, action_space=BOX)
+CONTINUOUS = algos.names("continuous")
+VALUE_BASED = [n for n in CONTINUOUS if algos.get(n, "continuous").q_at is not None]
+
+
+def fixed_batch(n=32, seed=0) -> Batch:
+    rng = np.random.default_rng(seed)
+    low, high = np.asarray(BOX.low), np.asarray(BOX.high)
+    actions = rng.uniform(low, high, (n, 2))
+    actions[:4] = [low, high, [low[0], high[1]], [high[0], low[1]]]  # logged actions on the bounds
+    return Batch(
+        observations=jnp.asarray(rng.normal(size=(n, 3)), jnp.float32),
+        actions=jnp.asarray(actions, jnp.float32),
+        rewards=jnp.asarray(rng.normal(size=n), jnp.float32),
+        next_observations=jnp.asarray(rng.normal(size=(n, 3)), jnp.float32),
+        terminals=jnp.asarray(rng.random(n) < 0.1, jnp.float32),
+    )
+
+
+def tiny_config(name: str, **extra) -> dict:
+    cfg = {"hidden": (16, 16), **extra}
+    if name == "cql":
+        cfg["num_samples"] = 3
+    return cfg
+
+
+@pytest.mark.parametrize("name", CONTINUOUS)
+def test_update_metrics_finite_and_actions_inside_the_bounds(name):
+    algo = algos.get(name, "continuous")
+    assert algo.action_kind == "continuous" and algo.name == name
+    cfg = algo.make_config(tiny_config(name))
+    state = algo.init(jax.random.PRNGKey(0), SPEC, cfg)
+    batch = fixed_batch()
+    update = jax.jit(lambda s: algo.update(s, batch, cfg, SPEC))
+    first = None
+    for _ in range(60):
+        state, m = update(state)
+        first = first or {k: float(v) for k, v in m.items()}
+        assert all(np.isfinite(float(v)) for v in m.values()), m
+    assert float(m["loss"]) < first["loss"]  # 60 steps on one batch: the fitted loss falls
+    if name in VALUE_BASED:
+        assert {"q_data", "q_ood", "q_random", "q_policy", "td_error"} <= set(m)
+        assert float(m["q_ood"]) == max(float(m["q_random"]), float(m["q_policy"]))
+        q = algo.q_at(state, batch.observations, batch.actions, cfg, SPEC)
+        assert q.shape == (32,)
+    far = jnp.concatenate([batch.observations, 1e3 * batch.observations])  # far outside the data
+    a = np.asarray(algo.act(state, far, cfg, SPEC))
+    assert a.shape == (64, 2) and np.all(np.isfinite(a))
+    assert np.all(a >= np.asarray(BOX.low)) and np.all(a <= np.asarray(BOX.high))
+
+
+def test_bc_gaussian_switch_and_bad_policy_name():
+    algo = algos.get("bc", "continuous")
+    cfg = algo.make_config({"policy": "gaussian", "hidden": (16, 16)})
+    state = algo.init(jax.random.PRNGKey(0), SPEC, cfg)
+    assert "log_std" in state.params["params"]  # the learned std of the Gaussian head
+    with pytest.raises(ConfigError, match="deterministic, gaussian"):
+        algo.make_config({"policy": "laplace"})
+
+
+def test_unit_actions_round_trip_and_clip():
+    a = jnp.asarray([[-1.0, -1.0], [1.0, 2.0], [0.0, 0.5]])
+    u = to_unit(a, BOX)
+    np.testing.assert_allclose(u, [[-1, -1], [1, 1], [0, 0]], atol=1e-6)
+    np.testing.assert_allclose(from_unit(u, BOX), a, atol=1e-6)
+    np.testing.assert_allclose(from_unit(jnp.asarray([[3.0, -3.0]]), BOX), [[1.0, -1.0]])
+
+
+def test_log_probs_exact():
+    mean, log_std = jnp.asarray([[0.3, -0.2]]), jnp.asarray([[-0.5, 0.1]])
+    x = jnp.asarray([[0.1, 0.4]])
+    std = np.exp(np.asarray(log_std))
+    expected = np.sum(-0.5 * ((np.asarray(x) - np.asarray(mean)) / std) ** 2 - np.log(std * np.sqrt(2 * np.pi)))
+    np.testing.assert_allclose(gaussian_log_prob(mean, log_std, x), [expected], rtol=1e-5)
+    # the stable log-Jacobian of the sampler agrees with the density at the sampled action
+    a, logp = sample_tanh_gaussian(jax.random.PRNGKey(0), jnp.tile(mean, (500, 1)), jnp.tile(log_std, (500, 1)))
+    assert np.all(np.abs(np.asarray(a)) < 1)
+    np.testing.assert_allclose(logp, tanh_log_prob(jnp.tile(mean, (500, 1)), jnp.tile(log_std, (500, 1)), a),
+                               rtol=1e-3, atol=1e-3)
+
+
+def test_critic_is_one_stacked_network():
+    critic = Critic((8, 8), size=5)
+    params = jax.jit(critic.init)(jax.random.PRNGKey(0), jnp.zeros((1, 3)), jnp.zeros((1, 2)))
+    kernels = [x.shape for x in jax.tree.leaves(params) if x.ndim == 3]
+    assert kernels[0][0] == 5 and len(kernels) == 3  # every layer's kernel stacked on one axis
+    out = jax.jit(critic.apply)(params, jnp.ones((4, 7, 3)), jnp.ones((4, 7, 2)))
+    assert out.shape == (5, 4, 7)  # extra leading axes (sampled actions per state) are kept
+    assert float(jnp.std(out[:, 0, 0])) > 0  # the members are initialised apart
+
+
+def test_td3bc_lambda_and_cql_penalty_exact():
+    from tether.algos.continuous import cql, sac, td3bc
+
+    cfg = algos.get("td3bc", "continuous").make_config({})
+    q = jnp.asarray([[2.0, -4.0], [9.0, 9.0]])  # critics × batch; λ uses the first critic
+    pi = jnp.zeros((2, 2))
+    b = fixed_batch(4)
+    b = b._replace(observations=b.observations[:2], actions=jnp.asarray([[1.0, 0.0], [0.0, -1.0]]))
+    loss, m = td3bc.actor_objective(pi, q, b, cfg)
+    np.testing.assert_allclose(float(m["lambda"]), 2.5 / 3.0, rtol=1e-6)
+    np.testing.assert_allclose(float(loss), -(2.5 / 3.0) * -1.0 + 0.5, rtol=1e-6)
+
+    # a critic that is the same constant everywhere: with importance sampling the logsumexp is the
+    # constant plus log E[1/density], so the gap stays positive; without it, it is exactly 0
+    ccfg = algos.get("cql", "continuous").make_config({"hidden": (4,), "num_samples": 4,
+                                                       "importance_sample": False})
+    params = jax.jit(lambda k: sac.init(k, SPEC, ccfg))(jax.random.PRNGKey(0)).params
+    params = {**params, "critic": jax.tree.map(jnp.zeros_like, params["critic"])}
+    batch = fixed_batch(8)
+    penalty, pm = jax.jit(lambda p: cql.conservative_penalty(p, jnp.zeros((2, 8)), batch, ccfg, SPEC,
+                                                             jax.random.PRNGKey(1)))(params)
+    np.testing.assert_allclose([float(penalty), float(pm["cql_gap"])], [0.0, 0.0], atol=1e-5)
+
+
+# ---------------------------------------------------------------- names across action kinds
+
+
+def test_paper_names_mean_both_kinds():
+    for name in ("bc", "cql", "iql"):
+        assert algos.kinds(name) == ["discrete", "continuous"]
+        assert algos.get(name, "discrete").action_kind == "discrete"
+        assert algos.get(name, "continuous").action_kind == "continuous"
+        assert algos.get(name).action_kind == "discrete"  # run folders from before continuous
+    assert algos.kinds("dqn") == ["discrete"] and algos.kinds("td3bc") == ["continuous"]
+    assert algos.get("td3bc").action_kind == "continuous"  # a name's only kind needs no kind
+    assert "td3bc" in algos.names(None) and "td3bc" not in algos.names()
+    with pytest.raises(ConfigError, match="unknown algorithm 'nope'.*td3bc"):
+        algos.kinds("nope")
+
+
+def test_kind_mismatch_is_one_line_naming_both(tiny_continuous, tiny_discrete):
+    with pytest.raises(ConfigError) as e:
+        train(tiny_continuous, "dqn", steps=1, progress=False)
+    assert str(e.value) == ("algorithm dqn takes discrete actions but dataset tiny.npz has "
+                            "continuous actions")
+    with pytest.raises(ConfigError) as e:
+        train(tiny_discrete, "td3bc", steps=1, progress=False)
+    assert str(e.value) == ("algorithm td3bc takes continuous actions but dataset tiny.parquet has "
+                            "discrete actions")
+    with pytest.raises(ConfigError, match="takes continuous actions, not discrete"):
+        algos.get("td3", "discrete")
+
+
+def test_run_keeps_kind_and_observation_statistics(tiny_continuous, tmp_path):
+    run = train(tiny_continuous, "td3bc", {"hidden": (16, 16)}, steps=10, chunk_size=10,
+                out=tmp_path / "r", progress=False)
+    saved = json.loads((tmp_path / "r" / "config.json").read_text())
+    assert saved["algo"] == "td3bc" and saved["action_kind"] == "continuous"
+    mean, std = observation_stats(tiny_continuous.observations)
+    np.testing.assert_allclose(saved["spec"]["obs_mean"], mean)
+    np.testing.assert_allclose(saved["spec"]["obs_std"], std)
+    np.testing.assert_allclose(std, tiny_continuous.observations.std(0) + 1e-3, rtol=1e-5)
+    loaded = Run.load(tmp_path / "r")
+    assert loaded.spec == run.spec and loaded.algo is run.algo
+    obs = tiny_continuous.observations
+    np.testing.assert_array_equal(loaded.act(obs), run.act(obs))
+    # the statistics are applied in act: the same parameters without them act differently
+    bare = Run(run.algo, run.config, Spec(3, BOX), run.settings, run.state, run.step)
+    assert not np.allclose(bare.act(obs), run.act(obs))
+    # continuous diagnostics: Q at logged vs random and policy actions against the value bound
+    line = run.metrics[-1]
+    for key in ("q_above_bound", "q_below_bound", "ood_gap", "probe_q_data", "probe_q_ood",
+                "overestimation", "policy_distance", "q_data", "q_ood", "td_error"):
+        assert np.isfinite(line[key]), key
+    assert line["probe_q_ood"] - line["probe_q_data"] == pytest.approx(line["ood_gap"], abs=1e-5)
+
+
+def test_same_name_loads_the_kind_it_was_trained_with(tiny_continuous, tmp_path):
+    train(tiny_continuous, "bc", {"hidden": (8,)}, steps=4, chunk_size=4, out=tmp_path / "bc",
+          progress=False, diagnostics=False)
+    loaded = Run.load(tmp_path / "bc")
+    assert loaded.algo.action_kind == "continuous" and loaded.algo.name == "bc"
+    assert loaded.act(tiny_continuous.observations).shape == (1, 5, 2)
+
+
+# ---------------------------------------------------------------- learning (slow)
+
+
+def pendulum_controller(noise: float):
+    """Energy pumping until near upright, then PD: about −130 per episode without noise."""
+
+    def policy(obs, rng):
+        c, s, w = obs
+        if c > 0.85:
+            u = -(10.0 * np.arctan2(s, c) + 2.0 * w)
+        else:
+            energy = 0.5 * w**2 + 15.0 * (c - 1.0)  # 0 at rest upright (θ̈ = 15 sin θ + 3u)
+            u = 2.0 * np.sign(w) if energy < 0 else -0.5 * np.sign(w)
+        return np.array([np.clip(u + noise * rng.normal(), -2.0, 2.0)], np.float32), None
+
+    return policy
+
+
+def pendulum_mixed():
+    """30 episodes of the controller with heavy noise plus 30 uniformly random ones (12 000 steps)."""
+    from tether.data import Dataset
+    from tether.envs.collect import rollouts
+
+    noisy = rollouts("Pendulum-v1", pendulum_controller(2.0), episodes=30, seed=0)
+    rand = rollouts("Pendulum-v1", None, episodes=30, seed=100)
+    return Dataset.concatenate([noisy, rand]), noisy.episode_returns.mean(), rand.episode_returns.mean()
+
+
+@pytest.mark.slow
+def test_td3bc_and_iql_beat_random_on_pendulum():
+    from tether.evaluate import evaluate
+
+    data, noisy_return, random_return = pendulum_mixed()
+    assert random_return < -1000 and noisy_return > -600
+    returns = {}
+    for name in ("td3bc", "iql", "bc"):
+        run = train(data, name, {"hidden": (64, 64)}, steps=5000, seeds=2, chunk_size=1000,
+                    progress=False)
+        returns[name] = evaluate(run, "Pendulum-v1", episodes=5, seed=10).mean
+    print({k: v.round(1).tolist() for k, v in returns.items()}, noisy_return, random_return)
+    for name in ("td3bc", "iql"):
+        assert np.all(returns[name] > random_return + 400), (name, returns[name])
