@@ -217,12 +217,12 @@ def pendulum_controller(noise: float):
 
 
 def pendulum_mixed():
-    """30 episodes of the controller with heavy noise plus 30 uniformly random ones (12 000 steps)."""
+    """30 episodes of the controller with noise (σ = 1 N·m) and 10 uniformly random ones (8 000 steps)."""
     from tether.data import Dataset
     from tether.envs.collect import rollouts
 
-    noisy = rollouts("Pendulum-v1", pendulum_controller(2.0), episodes=30, seed=0)
-    rand = rollouts("Pendulum-v1", None, episodes=30, seed=100)
+    noisy = rollouts("Pendulum-v1", pendulum_controller(1.0), episodes=30, seed=0)
+    rand = rollouts("Pendulum-v1", None, episodes=10, seed=100)
     return Dataset.concatenate([noisy, rand]), noisy.episode_returns.mean(), rand.episode_returns.mean()
 
 
@@ -231,12 +231,12 @@ def test_td3bc_and_iql_beat_random_on_pendulum():
     from tether.evaluate import evaluate
 
     data, noisy_return, random_return = pendulum_mixed()
-    assert random_return < -1000 and noisy_return > -600
+    assert random_return < -1000 and noisy_return > -300
     returns = {}
     for name in ("td3bc", "iql", "bc"):
-        run = train(data, name, {"hidden": (64, 64)}, steps=5000, seeds=2, chunk_size=1000,
+        run = train(data, name, {"hidden": (64, 64)}, steps=4000, seeds=2, chunk_size=1000,
                     progress=False)
         returns[name] = evaluate(run, "Pendulum-v1", episodes=5, seed=10).mean
     print({k: v.round(1).tolist() for k, v in returns.items()}, noisy_return, random_return)
     for name in ("td3bc", "iql"):
-        assert np.all(returns[name] > random_return + 400), (name, returns[name])
+        assert np.all(returns[name] > random_return + 500), (name, returns[name])

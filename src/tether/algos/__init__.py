@@ -22,10 +22,13 @@ _MODULES = {
         "iql": "tether.algos.iql",
     },
     "continuous": {
+        "awac": "tether.algos.continuous.awac",
         "bc": "tether.algos.continuous.bc",
         "cql": "tether.algos.continuous.cql",
+        "edac": "tether.algos.continuous.edac",
         "iql": "tether.algos.continuous.iql",
         "sac": "tether.algos.continuous.sac",
+        "sacn": "tether.algos.continuous.sacn",
         "td3": "tether.algos.continuous.td3",
         "td3bc": "tether.algos.continuous.td3bc",
     },

@@ -31,6 +31,7 @@ class Ensemble(nn.Module):
     hidden: Sequence[int]
     out: int
     size: int
+    split_inputs: bool = False  # x is [size, ...]: member i sees x[i] (same parameters either way)
 
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
@@ -38,7 +39,7 @@ class Ensemble(nn.Module):
             MLP,
             variable_axes={"params": 0},
             split_rngs={"params": True},
-            in_axes=None,
+            in_axes=0 if self.split_inputs else None,
             axis_size=self.size,
         )
         return stacked(hidden=self.hidden, out=self.out)(x)
@@ -119,7 +120,9 @@ class Critic(nn.Module):
 
     hidden: Sequence[int]
     size: int = 2
+    split_inputs: bool = False  # obs and actions are [size, ...], one slice per member (EDAC)
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray, actions: jnp.ndarray) -> jnp.ndarray:
-        return Ensemble(self.hidden, 1, self.size)(jnp.concatenate([obs, actions], axis=-1))[..., 0]
+        x = jnp.concatenate([obs, actions], axis=-1)
+        return Ensemble(self.hidden, 1, self.size, self.split_inputs, name="Ensemble_0")(x)[..., 0]

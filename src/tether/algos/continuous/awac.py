@@ -1,0 +1,108 @@
+"""Advantage-weighted actor-critic: the critic evaluates the current policy (twin Q, actions
+sampled from it at s'), and the actor is the logged actions reweighted by exp(A / λ), with
+A = Q(s, a_data) − Q(s, a ~ π(s)): a policy-improvement step that never leaves the data's actions."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from tether.algos.continuous.common import (
+    METRIC_ROWS,
+    pairs,
+    prepare,
+    random_actions,
+    value_metrics,
+)
+from tether.algos.core import Algorithm, Batch, Metrics, Spec, from_unit, polyak, to_unit
+from tether.algos.nets import Critic, GaussianPolicy, gaussian_log_prob
+
+
+@dataclass(frozen=True)
+class AWACConfig:  # Nair et al. 2020, "AWAC: Accelerating Online RL with Offline Datasets", Eqs. 9–10, Alg. 1
+    awac_lambda: float = 1.0  # λ: temperature of the advantage weights exp(A / λ)
+    max_weight: float = 100.0  # clip on the weights (as IQL's; the reference code's exp_adv_max)
+    gamma: float = 0.99
+    tau: float = 0.005
+    learning_rate: float = 3e-4  # Adam, actor and critics
+    hidden: tuple[int, ...] = (256, 256)
+    normalize_observations: bool = False
+
+
+class AWACState(NamedTuple):
+    params: dict  # {"q": twin critics as one stacked network, "pi": Gaussian actor}
+    target_q: dict
+    opt_state: optax.OptState
+    key: jax.Array
+
+
+def nets(spec: Spec, cfg: AWACConfig):
+    return Critic(cfg.hidden, 2), GaussianPolicy(cfg.hidden, spec.act_dim)
+
+
+def init(key: jax.Array, spec: Spec, cfg: AWACConfig) -> AWACState:
+    kq, kp, key = jax.random.split(key, 3)
+    q, pi = nets(spec, cfg)
+    obs, act = jnp.zeros((1, spec.obs_dim)), jnp.zeros((1, spec.act_dim))
+    params = {"q": q.init(kq, obs, act), "pi": pi.init(kp, obs)}
+    return AWACState(params, params["q"], optax.adam(cfg.learning_rate).init(params), key)
+
+
+def _sample(key, mean, log_std):
+    return jnp.clip(mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape), -1.0, 1.0)
+
+
+def update(state: AWACState, batch: Batch, cfg: AWACConfig, spec: Spec) -> tuple[AWACState, Metrics]:
+    q_net, pi_net = nets(spec, cfg)
+    b = prepare(batch, spec)
+    key, k_next, k_pi, k_rand = jax.random.split(state.key, 4)
+    a_next = _sample(k_next, *pi_net.apply(state.params["pi"], b.next_observations))
+    q_next = q_net.apply(state.target_q, b.next_observations, a_next).min(0)
+    target = b.rewards + cfg.gamma * (1.0 - b.terminals) * q_next  # policy evaluation (Eq. 9)
+
+    def loss_fn(params):
+        q_data = q_net.apply(params["q"], b.observations, b.actions)  # [2, B]
+        q_loss = ((q_data - target) ** 2).mean(axis=1).sum()
+        mean, log_std = pi_net.apply(params["pi"], b.observations)
+        a_pi = jax.lax.stop_gradient(_sample(k_pi, mean, log_std))
+        q_pi = q_net.apply(jax.lax.stop_gradient(params["q"]), b.observations, a_pi).min(0)
+        adv = jax.lax.stop_gradient(q_data.min(0) - q_pi)  # A(s, a) with V(s) ≈ Q(s, a ~ π)
+        weight = jnp.minimum(jnp.exp(adv / cfg.awac_lambda), cfg.max_weight)
+        actor_loss = -(weight * gaussian_log_prob(mean, log_std, b.actions)).mean()  # Eq. 10
+        return q_loss + actor_loss, (q_data, mean, q_loss, actor_loss, adv)
+
+    (_, (q_data, mean, q_loss, actor_loss, adv)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    updates, opt_state = optax.adam(cfg.learning_rate).update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    rows = b.observations[:METRIC_ROWS]
+    off = jnp.stack([random_actions(k_rand, (rows.shape[0], spec.act_dim)), mean[:METRIC_ROWS]])
+    q_random, q_policy = q_net.apply(state.params["q"], *pairs(rows, jax.lax.stop_gradient(off))).min(0)
+    metrics = {"loss": q_loss, "q_loss": q_loss, "actor_loss": actor_loss, "advantage": adv.mean(),
+               **value_metrics(q_data.min(0), q_random, q_policy, q_data - target)}
+    return AWACState(params, polyak(state.target_q, params["q"], cfg.tau), opt_state, key), metrics
+
+
+def act(state: AWACState, obs: jax.Array, cfg: AWACConfig, spec: Spec) -> jax.Array:
+    mean, _ = nets(spec, cfg)[1].apply(state.params["pi"], spec.normalize(obs))
+    return from_unit(mean, spec.action_space)
+
+
+def q_at(state: AWACState, obs: jax.Array, actions: jax.Array, cfg: AWACConfig, spec: Spec) -> jax.Array:
+    unit = to_unit(actions, spec.action_space)
+    return nets(spec, cfg)[0].apply(state.params["q"], spec.normalize(obs), unit).min(0)
+
+
+ALGORITHM = Algorithm(
+    name="awac",
+    config=AWACConfig,
+    action_kind="continuous",
+    init=init,
+    update=update,
+    act=act,
+    q_at=q_at,
+    summary="advantage-weighted actor-critic (policy-evaluation critic, exp(A/λ)-weighted actor)",
+)
