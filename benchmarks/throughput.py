@@ -2,7 +2,8 @@
 
 steps/s is the median of 3 timed chunks after a compile chunk; compile time is reported apart.
 The diagnostics' cost is one probe check per 1000-update chunk, as a share of the chunk's time.
-Shapes follow the foundation issue: obs 8, 4 discrete actions, 256×256 MLPs, batch 256, 1 seed.
+Shapes follow the foundation issue: obs 8, 4 discrete actions, 256×256 MLPs, batch 256, 1 seed;
+the continuous algorithms follow issue 4: obs 17, 6 action dimensions in [−1, 1] (a locomotion set).
 This machine's speed varies from run to run, so each algorithm is also given as a ratio to a
 reference measured in the same run: one Adam regression step of the same MLP on the same batch,
 the least any update that trains one such network can cost.
@@ -27,10 +28,11 @@ from tether.algos.core import Spec
 from tether.algos.nets import MLP
 from tether.atomic import atomic_write
 from tether.data.dataset import Dataset
-from tether.data.spaces import Discrete
+from tether.data.spaces import Box, Discrete
 from tether.train import DeviceData, Settings, chunk_runner, init_keys, init_states
 
 DISCRETE = {"obs_dim": 8, "num_actions": 4, "steps": 100_000}
+CONTINUOUS = {"obs_dim": 17, "act_dim": 6, "steps": 100_000}
 ENGINE_CHUNK = 1000  # train()'s default chunk_size: the monitors run once per chunk
 
 
@@ -46,8 +48,20 @@ def synthetic_discrete(obs_dim: int, num_actions: int, steps: int, seed: int = 0
     )
 
 
+def synthetic_continuous(obs_dim: int, act_dim: int, steps: int, seed: int = 0) -> Dataset:
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(steps, obs_dim)).astype(np.float32)
+    term = np.zeros(steps, bool)
+    term[999::1000] = True
+    return Dataset.from_transitions(
+        obs, rng.uniform(-1, 1, (steps, act_dim)).astype(np.float32), rng.normal(size=steps).astype(np.float32),
+        np.roll(obs, -1, axis=0), term, np.zeros(steps, bool), Box((-1.0,) * act_dim, (1.0,) * act_dim),
+        origin="synthetic",
+    )
+
+
 def measure(name: str, ds: Dataset, batch_size: int, chunk: int, repeats: int = 3) -> dict:
-    algo = algos.get(name)
+    algo = algos.get(name, ds.action_space.kind)
     cfg = algo.make_config({})
     spec = Spec(ds.obs_dim, ds.action_space)
     settings = Settings(steps=chunk, seeds=1, batch_size=batch_size, chunk_size=chunk)
@@ -77,8 +91,10 @@ def diagnostics_cost(algo, cfg, spec: Spec, ds: Dataset, states, steps_per_s: fl
 
 
 def reference(ds: Dataset, batch_size: int, chunk: int, repeats: int = 3) -> dict:
-    """Steps/s of a plain supervised step: MLP(256, 256) regression on Q-sized outputs, Adam."""
-    net, opt = MLP((256, 256), ds.action_space.n), optax.adam(3e-4)
+    """Steps/s of a plain supervised step: MLP(256, 256) regression on Q-sized outputs (discrete)
+    or action-sized ones (continuous), Adam."""
+    out = ds.action_space.n if ds.discrete else ds.action_space.dim
+    net, opt = MLP((256, 256), out), optax.adam(3e-4)
 
     def one(carry, data: DeviceData, length: int):
         def body(c, _):
@@ -122,19 +138,12 @@ def timed(run, carry, data: DeviceData, chunk: int, repeats: int) -> dict:
     }
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--algos", default=",".join(algos.names()), help="comma-separated names")
-    p.add_argument("--batch-size", type=int, default=256)
-    p.add_argument("--chunk", type=int, default=2000, help="updates per timed chunk")
-    p.add_argument("--json", dest="json_path", help="also write the results here")
-    args = p.parse_args()
-
-    ds = synthetic_discrete(DISCRETE["obs_dim"], DISCRETE["num_actions"], DISCRETE["steps"])
+def run_set(ds: Dataset, names: list[str], args) -> dict:
+    """The reference and each algorithm on one dataset, in this order, printed as they finish."""
     ref = reference(ds, args.batch_size, args.chunk)
     print(f"{'reference':10s} {ref['steps_per_s']:6.0f} steps/s  (one Adam step of the same MLP)")
     results = {"reference": ref}
-    for name in (n.strip() for n in args.algos.split(",")):
+    for name in names:
         r = results[name] = measure(name, ds, args.batch_size, args.chunk)
         r["ratio_to_reference"] = r["steps_per_s"] / ref["steps_per_s"]
         d = r["diagnostics"]
@@ -142,6 +151,26 @@ def main() -> None:
               f"min {r['min']:.0f}, max {r['max']:.0f}, compile {r['compile_s']:.1f} s); diagnostics "
               f"{d['check_ms']:.1f} ms per {ENGINE_CHUNK}-update chunk = {100 * d['overhead']:.2f}% "
               f"(probe built once in {d['probe_build_s']:.1f} s)", flush=True)
+    return results
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--algos", default=",".join(algos.names()), help="comma-separated names (discrete)")
+    p.add_argument("--continuous", default=",".join(algos.names("continuous")),
+                   help="comma-separated continuous names, on obs 17 / act 6 data ('' for none)")
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--chunk", type=int, default=2000, help="updates per timed chunk")
+    p.add_argument("--json", dest="json_path", help="also write the results here")
+    args = p.parse_args()
+
+    ds = synthetic_discrete(DISCRETE["obs_dim"], DISCRETE["num_actions"], DISCRETE["steps"])
+    results = run_set(ds, [n.strip() for n in args.algos.split(",") if n.strip()], args)
+    names = [n.strip() for n in args.continuous.split(",") if n.strip()]
+    if names:
+        print(f"continuous: obs {CONTINUOUS['obs_dim']}, act {CONTINUOUS['act_dim']}")
+        ds = synthetic_continuous(CONTINUOUS["obs_dim"], CONTINUOUS["act_dim"], CONTINUOUS["steps"])
+        results["continuous"] = run_set(ds, names, args)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     results["peak_rss_mb"] = peak_mb
     print(f"peak RSS {peak_mb:.0f} MB; jax {jax.__version__} on {jax.devices()[0].platform}, "

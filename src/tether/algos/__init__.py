@@ -24,6 +24,7 @@ _MODULES = {
     "continuous": {
         "awac": "tether.algos.continuous.awac",
         "bc": "tether.algos.continuous.bc",
+        "bcq": "tether.algos.continuous.bcq",
         "cql": "tether.algos.continuous.cql",
         "edac": "tether.algos.continuous.edac",
         "iql": "tether.algos.continuous.iql",

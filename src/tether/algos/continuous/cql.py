@@ -64,13 +64,14 @@ def conservative_penalty(params, q_data, b: Batch, cfg: CQLConfig, spec: Spec, k
     gap = (cfg.temperature * lse).mean(axis=1) - q_data.mean(axis=1)  # [critics]
     metrics = {"cql_gap": gap.mean(), "q_sampled": q_sampled.min(0).mean()}
     if not cfg.lagrange:
-        return cfg.cql_alpha * gap.sum(), metrics
+        return cfg.cql_alpha * gap.sum(), {**metrics, "cql_penalty": cfg.cql_alpha * gap.sum()}
     # dual descent: α′ rises while the gap exceeds τ; the critics see α′ as a constant
     alpha_prime = jnp.clip(jnp.exp(params["log_alpha_prime"]), 0.0, 1e6)
     weighted = cfg.cql_alpha * (gap - cfg.target_action_gap)
     critic_term = jax.lax.stop_gradient(alpha_prime) * weighted.sum()
     dual_term = -alpha_prime * jax.lax.stop_gradient(weighted).sum()
-    return critic_term + dual_term, {**metrics, "alpha_prime": alpha_prime}
+    # the two terms cancel in value (not in gradient): the metric is the critics' term
+    return critic_term + dual_term, {**metrics, "alpha_prime": alpha_prime, "cql_penalty": critic_term}
 
 
 def behaviour_cloning_start(params, b: Batch, state, actor_loss, cfg: CQLConfig, spec: Spec, alpha, logp):

@@ -93,7 +93,8 @@ def make_update(critic_penalty=no_penalty, entropy_backup: bool = True, actor_ov
     """SAC's update with a penalty added to the critic loss (CQL's conservative term).
 
     critic_penalty(params, Q at the data [N, B], batch, cfg, spec, key) -> (loss, metrics); its
-    loss may also train the extra parameters (CQL's Lagrange α′). actor_override(params, batch,
+    loss may also train the extra parameters (CQL's Lagrange α′; its metric "cql_penalty" is the
+    value reported in "loss", as its dual terms cancel in value). actor_override(params, batch,
     state, sac actor loss, cfg, spec) may replace the actor loss (CQL's behaviour-cloning start).
     """
 
@@ -129,7 +130,7 @@ def make_update(critic_penalty=no_penalty, entropy_backup: bool = True, actor_ov
         q_random = q.apply(state.params["critic"],
                            *pairs(rows, random_actions(k_rand, (rows.shape[0], spec.act_dim)))).min(0)
         metrics = {
-            "loss": critic_loss + penalty, "critic_loss": critic_loss, "actor_loss": actor_loss,
+            "loss": critic_loss + pen_metrics.get("cql_penalty", penalty), "critic_loss": critic_loss, "actor_loss": actor_loss,
             "alpha_loss": alpha_loss, "alpha": jnp.exp(state.params["log_alpha"]), "entropy": -logp.mean(),
             **pen_metrics, **value_metrics(q_data.min(0), q_random, q_pi, q_data - target),
         }
