@@ -43,8 +43,8 @@ def fixed_batch(n=32, seed=0) -> Batch:
 
 def tiny_config(name: str, **extra) -> dict:
     cfg = {"hidden": (16, 16), **extra}
-    if name == "cql":
-        cfg["num_samples"] = 3
+    cfg.update({"cql": {"num_samples": 3}, "bcq": {"vae_hidden": (16, 16), "num_samples": 3},
+                "sacn": {"num_critics": 3}, "edac": {"num_critics": 3}}.get(name, {}))
     return cfg
 
 
