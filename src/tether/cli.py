@@ -9,6 +9,7 @@ from pathlib import Path
 import click
 from rich.console import Console
 
+from tether import runconfig
 from tether.errors import TetherError
 
 console = Console()
@@ -263,6 +264,7 @@ def _value(raw: str):
 @click.option("--stop-on-divergence", is_flag=True,
               help="Stop when a seed's divergence alarm fires; keep the last healthy parameters.")
 @click.option("--no-diagnostics", is_flag=True, help="Skip the extrapolation monitors (and the alarm).")
+@runconfig.option
 def train(algo, dataset_path, steps, seeds, seed, out, resume, batch_size, chunk_size,
           checkpoint_every, overrides, stop_on_divergence, no_diagnostics) -> None:
     """Train an algorithm on a dataset into a run folder.
@@ -270,6 +272,9 @@ def train(algo, dataset_path, steps, seeds, seed, out, resume, batch_size, chunk
     After every chunk each seed is measured on a fixed probe of dataset states: Q-values outside
     the value bound, the OOD gap, overestimation against observed returns and how often the policy
     picks actions the data rarely takes there. The divergence alarm's rule is in diagnostics.json.
+
+    Every option can come from --config FILE instead (TOML, or a run's config.json to repeat that
+    run); options given on the command line override the file's.
     """
     if stop_on_divergence and no_diagnostics:
         raise click.UsageError("--stop-on-divergence needs the diagnostics; drop --no-diagnostics")
@@ -278,8 +283,10 @@ def train(algo, dataset_path, steps, seeds, seed, out, resume, batch_size, chunk
     from tether.train import train as run_training
 
     registry.get(algo)  # an unknown name fails before the dataset is read
+    options = {**runconfig.algo_options(algo), **_parse_set(overrides)}
     ds = load(dataset_path)
-    run = run_training(ds, algo, _parse_set(overrides), steps=steps, seeds=seeds, seed=seed,
+    runconfig.check_dataset(ds)
+    run = run_training(ds, algo, options, steps=steps, seeds=seeds, seed=seed,
                        batch_size=batch_size, chunk_size=chunk_size,
                        checkpoint_every=checkpoint_every, out=out, resume=resume,
                        progress=_interactive(), dataset_path=str(Path(dataset_path).resolve())
@@ -348,6 +355,119 @@ def report(run_dirs, out, episodes, env_id) -> None:
         for m in r.missing:
             console.print(f"{r.label}: missing {m}", highlight=False)
     console.print(f"wrote {written[-1]} and {written[-2]}", highlight=False)
+
+
+@cli.command("export")
+@click.argument("run_dir", metavar="RUN", type=click.Path())
+@click.option("--seed", type=int, default=None, help="Which of the run's seeds [default: its first].")
+@click.option("--format", "fmt", required=True, type=click.Choice(["numpy", "onnx"]),
+              help="numpy: one .npz of weights for tether/export_loader.py (NumPy only); "
+                   "onnx: an ONNX graph, checked with onnxruntime.")
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="File to write.")
+def export_(run_dir, seed, fmt, out) -> None:
+    """Write one seed's greedy policy for use without JAX: action and the logits or Q-values
+    it takes the argmax of (observation normalisation included). Checked against the JAX policy
+    on random observations before it is written."""
+    from tether.export import export
+
+    r = export(run_dir, out, fmt, seed=seed)
+    click.echo(f"wrote {out}: {r.algo} seed {r.seed} at step {r.step}, outputs {', '.join(r.outputs)}; "
+               f"matches the JAX policy (largest difference {r.max_abs_diff:.1e})")
+
+
+# ---------------------------------------------------------------------- off-policy evaluation
+
+
+def _ope_options(f):
+    """Options shared by `ope` and `recommend`."""
+    for opt in reversed([
+        click.option("--dataset", "dataset_path", required=True, type=click.Path(),
+                     help="Dataset file, or a benchmark name (see `tether dataset list`)."),
+        click.option("--behavior", default="auto", show_default=True,
+                     type=click.Choice(["auto", "logged", "counts", "bc"]),
+                     help="Behaviour probabilities: logged, else counts (tabular data), else fitted BC."),
+        click.option("--bootstrap", default=200, show_default=True, type=click.IntRange(0),
+                     help="Resamples of the episodes behind each percentile interval."),
+        click.option("--confidence", default=0.95, show_default=True, type=click.FloatRange(0.5, 0.999)),
+        click.option("--fqe-steps", default=20_000, show_default=True, type=click.IntRange(1),
+                     help="FQE updates (FQE is the model of dr and wdr)."),
+        click.option("--fqe-bootstrap", default=0, show_default=True, type=click.IntRange(0),
+                     help="FQE refits on resampled episodes, for FQE's own interval."),
+        click.option("--gamma", type=click.FloatRange(0.0, 1.0, min_open=True), default=None,
+                     help="Discount [default: the dataset's metadata gamma]."),
+        click.option("--stochastic", is_flag=True,
+                     help="Evaluate each run's action probabilities instead of its greedy policy."),
+        click.option("--seed", default=0, show_default=True, type=int),
+        click.option("--env", "env_id", default=None,
+                     help="Also roll the policies out in this environment: true values, rank "
+                          "correlation, regret@k."),
+        click.option("--episodes", default=20, show_default=True, type=click.IntRange(1),
+                     help="Rollouts per policy with --env."),
+        click.option("--json", "json_path", type=click.Path(dir_okay=False),
+                     help="Also write the results as JSON here; '-' prints only JSON."),
+    ]):
+        f = opt(f)
+    return f
+
+
+def _ope_settings(kw: dict) -> dict:
+    return {"behavior": kw["behavior"], "bootstrap": kw["bootstrap"], "confidence": kw["confidence"],
+            "fqe_steps": kw["fqe_steps"], "fqe_bootstrap": kw["fqe_bootstrap"], "gamma": kw["gamma"],
+            "seed": kw["seed"], "stochastic": kw["stochastic"], "env_id": kw["env_id"],
+            "episodes": kw["episodes"]}
+
+
+def _emit_json(json_path: str | None, payload: dict) -> bool:
+    """Write JSON where asked; True when it went to stdout (and the tables should not)."""
+    if not json_path:
+        return False
+    text = json.dumps(payload, indent=2)
+    if json_path == "-":
+        click.echo(text)
+        return True
+    from tether.atomic import atomic_write
+
+    atomic_write(Path(json_path), text.encode())
+    return False
+
+
+@cli.command()
+@click.argument("run_dirs", metavar="RUN [RUN ...]", nargs=-1, required=True, type=click.Path())
+@click.option("--method", default="all", show_default=True,
+              help="all, or a comma list of is, pdis, wis, cwpdis, fqe, dr, wdr, model.")
+@_ope_options
+def ope(run_dirs, method, dataset_path, json_path, **kw) -> None:
+    """Estimate every seed's policy of each RUN from the dataset alone, with intervals."""
+    from tether import load
+    from tether.ope.commands import ope_tables, run_ope
+
+    ev, sel = run_ope(run_dirs, load(dataset_path), methods=method, **_ope_settings(kw))
+    if not _emit_json(json_path, {**ev.to_dict(), "selection": sel}):
+        out = console if console.is_terminal else Console(width=160)
+        for item in ope_tables(ev, sel):
+            out.print(item)
+
+
+@cli.command()
+@click.argument("run_dirs", metavar="RUN [RUN ...]", nargs=-1, required=True, type=click.Path())
+@click.option("--method", default="wdr", show_default=True,
+              help="The estimator whose lower bound decides: is, pdis, wis, cwpdis, fqe, dr, wdr, model.")
+@click.option("--bound", default="bootstrap", show_default=True, type=click.Choice(["bootstrap", "hcope"]),
+              help="hcope: the high-confidence IS bound (with --method is).")
+@click.option("--margin", default=0.0, show_default=True, type=float,
+              help="How far above the behaviour's value the lower bound must be.")
+@_ope_options
+def recommend(run_dirs, method, bound, margin, dataset_path, json_path, **kw) -> None:
+    """Deployment gate: recommend the policy whose lower bound beats the behaviour, or none."""
+    from tether import load
+    from tether.ope.commands import recommend_lines, run_recommend
+
+    rec = run_recommend(run_dirs, load(dataset_path), method=method, bound=bound, margin=margin,
+                        **_ope_settings(kw))
+    if not _emit_json(json_path, rec.to_dict()):
+        out = console if console.is_terminal else Console(width=160)
+        for item in recommend_lines(rec):
+            out.print(item)
 
 
 def _print_table(title: str, columns: list[str], rows: list[list]) -> None:
