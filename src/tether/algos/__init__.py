@@ -47,7 +47,8 @@ def kinds(name: str) -> list[str]:
     """The action kinds `name` has an implementation for; an unknown name is refused."""
     found = [k for k in KINDS if name in _MODULES[k]]
     if not found:
-        raise ConfigError(f"unknown algorithm {name!r}; known: {', '.join(names(None))}")
+        known = "; ".join(f"{', '.join(names(k))} ({k})" for k in KINDS)
+        raise ConfigError(f"unknown algorithm {name!r}; known: {known}")
     return found
 
 
