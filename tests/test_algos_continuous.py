@@ -171,6 +171,19 @@ def test_paper_names_mean_both_kinds():
         algos.kinds("nope")
 
 
+def test_cli_lists_both_kinds():
+    from click.testing import CliRunner
+
+    from tether.cli import cli
+
+    result = CliRunner().invoke(cli, ["algos"])
+    assert result.exit_code == 0
+    rows = [line.split()[:2] for line in result.output.splitlines()]
+    rows = [r for r in rows if len(r) == 2 and r[1] in algos.KINDS]  # summaries may wrap
+    assert ["iql", "discrete"] in rows and ["iql", "continuous"] in rows and ["td3bc", "continuous"] in rows
+    assert len(rows) == len(algos.names("discrete")) + len(algos.names("continuous"))
+
+
 def test_kind_mismatch_is_one_line_naming_both(tiny_continuous, tiny_discrete):
     with pytest.raises(ConfigError) as e:
         train(tiny_continuous, "dqn", steps=1, progress=False)
