@@ -13,39 +13,41 @@ from tether.algos.core import Algorithm, Batch, Spec
 from tether.errors import ConfigError
 
 KINDS = ("discrete", "continuous")
-_MODULES = {
-    "discrete": {
-        "bc": "tether.algos.bc",
-        "bcq": "tether.algos.bcq",
-        "cql": "tether.algos.cql",
-        "dqn": "tether.algos.dqn",
-        "iql": "tether.algos.iql",
-    },
-    "continuous": {
-        "awac": "tether.algos.continuous.awac",
-        "bc": "tether.algos.continuous.bc",
-        "bcq": "tether.algos.continuous.bcq",
-        "cql": "tether.algos.continuous.cql",
-        "edac": "tether.algos.continuous.edac",
-        "iql": "tether.algos.continuous.iql",
-        "sac": "tether.algos.continuous.sac",
-        "sacn": "tether.algos.continuous.sacn",
-        "td3": "tether.algos.continuous.td3",
-        "td3bc": "tether.algos.continuous.td3bc",
-    },
+_MODULES = {  # discrete: the registry's original table, under its original name
+    "bc": "tether.algos.bc",
+    "bcq": "tether.algos.bcq",
+    "cql": "tether.algos.cql",
+    "dqn": "tether.algos.dqn",
+    "iql": "tether.algos.iql",
 }
+_CONTINUOUS = {
+    "awac": "tether.algos.continuous.awac",
+    "bc": "tether.algos.continuous.bc",
+    "bcq": "tether.algos.continuous.bcq",
+    "cql": "tether.algos.continuous.cql",
+    "edac": "tether.algos.continuous.edac",
+    "iql": "tether.algos.continuous.iql",
+    "sac": "tether.algos.continuous.sac",
+    "sacn": "tether.algos.continuous.sacn",
+    "td3": "tether.algos.continuous.td3",
+    "td3bc": "tether.algos.continuous.td3bc",
+}
+
+
+def _table(kind: str) -> dict[str, str]:
+    return _MODULES if kind == "discrete" else _CONTINUOUS
 
 
 def names(kind: str | None = "discrete") -> list[str]:
     """The names with an implementation for `kind`; kind=None: every name of either kind."""
     if kind is None:
-        return sorted({n for table in _MODULES.values() for n in table})
-    return sorted(_MODULES[kind])
+        return sorted({n for k in KINDS for n in _table(k)})
+    return sorted(_table(kind))
 
 
 def kinds(name: str) -> list[str]:
     """The action kinds `name` has an implementation for; an unknown name is refused."""
-    found = [k for k in KINDS if name in _MODULES[k]]
+    found = [k for k in KINDS if name in _table(k)]
     if not found:
         known = "; ".join(f"{', '.join(names(k))} ({k})" for k in KINDS)
         raise ConfigError(f"unknown algorithm {name!r}; known: {known}")
@@ -62,7 +64,7 @@ def get(name: str, kind: str | None = None) -> Algorithm:
     kind = kind or available[0]
     if kind not in available:
         raise ConfigError(f"algorithm {name} takes {available[0]} actions, not {kind} ones")
-    return importlib.import_module(_MODULES[kind][name]).ALGORITHM
+    return importlib.import_module(_table(kind)[name]).ALGORITHM
 
 
 __all__ = ["KINDS", "Algorithm", "Batch", "Spec", "get", "kinds", "names"]
