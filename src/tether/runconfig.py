@@ -34,11 +34,14 @@ def algo_options(algo: str) -> dict:
     if loaded is None or not loaded["set"]:
         return {}
     path, options = loaded["path"], loaded["set"]
-    try:
-        algos.get(algo).make_config(options)
-    except ConfigError as e:
-        raise ConfigError(f"{path}: key {SET_KEY}: {e}") from None
-    return dict(options)
+    errors = []
+    for kind in algos.kinds(algo):  # the dataset's kind is not known yet: any kind's options do
+        try:
+            algos.get(algo, kind).make_config(options)
+            return dict(options)
+        except ConfigError as e:
+            errors.append(e)
+    raise ConfigError(f"{path}: key {SET_KEY}: {errors[0]}") from None
 
 
 def check_dataset(ds) -> None:
