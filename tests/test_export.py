@@ -271,3 +271,59 @@ def test_outputs_are_written_atomically(runs, tmp_path, monkeypatch):
     with pytest.raises(ConfigError, match="from the JAX policy"):
         export(runs["iql"], tmp_path / "policy.npz", "numpy")
     assert [p.name for p in tmp_path.iterdir()] == ["policy.onnx"]
+
+
+# ---------------------------------------------------------------------- continuous actions
+
+CONTINUOUS = [n for n in algos.names("continuous") if n != "bcq"]  # bcq's policy samples a VAE
+
+
+@pytest.fixture(scope="module")
+def continuous_runs() -> dict[str, Run]:
+    """Every continuous algorithm as initialised, on a box with unequal bounds per dimension and
+    a normaliser in the spec (as train() sets it for normalize_observations)."""
+    from tether.data import Box
+
+    space = Box(low=(-2.0, 0.0, -0.5), high=(2.0, 1.0, 0.5))
+    spec = Spec(5, space, obs_mean=(0.5, -1.0, 0.0, 2.0, 0.0), obs_std=(2.0, 0.5, 1.0, 1.0, 3.0))
+    out = {}
+    for name in CONTINUOUS + ["bcq"]:
+        algo = algos.get(name, "continuous")
+        cfg = algo.make_config({"hidden": (16, 16)})
+        states = [algo.init(jax.random.PRNGKey(s), spec, cfg) for s in (0, 1)]
+        out[name] = Run(algo, cfg, spec, Settings(steps=1, seeds=2), jax.tree.map(lambda *x: jnp.stack(x), *states), 1)
+    return out
+
+
+@pytest.mark.parametrize("fmt", ["numpy", "onnx"])
+@pytest.mark.parametrize("algo", CONTINUOUS)
+def test_continuous_policy_export_equals_the_jax_policy(continuous_runs, algo, fmt, tmp_path):
+    run = continuous_runs[algo]
+    obs = observations() * 3  # wide enough that some actions reach the bounds
+    out = tmp_path / f"policy.{'npz' if fmt == 'numpy' else 'onnx'}"
+    result = export(run, out, fmt, seed=1)
+    got = exported_outputs(out, fmt, obs)
+    want = run.act(obs)[1]
+    assert got["action"].dtype == np.float32 and got["action"].shape == want.shape == (64, 3)
+    np.testing.assert_allclose(got["action"], want, **TOL)
+    assert np.abs(want - run.act(obs)[0]).max() > 1e-3  # the second seed's policy
+    assert (got["action"] >= [-2, 0, -0.5]).all() and (got["action"] <= [2, 1, 0.5]).all()
+    assert result.max_abs_diff <= 1e-5
+
+
+def test_continuous_normaliser_is_part_of_the_export(continuous_runs, tmp_path):
+    import dataclasses
+
+    run = continuous_runs["td3bc"]
+    plain = Run(run.algo, run.config, dataclasses.replace(run.spec, obs_mean=None, obs_std=None),
+                run.settings, run.state, 1)
+    export(run, tmp_path / "a.npz", "numpy")
+    export(plain, tmp_path / "b.npz", "numpy")
+    obs = observations()
+    assert np.abs(Policy(tmp_path / "a.npz")(obs)["action"] - Policy(tmp_path / "b.npz")(obs)["action"]).max() > 1e-3
+
+
+def test_stochastic_bcq_is_refused_by_name(continuous_runs, tmp_path):
+    with pytest.raises(ConfigError, match="bcq cannot be exported"):
+        export(continuous_runs["bcq"], tmp_path / "p.npz", "numpy")
+    assert not (tmp_path / "p.npz").exists()

@@ -93,7 +93,7 @@ def export(run, out: str | Path, format: str, seed: int | None = None) -> Export
         "seed": seed,
         "step": run.step,
         "obs_dim": run.spec.obs_dim,
-        "num_actions": run.spec.num_actions,
+        **({"act_dim": graph.act_dim} if graph.continuous else {"num_actions": run.spec.num_actions}),
         "run": run.path.name if run.path is not None else None,
         "tether_version": _version(),
     }
@@ -119,6 +119,9 @@ def to_npz(graph: PolicyGraph, meta: dict) -> bytes:
     if graph.obs_mean is not None:
         arrays["obs_mean"] = np.asarray(graph.obs_mean, np.float32)
         arrays["obs_std"] = np.asarray(graph.obs_std, np.float32)
+    if graph.continuous:
+        arrays["action_low"] = np.asarray(graph.action_low, np.float32)
+        arrays["action_high"] = np.asarray(graph.action_high, np.float32)
     rule = {"rule": graph.rule, "score": graph.score, "behavior": graph.behavior,
             "threshold": graph.threshold, "nets": {n: len(v) for n, v in graph.nets.items()}}
     buf = io.BytesIO()
@@ -170,12 +173,25 @@ def to_onnx(graph: PolicyGraph, meta: dict) -> bytes:
         ratio = node("Div", [probs, top], "behavior_ratio")
         allowed = node("Greater", [ratio, const("threshold", graph.threshold)], "allowed")
         score = node("Where", [allowed, graph.score, const("minus_inf", -np.inf)], "allowed_scores")
-    node("ArgMax", [score], "action", axis=-1, keepdims=0)
-
     batch = "batch"
-    n = meta["num_actions"]
-    outputs = [helper.make_tensor_value_info("action", TensorProto.INT64, [batch])]
-    outputs += [helper.make_tensor_value_info(name, TensorProto.FLOAT, [batch, n]) for name in graph.nets]
+    if graph.continuous:  # tanh of the first act_dim outputs, mapped onto the action box
+        inits.append(numpy_helper.from_array(np.array([0], np.int64), "slice_start"))
+        inits.append(numpy_helper.from_array(np.array([graph.act_dim], np.int64), "slice_end"))
+        inits.append(numpy_helper.from_array(np.array([1], np.int64), "slice_axis"))
+        mean = node("Slice", [graph.score, "slice_start", "slice_end", "slice_axis"], "actor_mean")
+        unit = node("Tanh", [mean], "unit_action")
+        half = const("half_range", 0.5 * (graph.action_high - graph.action_low))
+        mid = const("mid_range", 0.5 * (graph.action_high + graph.action_low))
+        scaled = node("Add", [node("Mul", [unit, half], "scaled_unit"), mid], "box_action")
+        low = node("Max", [scaled, const("action_low", graph.action_low)], "action_above_low")
+        node("Min", [low, const("action_high", graph.action_high)], "action")
+        outputs = [helper.make_tensor_value_info("action", TensorProto.FLOAT, [batch, graph.act_dim])]
+        outputs += [helper.make_tensor_value_info(name, TensorProto.FLOAT, [batch, None]) for name in graph.nets]
+    else:
+        node("ArgMax", [score], "action", axis=-1, keepdims=0)
+        n = meta["num_actions"]
+        outputs = [helper.make_tensor_value_info("action", TensorProto.INT64, [batch])]
+        outputs += [helper.make_tensor_value_info(name, TensorProto.FLOAT, [batch, n]) for name in graph.nets]
     g = helper.make_graph(
         nodes, f"tether_{meta['algo']}_seed{meta['seed']}",
         [helper.make_tensor_value_info("obs", TensorProto.FLOAT, [batch, meta["obs_dim"]])],
@@ -221,7 +237,7 @@ def check(run, seed: int, graph: PolicyGraph, run_exported, what: str) -> float:
     worst = 0.0
     for name, want in expected.items():
         have = np.asarray(got[name])
-        if name == "action":
+        if name == "action" and not graph.continuous:
             # a tie within float rounding may break either way; any other difference is a bug
             scores = _allowed_scores(graph, got)
             rows = np.arange(len(obs))

@@ -5,7 +5,7 @@ This file imports nothing but NumPy and the standard library: copy it next to yo
     from export_loader import Policy
     policy = Policy("policy.npz")
     out = policy(obs)        # obs [batch, obs_dim] (or one [obs_dim] row) -> dict of arrays
-    out["action"]            # int64 [batch]: the greedy action
+    out["action"]            # int64 [batch]: the greedy action, or float32 [batch, act_dim] (continuous)
     out["q_values"]          # float32 [batch, n] where the policy is value-based (dqn, cql, bcq)
     out["logits"]            # float32 [batch, n] where it is a categorical policy (bc, iql)
     policy.meta              # algorithm, seed, training step, rule, ...
@@ -42,6 +42,11 @@ class Policy:
             x = (x - self.arrays["obs_mean"]) / self.arrays["obs_std"]
         out = {name: self._net(name, x) for name in self.meta["nets"]}
         score = out[self.meta["score"]]
+        if self.meta["rule"] == "tanh_box":  # continuous: tanh of the mean, mapped onto the bounds
+            low, high = self.arrays["action_low"], self.arrays["action_high"]
+            unit = np.tanh(score[:, : len(low)])
+            out["action"] = np.clip(low + (unit + 1) * 0.5 * (high - low), low, high).astype(np.float32)
+            return {k: v[0] for k, v in out.items()} if single else out
         if self.meta["rule"] == "constrained_argmax":
             # BCQ: only actions whose behaviour probability is above threshold x the largest one
             g = out[self.meta["behavior"]]

@@ -81,7 +81,7 @@ def observation_stats(observations) -> tuple[tuple[float, ...], tuple[float, ...
     return tuple(obs.mean(0).tolist()), tuple((obs.std(0) + OBS_STD_EPS).tolist())
 
 
-POLICY_RULES = ("argmax", "constrained_argmax")
+POLICY_RULES = ("argmax", "constrained_argmax", "tanh_box")
 
 
 @dataclass(frozen=True)
@@ -94,6 +94,8 @@ class PolicyGraph:
       argmax:             action = argmax_a nets[score](x)
       constrained_argmax: action = argmax of nets[score](x) over the actions a with
                           softmax(nets[behavior](x))_a / max_a' softmax(...)_a' > threshold
+      tanh_box:           (continuous) u = tanh(nets[score](x)[:, :act_dim]), action =
+                          clip(low + (u + 1) (high − low) / 2, low, high)
     Names the export checks against the JAX policy: "q_values" equals the algorithm's q_values,
     and softmax("logits") its action_probs.
     """
@@ -105,10 +107,22 @@ class PolicyGraph:
     threshold: float | None = None
     obs_mean: np.ndarray | None = None
     obs_std: np.ndarray | None = None
+    action_low: np.ndarray | None = None  # tanh_box: the action space's bounds
+    action_high: np.ndarray | None = None
 
     def __post_init__(self):
         assert self.rule in POLICY_RULES, self.rule
-        assert self.score in self.nets and (self.rule == "argmax" or self.behavior in self.nets)
+        assert self.score in self.nets
+        assert self.behavior in self.nets if self.rule == "constrained_argmax" else True
+        assert self.action_low is not None if self.rule == "tanh_box" else True
+
+    @property
+    def continuous(self) -> bool:
+        return self.rule == "tanh_box"
+
+    @property
+    def act_dim(self) -> int:
+        return len(self.action_low)
 
     def with_normalizer(self, mean, std) -> PolicyGraph:
         return dataclasses.replace(self, obs_mean=np.asarray(mean, np.float32),
@@ -191,6 +205,19 @@ def polyak(target, online, tau: float):
 def take(q: jax.Array, actions: jax.Array) -> jax.Array:
     """q[i, actions[i]] for each row i."""
     return jnp.take_along_axis(q, actions[:, None], axis=-1)[:, 0]
+
+
+def tanh_actor_graph(params, spec: Spec) -> PolicyGraph:
+    """The export of a continuous actor whose mode is tanh of the first act_dim outputs of its
+    MLP (deterministic, Gaussian with tanh mean, or tanh-Gaussian), with the run's normaliser."""
+    from tether.algos.nets import mlp_layers
+
+    graph = PolicyGraph({"actor": mlp_layers({"params": params["params"]["MLP_0"]})}, rule="tanh_box",
+                        score="actor", action_low=np.asarray(spec.action_space.low, np.float32),
+                        action_high=np.asarray(spec.action_space.high, np.float32))
+    if spec.obs_mean is not None:
+        graph = graph.with_normalizer(spec.obs_mean, spec.obs_std)
+    return graph
 
 
 def to_unit(actions: jax.Array, space: Box) -> jax.Array:

@@ -18,7 +18,16 @@ from tether.algos.continuous.common import (
     random_actions,
     value_metrics,
 )
-from tether.algos.core import Algorithm, Batch, Metrics, Spec, from_unit, polyak, to_unit
+from tether.algos.core import (
+    Algorithm,
+    Batch,
+    Metrics,
+    Spec,
+    from_unit,
+    polyak,
+    tanh_actor_graph,
+    to_unit,
+)
 from tether.algos.nets import Critic, GaussianPolicy, gaussian_log_prob
 
 
@@ -96,6 +105,10 @@ def q_at(state: AWACState, obs: jax.Array, actions: jax.Array, cfg: AWACConfig, 
     return nets(spec, cfg)[0].apply(state.params["q"], spec.normalize(obs), unit).min(0)
 
 
+def policy(state: AWACState, cfg: AWACConfig, spec: Spec):
+    return tanh_actor_graph(state.params["pi"], spec)
+
+
 ALGORITHM = Algorithm(
     name="awac",
     config=AWACConfig,
@@ -103,6 +116,7 @@ ALGORITHM = Algorithm(
     init=init,
     update=update,
     act=act,
+    policy=policy,
     q_at=q_at,
     summary="advantage-weighted actor-critic (policy-evaluation critic, exp(A/λ)-weighted actor)",
 )

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import optax
 
 from tether.algos.continuous.common import prepare
-from tether.algos.core import Algorithm, Batch, Metrics, Spec, from_unit
+from tether.algos.core import Algorithm, Batch, Metrics, Spec, from_unit, tanh_actor_graph
 from tether.algos.nets import DeterministicPolicy, GaussianPolicy, gaussian_log_prob
 from tether.errors import ConfigError
 
@@ -74,6 +74,10 @@ def act(state: BCState, obs: jax.Array, cfg: BCConfig, spec: Spec) -> jax.Array:
     return from_unit(_mean(_net(spec, cfg).apply(state.params, spec.normalize(obs))), spec.action_space)
 
 
+def policy(state: BCState, cfg: BCConfig, spec: Spec):
+    return tanh_actor_graph(state.params, spec)
+
+
 ALGORITHM = Algorithm(
     name="bc",
     config=BCConfig,
@@ -81,5 +85,6 @@ ALGORITHM = Algorithm(
     init=init,
     update=update,
     act=act,
+    policy=policy,
     summary="behavioural cloning, deterministic (MSE) or Gaussian (likelihood) policy",
 )

@@ -93,6 +93,7 @@ ALGORITHM = Algorithm(
     init=sac.init,
     update=update,
     act=sac.act,
+    policy=sac.policy,
     q_at=sac.q_at,
     summary="conservative Q-learning on SAC (sampled-action logsumexp, optional Lagrange α′)",
 )

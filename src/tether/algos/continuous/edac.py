@@ -22,6 +22,7 @@ ALGORITHM = Algorithm(
     init=sac.init,
     update=sacn.update,
     act=sac.act,
+    policy=sac.policy,
     q_at=sac.q_at,
     summary="EDAC (SAC-N plus a penalty keeping the critics' action-gradients diverse)",
 )

@@ -18,7 +18,16 @@ from tether.algos.continuous.common import (
     random_actions,
     value_metrics,
 )
-from tether.algos.core import Algorithm, Batch, Metrics, Spec, from_unit, polyak, to_unit
+from tether.algos.core import (
+    Algorithm,
+    Batch,
+    Metrics,
+    Spec,
+    from_unit,
+    polyak,
+    tanh_actor_graph,
+    to_unit,
+)
 from tether.algos.iql import expectile_loss
 from tether.algos.nets import MLP, Critic, GaussianPolicy, gaussian_log_prob
 
@@ -113,6 +122,10 @@ def q_at(state: IQLState, obs: jax.Array, actions: jax.Array, cfg: IQLConfig, sp
     return nets(spec, cfg)[0].apply(state.params["q"], spec.normalize(obs), unit).min(0)
 
 
+def policy(state: IQLState, cfg: IQLConfig, spec: Spec):
+    return tanh_actor_graph(state.params["pi"], spec)
+
+
 ALGORITHM = Algorithm(
     name="iql",
     config=IQLConfig,
@@ -120,6 +133,7 @@ ALGORITHM = Algorithm(
     init=init,
     update=update,
     act=act,
+    policy=policy,
     q_at=q_at,
     summary="implicit Q-learning (expectile V, twin Q, advantage-weighted Gaussian actor)",
 )

@@ -17,7 +17,16 @@ from tether.algos.continuous.common import (
     random_actions,
     value_metrics,
 )
-from tether.algos.core import Algorithm, Batch, Metrics, Spec, from_unit, polyak, to_unit
+from tether.algos.core import (
+    Algorithm,
+    Batch,
+    Metrics,
+    Spec,
+    from_unit,
+    polyak,
+    tanh_actor_graph,
+    to_unit,
+)
 from tether.algos.nets import Critic, TanhGaussianPolicy, sample_tanh_gaussian
 
 
@@ -155,6 +164,10 @@ def q_at(state: SACState, obs: jax.Array, actions: jax.Array, cfg, spec: Spec) -
     return nets(spec, cfg)[1].apply(state.params["critic"], spec.normalize(obs), unit).min(0)
 
 
+def policy(state: SACState, cfg, spec: Spec):
+    return tanh_actor_graph(state.params["actor"], spec)
+
+
 ALGORITHM = Algorithm(
     name="sac",
     config=SACConfig,
@@ -162,6 +175,7 @@ ALGORITHM = Algorithm(
     init=init,
     update=update,
     act=act,
+    policy=policy,
     q_at=q_at,
     summary="SAC offline with no constraint (the naive stochastic baseline, automatic entropy α)",
 )

@@ -54,6 +54,7 @@ ALGORITHM = Algorithm(
     init=sac.init,
     update=update,
     act=sac.act,
+    policy=sac.policy,
     q_at=sac.q_at,
     summary="SAC-N (SAC with the minimum of N critics, one vmapped ensemble)",
 )

@@ -19,7 +19,16 @@ from tether.algos.continuous.common import (
     random_actions,
     value_metrics,
 )
-from tether.algos.core import Algorithm, Batch, Metrics, Spec, from_unit, polyak, to_unit
+from tether.algos.core import (
+    Algorithm,
+    Batch,
+    Metrics,
+    Spec,
+    from_unit,
+    polyak,
+    tanh_actor_graph,
+    to_unit,
+)
 from tether.algos.nets import Critic, DeterministicPolicy
 
 
@@ -133,6 +142,10 @@ def q_at(state: TD3State, obs: jax.Array, actions: jax.Array, cfg, spec: Spec) -
     return nets(spec, cfg)[1].apply(state.critic, spec.normalize(obs), unit).min(0)
 
 
+def policy(state: TD3State, cfg, spec: Spec):
+    return tanh_actor_graph(state.actor, spec)
+
+
 ALGORITHM = Algorithm(
     name="td3",
     config=TD3Config,
@@ -140,6 +153,7 @@ ALGORITHM = Algorithm(
     init=init,
     update=update,
     act=act,
+    policy=policy,
     q_at=q_at,
     summary="TD3 offline with no constraint (the naive baseline: its actor chases unseen actions)",
 )

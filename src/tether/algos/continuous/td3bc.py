@@ -43,6 +43,7 @@ ALGORITHM = Algorithm(
     init=td3.init,
     update=update,
     act=td3.act,
+    policy=td3.policy,
     q_at=td3.q_at,
     summary="TD3+BC (TD3 plus a behaviour-cloning term, normalised λ and observations)",
 )
