@@ -17,14 +17,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
 
 import tether
+from scores import machine  # benchmarks/ is the script's folder: one definition of the machine line
 from tether.atomic import atomic_write
 from tether.envs import suite
 from tether.ope import FunctionPolicy, evaluate, run_policies
@@ -36,16 +35,6 @@ EVAL_SEED = 1_000_000
 TOLERANCE = 0.10  # the target: FQE within 10 % of the true value
 
 
-def machine() -> str:
-    model = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{os.cpu_count()}-core CPU ({model})"
 
 
 def expert_policy(env, eps: float) -> FunctionPolicy:
