@@ -320,19 +320,16 @@ def train(algo, dataset_path, steps, seeds, seed, out, resume, batch_size, chunk
 def evaluate(run_dir, env_id, episodes, seed, json_path) -> None:
     """Roll every seed's policy out and print mean ± std return per seed; the results are saved
     as RUN/evaluation.json, where `tether report` finds them."""
-    from tether.atomic import atomic_write
     from tether.evaluate import evaluate as run_eval
-    from tether.report.runs import EVALUATION_FILE
     from tether.train import Run
 
     result = run_eval(Run.load(run_dir), env_id, episodes=episodes, seed=seed)
     _print_table(f"{env_id}: {episodes} episodes per seed", ["seed", "return mean", "± std"],
                  [[s, f"{m:.2f}", f"{d:.2f}"] for s, m, d in zip(result.seeds, result.mean, result.std, strict=True)])
     console.print(f"over seeds: {result.mean.mean():.2f} ± {result.mean.std():.2f}")
-    data = json.dumps(result.to_dict(), indent=2).encode()
-    atomic_write(Path(run_dir) / EVALUATION_FILE, data)
+    result.save(Path(run_dir))
     if json_path:
-        atomic_write(Path(json_path), data)
+        result.save(Path(json_path))
 
 
 @cli.command()

@@ -3,13 +3,18 @@ vectorised environment, each sub-environment's first episode counted."""
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
+from tether.atomic import atomic_write
 from tether.data.spaces import Discrete, space_from_gymnasium
 from tether.errors import ConfigError
 from tether.train import Run
+
+EVALUATION_FILE = "evaluation.json"  # in a run folder: what `tether report` reads
 
 
 @dataclass(frozen=True)
@@ -37,6 +42,13 @@ class Evaluation:
             "mean_over_seeds": float(self.mean.mean()),
             "std_over_seeds": float(self.mean.std()),
         }
+
+    def save(self, path: Path) -> bytes:
+        """Write the results as JSON to `path` (a run folder: its evaluation.json), atomically."""
+        path = Path(path)
+        data = json.dumps(self.to_dict(), indent=2).encode()
+        atomic_write(path / EVALUATION_FILE if path.is_dir() else path, data)
+        return data
 
 
 def make_vector_env(env_id: str, num_envs: int):

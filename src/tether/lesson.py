@@ -237,7 +237,6 @@ def cartpole(folder: Path, mode: Mode, *, seeds: int | None, seed: int, progress
     from tether.envs.suite import load_any
     from tether.evaluate import evaluate
     from tether.online import train_online
-    from tether.report.runs import EVALUATION_FILE
 
     n_seeds = seeds or mode.seeds
     data = load_any(CARTPOLE_DATASET)
@@ -250,7 +249,7 @@ def cartpole(folder: Path, mode: Mode, *, seeds: int | None, seed: int, progress
         r = train(ds, name, CARTPOLE_CONFIG, steps=mode.steps, seeds=n, seed=seed, batch_size=256,
                   chunk_size=1000, checkpoint_every=mode.steps, out=out, progress=progress)
         ev = evaluate(r, "CartPole-v1", episodes=mode.eval_episodes, seed=eval_seed)
-        atomic_write(out / EVALUATION_FILE, json.dumps(ev.to_dict(), indent=2).encode())
+        ev.save(out)
         return summarize(r, ev.mean.tolist(), str(out))
 
     methods = {name: offline(name, data, n_seeds, folder / name) for name in CARTPOLE_ALGOS}

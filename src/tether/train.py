@@ -120,7 +120,7 @@ class Run:
         cfg_path = path / CONFIG_FILE
         if not cfg_path.is_file():
             raise ConfigError(f"{path} is not a run folder (no {CONFIG_FILE})")
-        saved = _read_config(cfg_path)
+        saved = read_json(cfg_path)
         try:
             spec = Spec.from_dict(saved["spec"])
             algo = algos.get(saved["algo"], saved.get("action_kind", spec.action_space.kind))
@@ -135,7 +135,7 @@ class Run:
             raise ConfigError(f"{path} holds no parameters yet (no {PARAMS_FILE}, no checkpoint)")
         step, (state, _) = _read_state(source, template)
         diag_file = path / DIAGNOSTICS_FILE
-        diagnostics = _read_config(diag_file) if diag_file.is_file() else None
+        diagnostics = read_json(diag_file, "diagnostics file") if diag_file.is_file() else None
         return cls(algo, config, spec, settings, state, step, read_metrics(path), path, saved, diagnostics)
 
 
@@ -320,7 +320,7 @@ def _open_run_folder(out: Path, record: dict, carry, resume: bool):
     if cfg_path.exists() and not resume:
         raise ConfigError(f"{out} already holds a run; pass --resume to continue it, or choose another --out")
     if resume and cfg_path.exists():
-        saved = _read_config(cfg_path)
+        saved = read_json(cfg_path)
         for key in ("algo", "algo_config", "spec"):
             if saved.get(key) != json.loads(json.dumps(record[key])):
                 raise ConfigError(f"cannot resume {out}: its {key} differs from this command's")
@@ -384,11 +384,12 @@ def _read_state(path: Path, template):
         raise ConfigError(f"{path} is damaged or belongs to another run ({type(e).__name__}: {e})") from None
 
 
-def _read_config(path: Path) -> dict:
+def read_json(path: Path, what: str = "tether run config"):
+    """A run folder's JSON file; unreadable or damaged → a ConfigError naming the file."""
     try:
-        return json.loads(path.read_text())
+        return json.loads(Path(path).read_text())
     except (OSError, ValueError) as e:
-        raise ConfigError(f"{path} is not a readable tether run config ({e})") from None
+        raise ConfigError(f"{path} is not a readable {what} ({e})") from None
 
 
 def _write_checkpoint(out: Path, step: int, carry) -> None:

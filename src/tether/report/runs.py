@@ -5,7 +5,6 @@ evaluation.json, params.msgpack or a checkpoint. Whatever is missing is said in 
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -13,9 +12,9 @@ from pathlib import Path
 import numpy as np
 
 from tether.errors import ConfigError
+from tether.evaluate import EVALUATION_FILE
 from tether.report.document import Document
 
-EVALUATION_FILE = "evaluation.json"
 COLORS = ["#c0392b", "#7f8c8d", "#2980b9", "#27ae60", "#8e44ad", "#e67e22", "#16a085", "#2c3e50"]
 # two-sided 95% quantiles of Student's t by degrees of freedom (1..30); beyond 30, 1.96 is close
 _T95 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
@@ -78,6 +77,7 @@ def read_run_folder(path: str | Path) -> RunFolder:
         DIAGNOSTICS_FILE,
         METRICS_FILE,
         PARAMS_FILE,
+        read_json,
         read_metrics,
     )
 
@@ -87,7 +87,7 @@ def read_run_folder(path: str | Path) -> RunFolder:
     cfg_file = path / CONFIG_FILE
     if not cfg_file.is_file():
         raise ConfigError(f"{path} is not a run folder (no {CONFIG_FILE})")
-    config = _read_json(cfg_file)
+    config = read_json(cfg_file)
     if not isinstance(config, dict) or "algo" not in config or "settings" not in config:
         raise ConfigError(f"{cfg_file} is not a tether run config (no algo or settings)")
     missing = []
@@ -96,10 +96,10 @@ def read_run_folder(path: str | Path) -> RunFolder:
         missing.append(f"{METRICS_FILE} (no training curves)")
     elif not metrics:
         missing.append(f"training metrics: {METRICS_FILE} is empty")
-    diag = _read_json(path / DIAGNOSTICS_FILE) if (path / DIAGNOSTICS_FILE).is_file() else None
+    diag = read_json(path / DIAGNOSTICS_FILE, "diagnostics file") if (path / DIAGNOSTICS_FILE).is_file() else None
     if diag is None and config.get("diagnostics", {}).get("enabled", False):
         missing.append(f"{DIAGNOSTICS_FILE} (the run stopped before its first check)")
-    evaluation = _read_json(path / EVALUATION_FILE) if (path / EVALUATION_FILE).is_file() else None
+    evaluation = read_json(path / EVALUATION_FILE, "evaluation file") if (path / EVALUATION_FILE).is_file() else None
     ckpts = sorted((path / CHECKPOINT_DIR).glob("step_*.msgpack"))
     last_ckpt = int(ckpts[-1].stem.split("_")[1]) if ckpts else None
     has_params = (path / PARAMS_FILE).is_file()
@@ -112,17 +112,9 @@ def read_run_folder(path: str | Path) -> RunFolder:
     return RunFolder(path, config, metrics, diag, evaluation, has_params, last_ckpt, missing)
 
 
-def _read_json(path: Path):
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise ConfigError(f"{path} is not readable JSON ({e})") from None
-
-
 def evaluate_missing(runs: list[RunFolder], episodes: int, seed: int = 0, env_id: str | None = None) -> list[str]:
     """Roll out runs that have parameters but no evaluation.json, where the environment is known
     (from --env or the dataset's metadata); saves RUN/evaluation.json. Returns what it did."""
-    from tether.atomic import atomic_write
     from tether.evaluate import evaluate
     from tether.train import Run
 
@@ -131,9 +123,9 @@ def evaluate_missing(runs: list[RunFolder], episodes: int, seed: int = 0, env_id
         env = env_id or r.config.get("dataset", {}).get("metadata", {}).get("env_id")
         if r.evaluation is not None or env is None or not (r.has_params or r.last_checkpoint):
             continue
-        result = evaluate(Run.load(r.path), env, episodes=episodes, seed=seed).to_dict()
-        atomic_write(r.path / EVALUATION_FILE, json.dumps(result, indent=2).encode())
-        r.evaluation = result
+        result = evaluate(Run.load(r.path), env, episodes=episodes, seed=seed)
+        result.save(r.path)
+        r.evaluation = result.to_dict()
         r.missing = [m for m in r.missing if not m.startswith(EVALUATION_FILE)]
         done.append(f"evaluated {r.label} in {env}: {episodes} episodes per seed")
     return done
@@ -303,7 +295,7 @@ def _grid(n: int, width: float = 3.4):
 def _training_figure(group: list[RunFolder]):
     fig, axes = _grid(len(group))
     for ax, r in zip(axes, group, strict=True):
-        keys = sorted({k for m in r.metrics for k in m if "loss" in k or k == "cql_penalty"})
+        keys = sorted({k for m in r.metrics for k in m if "loss" in k or "penalty" in k})
         for j, k in enumerate(keys):
             for i, s in enumerate(r.seeds):
                 x, y = r.curve(k, s)
