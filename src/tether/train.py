@@ -298,7 +298,17 @@ def chunk_runner(algorithm: Algorithm, cfg, spec: Spec, batch_size: int, data_ax
         carry, ms = jax.lax.scan(body, carry, None, length=length)
         return carry, jax.tree.map(jnp.mean, ms)
 
-    run = jax.jit(jax.vmap(one_seed, in_axes=(0, data_axis, None)), static_argnums=2, donate_argnums=0)
+    def all_seeds(carry, data, length: int):
+        # One seed runs unbatched: vmap over an axis of 1 made IQL's update 15–25 % dearer in CPU
+        # time here (a batch dimension on every matmul), and a lax.cond whose predicate vmap
+        # batches becomes a select that runs both branches. The same math either way.
+        if jax.tree.leaves(carry)[0].shape[0] == 1 and data_axis in (None, 0):
+            one = jax.tree.map(lambda x: x[0], carry)
+            data = data if data_axis is None else jax.tree.map(lambda x: x[0], data)
+            return jax.tree.map(lambda x: x[None], one_seed(one, data, length))
+        return jax.vmap(one_seed, in_axes=(0, data_axis, None))(carry, data, length)
+
+    run = jax.jit(all_seeds, static_argnums=2, donate_argnums=0)
     return lambda carry, data, length: run(carry, data, length)
 
 
