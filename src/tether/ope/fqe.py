@@ -156,6 +156,31 @@ class FQEFit:
         return np.concatenate([[full], boot])
 
 
+def episode_resamples(dataset: Dataset, bootstrap: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The bootstrap's episode counts [K, E] and every member's cumulative row counts [1 + K, N]:
+    member 0 is the dataset itself, member k draws rows by its resample's episode counts."""
+    counts = (resample_counts(dataset.num_episodes, bootstrap, seed + 7919) if bootstrap
+              else np.zeros((0, dataset.num_episodes)))
+    row_counts = [np.ones(dataset.num_steps, np.int64)]
+    row_counts += [np.repeat(k.astype(np.int64), dataset.episode_lengths) for k in counts]
+    return counts, np.stack([np.cumsum(rc) for rc in row_counts]).astype(np.int32)
+
+
+def train_members(init_fn, cfg, spec: Spec, run, data, members: int, seed: int, steps: int,
+                  chunk_size: int) -> tuple[object, dict[str, np.ndarray]]:
+    """Train `members` vmapped FQE states (seeded from `seed`) for `steps` updates with the chunk
+    runner `run` on `data`; returns the states and the last chunk's metrics per member."""
+    keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(seed), m) for m in range(members)])
+    states = jax.jit(jax.vmap(lambda k: init_fn(k, spec, cfg)))(keys)
+    carry = (states, jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))
+    done, last = 0, None
+    while done < steps:
+        length = min(chunk_size, steps - done)
+        carry, last = run(carry, data, length)
+        done += length
+    return carry[0], {k: np.asarray(v) for k, v in last.items()}
+
+
 def fit(policies: list[Policy], dataset: Dataset, *, gamma: float | None = None, steps: int = 20_000,
         bootstrap: int = 0, seed: int = 0, batch_size: int = 256, chunk_size: int = 1000,
         config: dict | None = None) -> FQEFit:
@@ -172,28 +197,17 @@ def fit(policies: list[Policy], dataset: Dataset, *, gamma: float | None = None,
     probs = [policy_probs(p, all_obs, dataset.origin) for p in policies]
     starts = dataset.episode_starts
 
-    counts = resample_counts(dataset.num_episodes, bootstrap, seed + 7919) if bootstrap else np.zeros((0, dataset.num_episodes))
-    row_counts = [np.ones(dataset.num_steps, np.int64)]
-    row_counts += [np.repeat(c.astype(np.int64), dataset.episode_lengths) for c in counts]
-    cum = np.stack([np.cumsum(rc) for rc in row_counts]).astype(np.int32)  # [1 + K, N]
+    counts, cum = episode_resamples(dataset, bootstrap, seed)
     members = len(policies) * (1 + bootstrap)
     next_probs = np.stack([p[next_index] for p in probs for _ in range(1 + bootstrap)]).astype(np.float32)
     data = FQEData(DeviceData.from_dataset(dataset), jnp.asarray(next_probs),
                    jnp.asarray(np.tile(cum, (len(policies), 1))))
 
-    keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(seed), m) for m in range(members)])
-    states = jax.jit(jax.vmap(lambda k: init(k, spec, cfg)))(keys)
-    carry = (states, jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))
     run = chunk_runner(ALGORITHM, cfg, spec, batch_size, data_axis=MEMBER_AXES)
-    done, last = 0, None
-    while done < steps:
-        length = min(chunk_size, steps - done)
-        carry, last = run(carry, data, length)
-        done += length
-    host = {k: np.asarray(v) for k, v in last.items()}
+    states, host = train_members(init, cfg, spec, run, data, members, seed, steps, chunk_size)
 
     apply = jax.jit(jax.vmap(lambda s, o: q_values(s, o, cfg, spec), in_axes=(0, None)))
-    q_all = np.concatenate([np.asarray(apply(carry[0], jnp.asarray(dataset.observations[i:i + 32_768])))
+    q_all = np.concatenate([np.asarray(apply(states, jnp.asarray(dataset.observations[i:i + 32_768])))
                             for i in range(0, dataset.num_steps, 32_768)], axis=1)  # [M, N, n]
     if not np.isfinite(q_all).all():
         raise OPEError(f"FQE diverged on {dataset.origin} (non-finite Q values); lower learning_rate "

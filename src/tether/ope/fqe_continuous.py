@@ -24,8 +24,8 @@ from tether.algos.core import Algorithm, Metrics, Spec
 from tether.algos.nets import Critic
 from tether.data.dataset import Dataset
 from tether.ope import continuous as c
-from tether.ope.core import OPEError, Policy, check_policy, dataset_gamma, resample_counts
-from tether.ope.fqe import FQEConfig, divergence_of
+from tether.ope.core import OPEError, Policy, check_policy, dataset_gamma
+from tether.ope.fqe import FQEConfig, divergence_of, episode_resamples, train_members
 from tether.train import DeviceData
 
 
@@ -171,11 +171,7 @@ def fit(policies: list[Policy], dataset: Dataset, *, gamma: float | None = None,
             raise OPEError(f"the policy {getattr(p, 'name', '')} gave non-finite actions or a negative "
                            f"std on {dataset.origin}")
 
-    counts = (resample_counts(dataset.num_episodes, bootstrap, seed + 7919) if bootstrap
-              else np.zeros((0, dataset.num_episodes)))
-    row_counts = [np.ones(dataset.num_steps, np.int64)]
-    row_counts += [np.repeat(k.astype(np.int64), dataset.episode_lengths) for k in counts]
-    cum = np.stack([np.cumsum(rc) for rc in row_counts]).astype(np.int32)  # [1 + K, N]
+    counts, cum = episode_resamples(dataset, bootstrap, seed)
     k1 = 1 + bootstrap
     members = len(policies) * k1
     base = DeviceData.from_dataset(dataset)._replace(
@@ -186,17 +182,9 @@ def fit(policies: list[Policy], dataset: Dataset, *, gamma: float | None = None,
                     jnp.asarray(np.repeat(np.arange(len(policies)), k1), jnp.int32),
                     jnp.asarray(np.tile(cum, (len(policies), 1))))
 
-    keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(seed), m) for m in range(members)])
-    states = jax.jit(jax.vmap(lambda k: init(k, spec, cfg)))(keys)
-    carry = (states, jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))
     run = c.runner(ALGORITHM, cfg, spec, batch_size, data_axis=MEMBER_AXES)
-    done, last = 0, None
-    while done < steps:
-        length = min(chunk_size, steps - done)
-        carry, last = run(carry, data, length)
-        done += length
-    host = {k: np.asarray(v) for k, v in last.items()}
-    params = carry[0].params
+    states, host = train_members(init, cfg, spec, run, data, members, seed, steps, chunk_size)
+    params = states.params
 
     obs = normalize(dataset.observations)
     q_logged = _q(params, cfg, spec, obs, np.asarray(base.actions)[:, None, :])[..., 0]  # [M, N]
