@@ -111,23 +111,27 @@ def make_update(actor_objective: ActorObjective, target_fn=smoothed_target):
         c_updates, critic_opt = optax.adam(cfg.critic_learning_rate).update(c_grads, state.critic_opt)
         critic = optax.apply_updates(state.critic, c_updates)
 
-        def actor_loss(params):
-            a = pi.apply(params, b.observations)
-            q_pi = q.apply(critic, b.observations, a)
-            loss, extra = actor_objective(a, q_pi, b, cfg)
-            return loss, (q_pi.min(0), extra)
-
-        (a_loss, (q_policy, extra)), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(state.actor)
+        def actor_loss(params, bb: Batch):
+            a = pi.apply(params, bb.observations)
+            q_pi = q.apply(critic, bb.observations, a)
+            loss, extra = actor_objective(a, q_pi, bb, cfg)
+            return loss, (q_pi.min(0).mean(), extra)
 
         def delayed(s):  # every policy_freq-th update: the actor and both targets move (Alg. 1)
+            (a_loss, aux), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(s.actor, b)
             a_updates, actor_opt = optax.adam(cfg.actor_learning_rate).update(a_grads, s.actor_opt)
             actor = optax.apply_updates(s.actor, a_updates)
             return s._replace(actor=actor, actor_opt=actor_opt,
                               target_actor=polyak(s.target_actor, actor, cfg.tau),
-                              target_critic=polyak(s.target_critic, critic, cfg.tau))
+                              target_critic=polyak(s.target_critic, critic, cfg.tau)), (a_loss, aux)
 
+        def skipped(s):  # the others: the actor's objective for the metrics only, on METRIC_ROWS rows
+            return s, actor_loss(s.actor, jax.tree.map(lambda x: x[:METRIC_ROWS], b))
+
+        # One seed runs unbatched (train.chunk_runner), so the cond skips the actor's gradient on
+        # the updates that would discard it; under several seeds' vmap it becomes a select of both.
         new = state._replace(critic=critic, critic_opt=critic_opt, step=state.step + 1, key=key)
-        new = jax.lax.cond(state.step % cfg.policy_freq == 0, delayed, lambda s: s, new)
+        new, (a_loss, (q_policy, extra)) = jax.lax.cond(state.step % cfg.policy_freq == 0, delayed, skipped, new)
         rows = b.observations[:METRIC_ROWS]
         q_random = q.apply(state.critic, *pairs(rows, random_actions(k_rand, (rows.shape[0], spec.act_dim)))).min(0)
         metrics = {"loss": q_loss, "critic_loss": q_loss, "actor_loss": a_loss, **extra, **target_metrics,
