@@ -94,8 +94,7 @@ def configs(algo: str, hidden: tuple[int, ...], gamma: float, batch_size: int) -
             "through a sigmoid into [−5, 2] (initial −1.5)",
             "update order: tether takes one gradient of the Q, V and actor losses at once (Adam per "
             "parameter); d3rlpy steps Q and V first, then the actor with the updated V",
-            "neither side applies the paper's cosine decay of the actor rate or its locomotion reward "
-            "scaling (1000 / return range)",
+            "neither side applies the paper's cosine decay of the actor rate",
         ]
     elif algo == "cql":
         assert not cfg.lagrange and cfg.bc_steps == 0 and cfg.importance_sample and cfg.temperature == 1.0
@@ -131,7 +130,8 @@ def configs(algo: str, hidden: tuple[int, ...], gamma: float, batch_size: int) -
     else:
         raise SystemExit(f"unknown algorithm {algo!r}; choose from {', '.join(ALGOS)}")
     return {"tether_overrides": overrides, "tether_config": dataclasses.asdict(cfg), "d3rlpy": peer,
-            "normalize_observations": bool(cfg.normalize_observations), "differences": differences}
+            "normalize_observations": bool(cfg.normalize_observations),
+            "normalize_rewards": bool(getattr(cfg, "normalize_rewards", False)), "differences": differences}
 
 
 # ------------------------------------------------------------------------ the tether worker
@@ -273,6 +273,7 @@ def main() -> None:
 
     import tether
     from scores import machine  # benchmarks/ is the script's folder: one machine line
+    from tether.algos.core import reward_scale
     from tether.train import fingerprint
 
     load_before = os.getloadavg()
@@ -320,6 +321,8 @@ def main() -> None:
                     "--hidden", ",".join(map(str, hidden)), "--json-out", str(d_json), *common]
         if cfg["normalize_observations"]:
             peer_cmd += ["--scaler", json.dumps(scaler)]
+        if cfg["normalize_rewards"]:  # IQL's 1000 / return range, the factor tether's run uses
+            peer_cmd += ["--reward-scale", repr(reward_scale(ds))]
         peer = run_worker(peer_cmd, d_json, f"d3rlpy {algo}")
         load2 = os.getloadavg()
         for side in (mine, peer):
@@ -408,7 +411,8 @@ def markdown(doc: dict) -> str:
     for r in res:
         lines += ["", f"`{r['algo']}`: tether overrides `{json.dumps(r['config']['tether_overrides'])}`; "
                   f"d3rlpy `{json.dumps(r['config']['d3rlpy'])}`"
-                  + ("; observations standardised on both sides" if r["config"]["normalize_observations"] else ""),
+                  + ("; observations standardised on both sides" if r["config"]["normalize_observations"] else "")
+                  + ("; rewards × 1000 / return range on both sides" if r["config"].get("normalize_rewards") else ""),
                   ""]
         lines += [f"- {d}" for d in r["config"]["differences"]]
     return "\n".join(lines) + "\n"

@@ -15,10 +15,15 @@ import time
 import numpy as np
 
 
-def build(algo: str, cfg: dict, hidden: list[int], scaler: dict | None, action_bounds):
+def build(algo: str, cfg: dict, hidden: list[int], scaler: dict | None, action_bounds,
+          reward_scale: float | None = None):
     import d3rlpy
     from d3rlpy.models.encoders import VectorEncoderFactory
-    from d3rlpy.preprocessing import MinMaxActionScaler, StandardObservationScaler
+    from d3rlpy.preprocessing import (
+        MinMaxActionScaler,
+        MultiplyRewardScaler,
+        StandardObservationScaler,
+    )
 
     enc = VectorEncoderFactory(hidden_units=list(hidden))
     common = {"actor_encoder_factory": enc, "critic_encoder_factory": enc}
@@ -27,6 +32,8 @@ def build(algo: str, cfg: dict, hidden: list[int], scaler: dict | None, action_b
     if scaler is not None:  # the statistics peers.py computed, the ones tether uses
         common["observation_scaler"] = StandardObservationScaler(
             mean=np.asarray(scaler["mean"]), std=np.asarray(scaler["std"]))
+    if reward_scale is not None:  # the factor peers.py computed, the one tether's run uses
+        common["reward_scaler"] = MultiplyRewardScaler(multiplier=reward_scale)
     low, high = action_bounds
     common["action_scaler"] = MinMaxActionScaler(minimum=np.asarray(low), maximum=np.asarray(high))
     config = {"iql": d3rlpy.algos.IQLConfig, "cql": d3rlpy.algos.CQLConfig,
@@ -103,6 +110,7 @@ def main() -> None:
     p.add_argument("--config", required=True, help="JSON: the d3rlpy config's own arguments")
     p.add_argument("--hidden", required=True, help="comma-separated hidden widths")
     p.add_argument("--scaler", default=None, help="JSON {mean, std} for StandardObservationScaler")
+    p.add_argument("--reward-scale", type=float, default=None, help="MultiplyRewardScaler's factor")
     p.add_argument("--steps", type=int, required=True)
     p.add_argument("--window", type=int, required=True)
     p.add_argument("--seed", type=int, default=0)
@@ -123,7 +131,7 @@ def main() -> None:
     t0 = time.perf_counter()
     data, bounds = dataset(a.data)
     algo = build(a.algo, json.loads(a.config), [int(h) for h in a.hidden.split(",")],
-                 json.loads(a.scaler) if a.scaler else None, bounds)
+                 json.loads(a.scaler) if a.scaler else None, bounds, a.reward_scale)
     marks: list[tuple[int, float]] = []
 
     def callback(_algo, _epoch, total_step):  # called after every update

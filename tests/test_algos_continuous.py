@@ -194,6 +194,47 @@ def test_rebrac_penalties_exact():
         algos.get("rebrac", "continuous").update(state, bare, cfg, SPEC)
 
 
+def test_iql_reward_normalisation_is_a_change_of_units(tiny_continuous, tmp_path):
+    """IQL's r · 1000 / (max − min return): training with the scale on rewards r equals training
+    without it on rewards r · scale, and the values it reports and answers come back in r's units."""
+    from tether.algos.core import reward_scale
+
+    iql = algos.get("iql", "continuous")
+    cfg = iql.make_config({"hidden": (8, 8)})
+    assert cfg.normalize_rewards  # the paper's locomotion setting is the default
+    scaled_spec = dataclasses.replace(SPEC, reward_scale=4.0)
+    state = iql.init(jax.random.PRNGKey(0), SPEC, cfg)
+    batch = fixed_batch(32)
+    by_spec, m_spec = iql.update(state, batch, cfg, scaled_spec)
+    by_hand, m_hand = iql.update(state, batch._replace(rewards=batch.rewards * 4.0), cfg, SPEC)
+    for a, b in zip(jax.tree.leaves(by_spec.params), jax.tree.leaves(by_hand.params), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+    for key in ("q_data", "q_random", "q_policy", "td_error", "v", "advantage"):
+        np.testing.assert_allclose(4.0 * float(m_spec[key]), float(m_hand[key]), rtol=1e-5, atol=1e-6)
+    obs, act = batch.observations[:5], batch.actions[:5]
+    np.testing.assert_allclose(4.0 * np.asarray(iql.q_at(by_spec, obs, act, cfg, scaled_spec)),
+                               np.asarray(iql.q_at(by_hand, obs, act, cfg, SPEC)), rtol=1e-5)
+
+    # the engine sets the factor from the episodes' returns (0.75 and 2.0 here) and keeps it in the run
+    assert reward_scale(tiny_continuous) == pytest.approx(1000.0 / 1.25)
+    run = train(tiny_continuous, "iql", {"hidden": (8, 8)}, steps=4, seeds=1, batch_size=4, chunk_size=2,
+                out=tmp_path / "run", progress=False)
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())["spec"]
+    assert saved["reward_scale"] == pytest.approx(800.0)
+    assert Run.load(tmp_path / "run").spec.reward_scale == pytest.approx(800.0)
+    off = train(tiny_continuous, "iql", {"hidden": (8, 8), "normalize_rewards": False}, steps=4, seeds=1,
+                batch_size=4, chunk_size=2, progress=False)
+    assert off.spec.reward_scale == 1.0 and run.spec.reward_scale == pytest.approx(800.0)
+
+    # one return for every episode: no range to scale by, said in one line
+    flat = tiny_continuous.__class__.from_transitions(
+        tiny_continuous.observations, tiny_continuous.actions, np.zeros(5, np.float32),
+        tiny_continuous.next_observations, tiny_continuous.terminals, tiny_continuous.timeouts,
+        tiny_continuous.action_space, origin="flat.npz")
+    with pytest.raises(ConfigError, match="every episode of flat.npz has the same return"):
+        train(flat, "iql", {"hidden": (8, 8)}, steps=2, seeds=1, batch_size=4, chunk_size=2, progress=False)
+
+
 def test_next_actions_are_the_next_row_of_the_episode(tiny_continuous):
     from tether.train import DeviceData
 

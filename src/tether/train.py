@@ -19,7 +19,7 @@ import numpy as np
 
 from tether import algos
 from tether import diagnostics as diag
-from tether.algos.core import Algorithm, Batch, Spec, observation_stats
+from tether.algos.core import Algorithm, Batch, Spec, observation_stats, reward_scale
 from tether.atomic import atomic_write
 from tether.data.dataset import Dataset
 from tether.errors import ConfigError, DatasetError
@@ -208,6 +208,8 @@ def train(
     spec = Spec(dataset.obs_dim, dataset.action_space)
     if getattr(cfg, "normalize_observations", False):  # statistics of the data, kept in the run
         spec = Spec(dataset.obs_dim, dataset.action_space, *observation_stats(dataset.observations))
+    if getattr(cfg, "normalize_rewards", False):  # the factor is kept in the run like the statistics
+        spec = dataclasses.replace(spec, reward_scale=reward_scale(dataset))
     settings = Settings(int(steps), int(seeds), int(seed), int(batch_size), int(chunk_size),
                         int(checkpoint_every))
     record = {

@@ -43,6 +43,10 @@ class Spec:
     # the run's config.json ("spec"), so act/evaluation on a loaded run applies the same ones.
     obs_mean: tuple[float, ...] | None = None
     obs_std: tuple[float, ...] | None = None  # the dataset's std plus OBS_STD_EPS
+    # The factor on every reward the update sees, set by the engine only for a config with
+    # normalize_rewards = True (IQL's locomotion setting, `reward_scale` below). Q values are then
+    # learned in scaled units; an algorithm reports them and answers q_at in the data's units.
+    reward_scale: float = 1.0
 
     @property
     def num_actions(self) -> int:
@@ -58,6 +62,8 @@ class Spec:
         d = {"obs_dim": self.obs_dim, "action_space": self.action_space.to_dict()}
         if self.obs_mean is not None:
             d.update(obs_mean=list(self.obs_mean), obs_std=list(self.obs_std))
+        if self.reward_scale != 1.0:
+            d["reward_scale"] = self.reward_scale
         return d
 
     @classmethod
@@ -67,7 +73,8 @@ class Spec:
         mean, std = d.get("obs_mean"), d.get("obs_std")
         return cls(int(d["obs_dim"]), space_from_dict(d["action_space"]),
                    None if mean is None else tuple(float(x) for x in mean),
-                   None if std is None else tuple(float(x) for x in std))
+                   None if std is None else tuple(float(x) for x in std),
+                   float(d.get("reward_scale", 1.0)))
 
     def normalize(self, obs: jax.Array) -> jax.Array:
         """(obs − mean) / std with the dataset's statistics, or obs unchanged without them."""
@@ -85,6 +92,19 @@ def observation_stats(observations) -> tuple[tuple[float, ...], tuple[float, ...
 
     obs = np.asarray(observations, np.float64)
     return tuple(obs.mean(0).tolist()), tuple((obs.std(0) + OBS_STD_EPS).tolist())
+
+
+def reward_scale(dataset) -> float:
+    """1000 / (max − min episode return): IQL's reward normalisation for locomotion (Kostrikov et
+    al. 2021, Appendix B), which puts every dataset's returns on one range of 1000."""
+    from tether.errors import ConfigError
+
+    returns = dataset.episode_returns
+    spread = float(returns.max() - returns.min())
+    if not spread > 0:
+        raise ConfigError(f"normalize_rewards: every episode of {dataset.origin} has the same return "
+                          f"({float(returns[0]):g}), so there is no range to scale; set normalize_rewards=false")
+    return 1000.0 / spread
 
 
 POLICY_RULES = ("argmax", "constrained_argmax", "tanh_box")

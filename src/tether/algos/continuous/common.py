@@ -15,9 +15,11 @@ METRIC_ROWS = 64
 
 
 def prepare(batch: Batch, spec: Spec) -> Batch:
-    """The batch as the networks see it: normalised observations, actions in [−1, 1]."""
+    """The batch as the networks see it: normalised observations, actions in [−1, 1], rewards
+    times the spec's reward_scale (1 unless the config normalises rewards)."""
     nxt = batch.next_actions
     return batch._replace(
+        rewards=batch.rewards if spec.reward_scale == 1.0 else batch.rewards * spec.reward_scale,
         observations=spec.normalize(batch.observations),
         next_observations=spec.normalize(batch.next_observations),
         actions=to_unit(batch.actions, spec.action_space),

@@ -42,6 +42,9 @@ class IQLConfig:  # Kostrikov et al. 2021, "Offline RL with Implicit Q-Learning"
     learning_rate: float = 3e-4  # Adam, for Q, V and the actor
     hidden: tuple[int, ...] = (256, 256)
     normalize_observations: bool = False
+    # r ← r · 1000 / (max − min episode return) (Appendix B, locomotion); Q, V and the advantage
+    # are learned in those units, so β = 3 weighs any dataset's advantages on one scale
+    normalize_rewards: bool = True
 
 
 class IQLState(NamedTuple):
@@ -99,14 +102,16 @@ def update(state: IQLState, batch: Batch, cfg: IQLConfig, spec: Spec) -> tuple[I
     rows = b.observations[:METRIC_ROWS]
     off = jnp.stack([random_actions(k_rand, (rows.shape[0], spec.act_dim)), mean[:METRIC_ROWS]])
     q_random, q_policy = q_net.apply(state.params["q"], *pairs(rows, jax.lax.stop_gradient(off))).min(0)
+    unscale = 1.0 / spec.reward_scale  # values are reported in the data's reward units
     metrics = {
         "loss": q_loss + v_loss,
         "q_loss": q_loss,
         "v_loss": v_loss,
         "actor_loss": actor_loss,
-        "v": v.mean(),
-        "advantage": adv.mean(),
-        **value_metrics(q_data.min(0), q_random, q_policy, q_data - backup),
+        "v": v.mean() * unscale,
+        "advantage": adv.mean() * unscale,
+        **value_metrics(q_data.min(0) * unscale, q_random * unscale, q_policy * unscale,
+                        (q_data - backup) * unscale),
     }
     return IQLState(params, polyak(state.target_q, params["q"], cfg.tau), opt_state, key), metrics
 
@@ -119,7 +124,7 @@ def act(state: IQLState, obs: jax.Array, cfg: IQLConfig, spec: Spec) -> jax.Arra
 
 def q_at(state: IQLState, obs: jax.Array, actions: jax.Array, cfg: IQLConfig, spec: Spec) -> jax.Array:
     unit = to_unit(actions, spec.action_space)
-    return nets(spec, cfg)[0].apply(state.params["q"], spec.normalize(obs), unit).min(0)
+    return nets(spec, cfg)[0].apply(state.params["q"], spec.normalize(obs), unit).min(0) / spec.reward_scale
 
 
 def policy(state: IQLState, cfg: IQLConfig, spec: Spec):
