@@ -11,12 +11,16 @@ start from). Each seed's return is its mean over the evaluation episodes; the ta
 ± std of those over seeds, and the normalized score 100·(R − random)/(expert − random) from the
 registry's reference returns. Writes OUT.json and OUT.md (atomically; the JSON after every
 dataset, so an interrupted run keeps what it finished). `--merge` joins several JSON results (runs
-done dataset by dataset) into one table without training.
+done dataset by dataset) into one table without training. `--set ALGO.KEY=VALUE` changes one
+algorithm's option (repeatable); that algorithm's column is then labelled with its changes, e.g.
+`rebrac (actor_bc_coef=0.01)`, so a merged table never mixes two configurations in one column.
 
     python benchmarks/scores.py --datasets cartpole-mixed-v0,acrobot-mixed-v0 --out benchmarks/results/mixed
     python benchmarks/scores.py --merge benchmarks/results/mixed.json benchmarks/results/rest.json
     python benchmarks/scores.py --kind continuous --datasets hopper-medium-replay-v0 --steps 50000 \
         --seeds 3 --out benchmarks/results/locomotion-hopper
+    python benchmarks/scores.py --kind continuous --algos rebrac --set rebrac.actor_bc_coef=0.01 \
+        --datasets walker2d-medium-expert-v0 --out benchmarks/results/rebrac-walker-beta
 """
 
 from __future__ import annotations
@@ -42,6 +46,12 @@ EVAL_SEED = 1_000_000
 # settings that must agree for results to share one table
 COMPARABLE = ("kind", "steps", "seeds", "hidden", "batch_size", "chunk_size", "eval_episodes",
               "eval_seed")
+
+
+def fail(message: str) -> None:
+    """Bad input: one line on stderr, exit code 2 (as argparse's own errors)."""
+    print(f"scores.py: error: {message}", file=sys.stderr)
+    sys.exit(2)
 
 
 def names_of(kind: str) -> list[str]:
@@ -77,13 +87,36 @@ def behavior(name: str) -> dict:
     }
 
 
-def run_one(ds, name: str, algo: str, args) -> dict:
+def parse_sets(items: list[str], algos: list[str]) -> dict[str, dict[str, str]]:
+    """`ALGO.KEY=VALUE` items as {algo: {key: value}}; the values stay strings (the algorithm's
+    make_config types them, and refuses unknown keys by name)."""
+    out: dict[str, dict[str, str]] = {}
+    for item in items:
+        head, eq, value = item.partition("=")
+        algo, dot, key = head.partition(".")
+        if not eq or not dot or not key:
+            fail(f"--set expects ALGO.KEY=VALUE, got {item!r}")
+        if algo not in algos:
+            fail(f"--set {item!r} names {algo!r}, which is not in --algos")
+        out.setdefault(algo, {})[key] = value
+    return out
+
+
+def label(algo: str, overrides: dict[str, str]) -> str:
+    """The column of an algorithm: its name, and its changed options if any."""
+    if not overrides:
+        return algo
+    return f"{algo} ({', '.join(f'{k}={v}' for k, v in overrides.items())})"
+
+
+def run_one(ds, name: str, algo: str, overrides: dict[str, str], args) -> dict:
     from tether.evaluate import evaluate
     from tether.train import train
 
     entry = suite.get(name)
     t0 = time.perf_counter()
-    run = train(ds, algo, {"hidden": tuple(args.hidden)}, steps=args.steps, seeds=args.seeds,
+    config = {"hidden": tuple(args.hidden), **overrides}
+    run = train(ds, algo, config, steps=args.steps, seeds=args.seeds,
                 batch_size=args.batch_size, chunk_size=args.chunk_size, progress=False)
     train_s = time.perf_counter() - t0
     ev = evaluate(run, entry.env.env_id, episodes=args.eval_episodes, seed=EVAL_SEED)
@@ -95,6 +128,8 @@ def run_one(ds, name: str, algo: str, args) -> dict:
         "return_std": float(np.std(returns)),
         "normalized": [float(x) for x in entry.env.normalized_score(returns)],
         "seeds": run.seeds,
+        "algo": algo,
+        "overrides": overrides,
     }
     out["normalized_mean"] = float(np.mean(out["normalized"]))
     out["normalized_std"] = float(np.std(out["normalized"]))
@@ -178,7 +213,7 @@ def merge(files: list[str], out: str) -> dict:
         diff = [k for k in COMPARABLE if d["settings"].get(k, "discrete" if k == "kind" else None)
                 != first.get(k, "discrete" if k == "kind" else None)]
         if diff:
-            sys.exit(f"scores.py: error: {f} differs from {files[0]} in {', '.join(diff)}; "
+            fail(f"{f} differs from {files[0]} in {', '.join(diff)}; "
                      f"results with different settings do not share a table")
     results = {}
     for d in docs:
@@ -209,6 +244,8 @@ def main() -> None:
     p.add_argument("--chunk-size", type=int, default=1000)
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--out", default="benchmarks/results/scores", help="writes OUT.json and OUT.md")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="ALGO.KEY=VALUE",
+                   help="one algorithm option, e.g. --set rebrac.actor_bc_coef=0.01 (repeatable)")
     p.add_argument("--merge", nargs="+", metavar="FILE",
                    help="merge these JSON results into one table (no training)")
     args = p.parse_args()
@@ -226,12 +263,20 @@ def main() -> None:
     args.hidden = [int(h) for h in (args.hidden or HIDDEN[args.kind]).split(",") if h.strip()]
     algo_names = [a.strip() for a in (args.algos or ",".join(ALGOS[args.kind])).split(",") if a.strip()]
     datasets = [d.strip() for d in (args.datasets or ",".join(names_of(args.kind))).split(",") if d.strip()]
+    sets = parse_sets(args.sets, algo_names)
+    from tether.errors import ConfigError
+
     for a in algo_names:
-        registry.get(a, args.kind)  # unknown names fail here, before any training
+        algo = registry.get(a, args.kind)  # unknown names and options fail here, before any training
+        try:
+            algo.make_config(sets.get(a))
+        except ConfigError as e:
+            fail(f"--set: {e}")
+    labels = {a: label(a, sets.get(a, {})) for a in algo_names}
     for d in datasets:
         suite.get(d)
     settings = {
-        "kind": args.kind, "algos": algo_names, "datasets": datasets, "steps": args.steps, "seeds": args.seeds,
+        "kind": args.kind, "algos": list(labels.values()), "datasets": datasets, "steps": args.steps, "seeds": args.seeds,
         "hidden": args.hidden, "batch_size": args.batch_size, "chunk_size": args.chunk_size,
         "eval_episodes": args.eval_episodes, "eval_seed": EVAL_SEED, "jax": jax.__version__,
         "platform": jax.devices()[0].platform, "machine": machine(), "wall_s": 0.0,
@@ -257,11 +302,11 @@ def main() -> None:
         print(f"{name}: behaviour {b['mean']:.1f} ± {b['std']:.1f} ({score(b['normalized'])})",
               flush=True)
         for algo in algo_names:
-            r = entry["algos"][algo] = run_one(ds, name, algo, args)
+            r = entry["algos"][labels[algo]] = run_one(ds, name, algo, sets.get(algo, {}), args)
             q = ""
             if "final_q_data_mean" in r:
                 q = f"  q_data {r['final_q_data_mean']:.3g}, q_ood {r['final_q_ood_mean']:.3g}"
-            print(f"  {name} {algo:4s} {r['return_mean']:8.1f} ± {r['return_std']:6.1f} "
+            print(f"  {name} {labels[algo]:4s} {r['return_mean']:8.1f} ± {r['return_std']:6.1f} "
                   f"({r['normalized_mean']:5.1f}){q}  {r['wall_s']:.0f} s", flush=True)
         entry["wall_s"] = time.perf_counter() - t0
         settings["wall_s"] = time.perf_counter() - t_start

@@ -93,3 +93,28 @@ def test_exact_pieces_of_the_losses():
     target = double_q_target(jnp.array([[1.0, 2.0], [3.0, 0.0]]), jnp.array([[10.0, 20.0], [30.0, 40.0]]),
                              jnp.array([1.0, 1.0]), jnp.array([0.0, 1.0]), 0.5)
     np.testing.assert_allclose(target, [1.0 + 0.5 * 20.0, 1.0])
+
+
+def test_advantage_weights_report_how_many_rows_decide():
+    from tether.algos.core import advantage_weights
+
+    # equal advantages: every row counts (plain cloning)
+    w, m = advantage_weights(jnp.zeros(8), 100.0)
+    np.testing.assert_allclose(w, 1.0)
+    assert float(m["weight_ess"]) == pytest.approx(1.0) and float(m["weight_clipped"]) == 0.0
+    # one row far above the others: it alone decides, and it sits at the clip
+    w, m = advantage_weights(jnp.array([10.0, -10.0, -10.0, -10.0]), 100.0)
+    assert float(w[0]) == 100.0
+    assert float(m["weight_ess"]) == pytest.approx(0.25, rel=1e-3)
+    assert float(m["weight_clipped"]) == 0.25
+    # two of four rows at equal weight, two near 0: half the batch
+    _, m = advantage_weights(jnp.array([1.0, 1.0, -30.0, -30.0]), 100.0)
+    assert float(m["weight_ess"]) == pytest.approx(0.5, rel=1e-6)
+
+
+def test_iql_reports_its_weights():
+    algo = algos.get("iql", "discrete")
+    cfg = algo.make_config({"hidden": (16, 16)})
+    batch = fixed_batch()
+    _, m = jax.jit(lambda s: algo.update(s, batch, cfg, SPEC))(algo.init(jax.random.PRNGKey(0), SPEC, cfg))
+    assert 1.0 / 64 <= float(m["weight_ess"]) <= 1.0 and 0.0 <= float(m["weight_clipped"]) <= 1.0

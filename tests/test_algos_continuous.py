@@ -70,6 +70,8 @@ def test_update_metrics_finite_and_actions_inside_the_bounds(name):
         assert float(m["q_ood"]) == max(float(m["q_random"]), float(m["q_policy"]))
         q = algo.q_at(state, batch.observations, batch.actions, cfg, SPEC)
         assert q.shape == (32,)
+    if name in ("iql", "awac"):  # advantage-weighted actors say how many rows their weights keep
+        assert 1.0 / 32 <= float(m["weight_ess"]) <= 1.0 and 0.0 <= float(m["weight_clipped"]) <= 1.0
     far = jnp.concatenate([batch.observations, 1e3 * batch.observations])  # far outside the data
     a = np.asarray(algo.act(state, far, cfg, SPEC))
     assert a.shape == (64, 2) and np.all(np.isfinite(a))

@@ -226,6 +226,16 @@ def ood_q(q: jax.Array, actions: jax.Array) -> jax.Array:
     return masked_max(q, others)
 
 
+def advantage_weights(scaled_adv: jax.Array, max_weight: float) -> tuple[jax.Array, Metrics]:
+    """w = min(exp(β A), max_weight), the weights of an advantage-weighted regression (IQL,
+    AWAC), and how many rows they leave: weight_ess is the effective sample size
+    (Σw)² / (n Σw²) as a fraction of the batch (1: plain cloning; 1/n: one row decides),
+    weight_clipped the fraction at the clip."""
+    weight = jnp.minimum(jnp.exp(scaled_adv), max_weight)
+    ess = weight.sum() ** 2 / (weight.size * (weight**2).sum())
+    return weight, {"weight_ess": ess, "weight_clipped": (weight >= max_weight).mean()}
+
+
 def polyak(target, online, tau: float):
     """target ← (1 − τ) target + τ online, leaf by leaf."""
     return jax.tree.map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)

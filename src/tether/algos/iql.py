@@ -11,7 +11,17 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from tether.algos.core import Algorithm, Batch, Metrics, PolicyGraph, Spec, ood_q, polyak, take
+from tether.algos.core import (
+    Algorithm,
+    Batch,
+    Metrics,
+    PolicyGraph,
+    Spec,
+    advantage_weights,
+    ood_q,
+    polyak,
+    take,
+)
 from tether.algos.nets import MLP, Ensemble, mlp_layers
 
 
@@ -72,14 +82,14 @@ def update(state: IQLState, batch: Batch, cfg: IQLConfig, spec: Spec) -> tuple[I
         q_loss = ((q_data - backup) ** 2).mean(axis=1).sum()
 
         adv = jax.lax.stop_gradient(q_target - v)
-        weight = jnp.minimum(jnp.exp(cfg.beta * adv), cfg.max_weight)
+        weight, weight_metrics = advantage_weights(cfg.beta * adv, cfg.max_weight)
         logp = jax.nn.log_softmax(pi_net.apply(params["pi"], batch.observations))
         actor_loss = -(weight * take(logp, batch.actions)).mean()
-        aux = (q_all.min(axis=0), q_data, backup, v, adv, q_loss, v_loss, actor_loss)
+        aux = (q_all.min(axis=0), q_data, backup, v, adv, q_loss, v_loss, actor_loss, weight_metrics)
         return q_loss + v_loss + actor_loss, aux
 
     (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-    q_min, q_data, backup, v, adv, q_loss, v_loss, actor_loss = aux
+    q_min, q_data, backup, v, adv, q_loss, v_loss, actor_loss, weight_metrics = aux
     updates, opt_state = _optimizer(cfg).update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     metrics = {
@@ -92,6 +102,7 @@ def update(state: IQLState, batch: Batch, cfg: IQLConfig, spec: Spec) -> tuple[I
         "v": v.mean(),
         "advantage": adv.mean(),
         "td_error": jnp.abs(q_data - backup).mean(),
+        **weight_metrics,
     }
     return IQLState(params, polyak(state.target_q, params["q"], cfg.tau), opt_state), metrics
 

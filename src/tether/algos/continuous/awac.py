@@ -23,6 +23,7 @@ from tether.algos.core import (
     Batch,
     Metrics,
     Spec,
+    advantage_weights,
     from_unit,
     polyak,
     tanh_actor_graph,
@@ -80,18 +81,18 @@ def update(state: AWACState, batch: Batch, cfg: AWACConfig, spec: Spec) -> tuple
         a_pi = jax.lax.stop_gradient(_sample(k_pi, mean, log_std))
         q_pi = q_net.apply(jax.lax.stop_gradient(params["q"]), b.observations, a_pi).min(0)
         adv = jax.lax.stop_gradient(q_data.min(0) - q_pi)  # A(s, a) with V(s) ≈ Q(s, a ~ π)
-        weight = jnp.minimum(jnp.exp(adv / cfg.awac_lambda), cfg.max_weight)
+        weight, weight_metrics = advantage_weights(adv / cfg.awac_lambda, cfg.max_weight)
         actor_loss = -(weight * gaussian_log_prob(mean, log_std, b.actions)).mean()  # Eq. 10
-        return q_loss + actor_loss, (q_data, mean, q_loss, actor_loss, adv)
+        return q_loss + actor_loss, (q_data, mean, q_loss, actor_loss, adv, weight_metrics)
 
-    (_, (q_data, mean, q_loss, actor_loss, adv)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    (_, (q_data, mean, q_loss, actor_loss, adv, weight_metrics)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     updates, opt_state = optax.adam(cfg.learning_rate).update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     rows = b.observations[:METRIC_ROWS]
     off = jnp.stack([random_actions(k_rand, (rows.shape[0], spec.act_dim)), mean[:METRIC_ROWS]])
     q_random, q_policy = q_net.apply(state.params["q"], *pairs(rows, jax.lax.stop_gradient(off))).min(0)
     metrics = {"loss": q_loss, "q_loss": q_loss, "actor_loss": actor_loss, "advantage": adv.mean(),
-               **value_metrics(q_data.min(0), q_random, q_policy, q_data - target)}
+               **weight_metrics, **value_metrics(q_data.min(0), q_random, q_policy, q_data - target)}
     return AWACState(params, polyak(state.target_q, params["q"], cfg.tau), opt_state, key), metrics
 
 

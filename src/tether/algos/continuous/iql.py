@@ -23,6 +23,7 @@ from tether.algos.core import (
     Batch,
     Metrics,
     Spec,
+    advantage_weights,
     from_unit,
     polyak,
     tanh_actor_graph,
@@ -88,13 +89,14 @@ def update(state: IQLState, batch: Batch, cfg: IQLConfig, spec: Spec) -> tuple[I
         q_loss = ((q_data - backup) ** 2).mean(axis=1).sum()
 
         adv = jax.lax.stop_gradient(q_target - v)
-        weight = jnp.minimum(jnp.exp(cfg.beta * adv), cfg.max_weight)
+        weight, weight_metrics = advantage_weights(cfg.beta * adv, cfg.max_weight)
         mean, log_std = pi_net.apply(params["pi"], b.observations)
         actor_loss = -(weight * gaussian_log_prob(mean, log_std, b.actions)).mean()
-        return q_loss + v_loss + actor_loss, (q_data, backup, v, adv, mean, q_loss, v_loss, actor_loss)
+        return q_loss + v_loss + actor_loss, (q_data, backup, v, adv, mean, q_loss, v_loss, actor_loss,
+                                              weight_metrics)
 
     (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-    q_data, backup, v, adv, mean, q_loss, v_loss, actor_loss = aux
+    q_data, backup, v, adv, mean, q_loss, v_loss, actor_loss, weight_metrics = aux
     updates, opt_state = _optimizer(cfg).update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
 
@@ -110,6 +112,7 @@ def update(state: IQLState, batch: Batch, cfg: IQLConfig, spec: Spec) -> tuple[I
         "actor_loss": actor_loss,
         "v": v.mean() * unscale,
         "advantage": adv.mean() * unscale,
+        **weight_metrics,
         **value_metrics(q_data.min(0) * unscale, q_random * unscale, q_policy * unscale,
                         (q_data - backup) * unscale),
     }
