@@ -17,6 +17,12 @@ replaced, in the tether worker only, by a recorder of when each chunk of --windo
 
     python benchmarks/peers.py --dataset halfcheetah-medium-v0 --algos iql,cql,td3bc --steps 5000
     python benchmarks/peers.py --dataset .cache/peers/halfcheetah-random-100k.npz --env-id HalfCheetah-v5
+
+Final scores need several training seeds: run once per --seed, then `--merge` the JSON results
+(same dataset, steps, batch, networks and evaluation) into one table of the mean ± std over seeds
+of each side's return, and the steps/s ratio of each seed:
+
+    python benchmarks/peers.py --merge benchmarks/results/peers-10k-seed*.json --out benchmarks/results/peers-10k
 """
 
 from __future__ import annotations
@@ -251,6 +257,8 @@ def main() -> None:
     p.add_argument("--torch-threads", type=int, default=1,
                    help="torch.set_num_threads on the d3rlpy side (0: torch's default); see TORCH_THREADS")
     p.add_argument("--peer-python", default=str(ROOT / ".venv-peers" / "bin" / "python"))
+    p.add_argument("--merge", nargs="+", metavar="FILE",
+                   help="join runs of different --seed into one table of scores over seeds (no training)")
     p.add_argument("--worker", choices=["tether"], help=argparse.SUPPRESS)
     p.add_argument("--algo", help=argparse.SUPPRESS)
     p.add_argument("--overrides", help=argparse.SUPPRESS)
@@ -258,6 +266,10 @@ def main() -> None:
     a = p.parse_args()
     if a.worker == "tether":
         Path(a.json_out).write_text(json.dumps(tether_worker(a), indent=2))
+        return
+    if a.merge:
+        merged = merge(a.merge)
+        write_merged(merged, Path(a.out))
         return
 
     algos = [s for s in a.algos.split(",") if s]
@@ -416,6 +428,92 @@ def markdown(doc: dict) -> str:
                   ""]
         lines += [f"- {d}" for d in r["config"]["differences"]]
     return "\n".join(lines) + "\n"
+
+
+# ------------------------------------------------------------------------ seeds merged
+
+# what runs must share to be seeds of one comparison
+SAME = ("dataset", "env_id", "steps", "batch_size", "hidden", "eval_episodes", "eval_seed")
+
+
+def merge(files: list[str]) -> dict:
+    """Runs of different training seeds as one comparison: per algorithm and side, each seed's
+    mean return over its episodes, then the mean ± std of those over seeds."""
+    from tether.envs import suite
+
+    docs = [json.loads(Path(f).read_text()) for f in files]
+    for f, d in zip(files[1:], docs[1:], strict=True):
+        diff = [k for k in SAME if d[k] != docs[0][k]]
+        if diff:
+            print(f"peers.py: error: {f} differs from {files[0]} in {', '.join(diff)}; "
+                  "only runs that differ in --seed merge", file=sys.stderr)
+            sys.exit(2)
+    env_id = docs[0]["env_id"]
+    normalize = getattr(suite, "normalized_score", None)
+    rows = {}
+    for d in docs:
+        for r in d["results"]:
+            row = rows.setdefault(r["algo"], {"seeds": [], "tether": [], "d3rlpy": [], "ratio": [],
+                                              "target_ratio": r["target_ratio"]})
+            if d["seed"] in row["seeds"]:
+                print(f"peers.py: error: seed {d['seed']} of {r['algo']} is in two files", file=sys.stderr)
+                sys.exit(2)
+            row["seeds"].append(d["seed"])
+            row["ratio"].append(r["ratio"])
+            for side in ("tether", "d3rlpy"):
+                row[side].append(float(np.mean(r[side]["returns"])))
+    for row in rows.values():
+        for side in ("tether", "d3rlpy"):
+            seeds = np.asarray(row[side])
+            norm = normalize(env_id, seeds) if normalize else None
+            row[f"{side}_summary"] = {
+                "return_mean": float(seeds.mean()), "return_std": float(seeds.std()),
+                "normalized_mean": None if norm is None else float(np.mean(norm)),
+                "normalized_std": None if norm is None else float(np.std(norm))}
+    keep = {k: docs[0][k] for k in (*SAME, "machine", "behaviour_return", "behaviour_normalized", "normalizer")}
+    return {**keep, "merged_from": [str(f) for f in files], "loads": [d["load_average_before"][0] for d in docs],
+            "minutes": sum(d["minutes"] for d in docs), "algos": rows}
+
+
+def merged_markdown(doc: dict) -> str:
+    lines = [
+        "# tether against d3rlpy, over training seeds",
+        "",
+        f"Dataset `{doc['dataset']}` (behaviour return {doc['behaviour_return']:.1f}, normalized "
+        f"{fmt(doc['behaviour_normalized'])}), env `{doc['env_id']}`. {doc['steps']:,} updates per side, batch "
+        f"{doc['batch_size']}, hidden {'×'.join(map(str, doc['hidden']))}. Each seed's return is its mean over "
+        f"{doc['eval_episodes']} episodes of the greedy policy from env seeds {doc['eval_seed']:,} on (the same "
+        f"for both sides); the table gives the mean ± std of those over the training seeds, normalized by "
+        f"{doc['normalizer']}. Machine: {doc['machine']}; {doc['minutes']:.0f} min in all; load average at each "
+        f"run's start {', '.join(f'{x:.1f}' for x in doc['loads'])} (the steps/s ratios are per seed and "
+        f"come from these loads).",
+        "",
+        "| algorithm | seeds | return tether | return d3rlpy | normalized tether / d3rlpy | tether ≥ d3rlpy | steps/s ratio per seed |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for algo, r in doc["algos"].items():
+        t, d = r["tether_summary"], r["d3rlpy_summary"]
+        verdict = "yes" if t["return_mean"] >= d["return_mean"] else "no"
+        lines.append(
+            f"| `{algo}` | {', '.join(map(str, r['seeds']))} | {t['return_mean']:.1f} ± {t['return_std']:.1f} "
+            f"| {d['return_mean']:.1f} ± {d['return_std']:.1f} | {fmt(t['normalized_mean'])} / "
+            f"{fmt(d['normalized_mean'])} | {verdict} | {', '.join(fmt(x, '.2f') for x in r['ratio'])} |")
+    lines += ["", "Per seed (tether / d3rlpy return):", ""]
+    for algo, r in doc["algos"].items():
+        pairs = "; ".join(f"seed {s}: {a:.1f} / {b:.1f}" for s, a, b in zip(r["seeds"], r["tether"], r["d3rlpy"], strict=True))
+        lines.append(f"- `{algo}`: {pairs}")
+    lines += ["", "Sources: " + ", ".join(f"`{f}`" for f in doc["merged_from"]) + "."]
+    return "\n".join(lines) + "\n"
+
+
+def write_merged(doc: dict, out: Path) -> None:
+    from tether.atomic import atomic_write
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(out.with_suffix(".json"), json.dumps(doc, indent=2).encode())
+    text = merged_markdown(doc)
+    atomic_write(out.with_suffix(".md"), text.encode())
+    print(text)
 
 
 def write(doc: dict, out: Path, final: bool) -> None:

@@ -391,13 +391,15 @@ def test_td3bc_and_iql_beat_random_on_pendulum():
 
 
 @pytest.mark.slow
-def test_td3bc_and_rebrac_beat_the_behaviour_on_pendulum_medium_expert():
+def test_td3bc_rebrac_and_iql_beat_bc_on_pendulum_medium_expert():
     """The suite's mixed Pendulum set: half a 2 000-step SAC policy (−959), half the expert (−155),
     behaviour −557. Deterministic BC averages the two policies' actions and lands near the medium
     one; the Q term lets TD3+BC and ReBRAC prefer the expert's actions. TD3+BC's α is 10 here, not
     the paper's 2.5: at 2.5 its λ·Q term is too weak at Pendulum's value scale (−850 and −876 at
-    20 000 updates, both seeds). IQL fails on this set at the paper's settings (−893, −851 at
-    5 000 updates; −1 415, −1 343 with β 10 and τ 0.9) and is not asserted here."""
+    20 000 updates, both seeds). IQL needs longer: its advantage weights are mostly the critics'
+    lag while V is still falling (V −59 at 6 000 updates, −100 at 20 000; −1 056 and −1 267 at
+    6 000), so it trains 30 000 updates, where it beats BC on both seeds (−637 and −791) but not yet
+    the behaviour."""
     import tether
     from tether.evaluate import evaluate
 
@@ -405,11 +407,13 @@ def test_td3bc_and_rebrac_beat_the_behaviour_on_pendulum_medium_expert():
     behaviour = data.episode_returns.mean()
     assert -600 < behaviour < -500
     returns = {}
-    for name, extra in (("td3bc", {"alpha": 10.0}), ("rebrac", {}), ("bc", {})):
-        run = train(data, name, {"hidden": (256, 256), **extra}, steps=10_000, seeds=2, chunk_size=1000,
+    for name, extra, steps in (("td3bc", {"alpha": 10.0}, 10_000), ("rebrac", {}, 10_000), ("bc", {}, 10_000),
+                               ("iql", {}, 30_000)):
+        run = train(data, name, {"hidden": (256, 256), **extra}, steps=steps, seeds=2, chunk_size=1000,
                     progress=False)
         returns[name] = evaluate(run, "Pendulum-v1", episodes=10, seed=10).mean
     print({k: v.round(1).tolist() for k, v in returns.items()}, behaviour)
     for name in ("td3bc", "rebrac"):
         assert np.all(returns[name] > behaviour), (name, returns)
         assert returns[name].mean() > returns["bc"].mean(), (name, returns)
+    assert np.all(returns["iql"] > returns["bc"].max()), returns  # both seeds above BC's better seed

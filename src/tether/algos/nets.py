@@ -103,11 +103,12 @@ class GaussianPolicy(nn.Module):
 
     hidden: Sequence[int]
     act_dim: int
+    log_std_init: float = 0.0  # the IQL and AWAC authors' code: std 1 at the start
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
         mean = jnp.tanh(MLP(self.hidden, self.act_dim)(obs))
-        log_std = self.param("log_std", nn.initializers.zeros, (self.act_dim,))
+        log_std = self.param("log_std", nn.initializers.constant(self.log_std_init), (self.act_dim,))
         return mean, jnp.broadcast_to(jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX), mean.shape)
 
 

@@ -19,7 +19,7 @@ def prepare(batch: Batch, spec: Spec) -> Batch:
     times the spec's reward_scale (1 unless the config normalises rewards)."""
     nxt = batch.next_actions
     return batch._replace(
-        rewards=batch.rewards if spec.reward_scale == 1.0 else batch.rewards * spec.reward_scale,
+        rewards=batch.rewards * spec.reward_scale,  # × 1.0 is exact: unscaled runs are unchanged
         observations=spec.normalize(batch.observations),
         next_observations=spec.normalize(batch.next_observations),
         actions=to_unit(batch.actions, spec.action_space),

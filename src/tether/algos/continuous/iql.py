@@ -46,6 +46,7 @@ class IQLConfig:  # Kostrikov et al. 2021, "Offline RL with Implicit Q-Learning"
     # r ← r · 1000 / (max − min episode return) (Appendix B, locomotion); Q, V and the advantage
     # are learned in those units, so β = 3 weighs any dataset's advantages on one scale
     normalize_rewards: bool = True
+    actor_log_std_init: float = 0.0  # the actor's initial log std: 0 in the authors' code (d3rlpy: −1.5)
 
 
 class IQLState(NamedTuple):
@@ -56,7 +57,8 @@ class IQLState(NamedTuple):
 
 
 def nets(spec: Spec, cfg: IQLConfig):
-    return Critic(cfg.hidden, 2), MLP(cfg.hidden, 1), GaussianPolicy(cfg.hidden, spec.act_dim)
+    return (Critic(cfg.hidden, 2), MLP(cfg.hidden, 1),
+            GaussianPolicy(cfg.hidden, spec.act_dim, cfg.actor_log_std_init))
 
 
 def _optimizer(cfg: IQLConfig) -> optax.GradientTransformation:
