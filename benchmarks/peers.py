@@ -62,8 +62,8 @@ def normalizer(env_id: str) -> str:
     return "tether.envs.suite.normalized_score"
 
 COMMON_DIFFERENCES = [
-    "initial weights: Flax Dense (LeCun-normal kernels, zero biases) in tether, torch nn.Linear "
-    "(Kaiming-uniform kernels and uniform biases) in d3rlpy",
+    "initial weights: Flax Dense (LeCun-normal kernels, zero biases) in tether, except IQL (below), "
+    "torch nn.Linear (Kaiming-uniform kernels and uniform biases) in d3rlpy",
     "data: d3rlpy drops the last transition of every episode that ends by timeout (its episodes keep "
     "no final next observation); tether keeps it (final_observations)",
     "batches: both uniform over transitions; tether samples on the device inside the jitted scan, "
@@ -96,6 +96,8 @@ def configs(algo: str, hidden: tuple[int, ...], gamma: float, batch_size: int) -
                 "max_weight": cfg.max_weight, "actor_learning_rate": cfg.learning_rate,
                 "critic_learning_rate": cfg.learning_rate}
         differences = [
+            "initial weights: tether's IQL draws orthogonal kernels of gain √2 in every layer (the "
+            "authors' code; orthogonal_init), d3rlpy torch's default",
             "actor log std: tether clips a free parameter to [−5, 2] (initial 0); d3rlpy maps it "
             "through a sigmoid into [−5, 2] (initial −1.5)",
             "update order: tether takes one gradient of the Q, V and actor losses at once (Adam per "
@@ -128,8 +130,9 @@ def configs(algo: str, hidden: tuple[int, ...], gamma: float, batch_size: int) -
                 "target_smoothing_sigma": cfg.policy_noise, "target_smoothing_clip": cfg.noise_clip,
                 "alpha": cfg.alpha, "update_actor_interval": cfg.policy_freq}
         differences = [
-            "delayed actor: tether computes the actor step every update and applies it every 2nd "
-            "(lax.cond under vmap runs both branches); d3rlpy computes it only every 2nd update",
+            "delayed actor: both compute the actor's gradient only on every 2nd update (tether in a "
+            "lax.cond, a real branch for one seed); on the others tether evaluates the actor's "
+            "objective on 64 rows, forward only, for its metrics",
             "observation statistics: the same mean and std (over the dataset's observations, + 1e-3) "
             "on both sides; d3rlpy gets them through StandardObservationScaler(mean=, std=)",
         ]

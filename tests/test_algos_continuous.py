@@ -108,6 +108,27 @@ def test_log_probs_exact():
                                rtol=1e-3, atol=1e-3)
 
 
+def test_orthogonal_init_is_orthonormal_and_runs_batched_under_jit():
+    from tether.algos.nets import orthogonal
+
+    # 11 → 256 is the shape whose LAPACK QR, batched over seeds inside jit, hung here
+    for shape in [(11, 256), (256, 256), (256, 3)]:
+        keys = jax.random.split(jax.random.PRNGKey(0), 2)
+        w = np.asarray(jax.jit(jax.vmap(lambda k, shape=shape: orthogonal(2.0**0.5)(k, shape)))(keys))
+        assert w.shape == (2, *shape)
+        for m in w:
+            gram = m.T @ m if shape[0] >= shape[1] else m @ m.T
+            np.testing.assert_allclose(gram, 2.0 * np.eye(len(gram)), atol=1e-5)
+        assert not np.allclose(w[0], w[1])  # each seed its own matrix
+    # IQL with the authors' init trains on Hopper's shapes, two seeds at once
+    algo = algos.get("iql", "continuous")
+    cfg = algo.make_config({"orthogonal_init": True, "hidden": (256, 256)})
+    spec = Spec(obs_dim=11, action_space=Box(low=(-1.0,) * 3, high=(1.0,) * 3))
+    states = jax.jit(jax.vmap(lambda k: algo.init(k, spec, cfg)))(jax.random.split(jax.random.PRNGKey(0), 2))
+    kernel = states.params["v"]["params"]["Dense_1"]["kernel"]
+    np.testing.assert_allclose(kernel[0].T @ kernel[0], 2.0 * np.eye(256), atol=1e-4)
+
+
 def test_critic_is_one_stacked_network():
     critic = Critic((8, 8), size=5)
     params = jax.jit(critic.init)(jax.random.PRNGKey(0), jnp.zeros((1, 3)), jnp.zeros((1, 2)))

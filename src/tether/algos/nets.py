@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import flax.linen as nn
@@ -10,20 +11,48 @@ import jax.numpy as jnp
 import numpy as np
 
 
+def orthogonal(gain: float):
+    """Flax's orthogonal initializer in distribution (a Haar-random orthonormal matrix times gain,
+    as QR of a Gaussian with R's diagonal made positive), by Gram–Schmidt in plain matmuls. XLA's
+    CPU QR, batched over the seeds' vmap inside jit, deadlocked on this 2-core machine for some
+    layer shapes (11 → 256, Hopper's IQL); these ops cannot."""
+
+    def init(key, shape, dtype=jnp.float32):
+        rows, cols = int(np.prod(shape[:-1])), shape[-1]
+        n, m = max(rows, cols), min(rows, cols)
+        earlier = jnp.arange(m)
+
+        def column(j, q):  # columns < j are orthonormal; column j loses its projection on them
+            v = q[:, j]
+            for _ in range(2):  # twice: float32 orthogonality to ~1e-7 ("twice is enough")
+                v = v - q @ jnp.where(earlier < j, q.T @ v, 0.0)
+            return q.at[:, j].set(v / jnp.linalg.norm(v))
+
+        q = jax.lax.fori_loop(0, m, column, jax.random.normal(key, (n, m), jnp.float32))
+        return (gain * (q if rows >= cols else q.T)).reshape(shape).astype(dtype)
+
+    return init
+
+
 class MLP(nn.Module):
     """ReLU hidden layers, then a linear output layer of size `out`."""
 
     hidden: Sequence[int]
     out: int
     layer_norm: bool = False  # LayerNorm after each hidden ReLU (ReBRAC's critic, as its authors' code)
+    # kernels drawn orthogonal with this gain (the IQL authors' code: √2, every layer); None: Flax's
+    # default, LeCun normal
+    orthogonal_gain: float | None = None
 
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
+        dense = nn.Dense if self.orthogonal_gain is None else functools.partial(
+            nn.Dense, kernel_init=orthogonal(self.orthogonal_gain))
         for width in self.hidden:
-            x = nn.relu(nn.Dense(width)(x))
+            x = nn.relu(dense(width)(x))
             if self.layer_norm:
                 x = nn.LayerNorm()(x)
-        return nn.Dense(self.out)(x)
+        return dense(self.out)(x)
 
 
 class Ensemble(nn.Module):
@@ -37,6 +66,7 @@ class Ensemble(nn.Module):
     size: int
     split_inputs: bool = False  # x is [size, ...]: member i sees x[i] (same parameters either way)
     layer_norm: bool = False
+    orthogonal_gain: float | None = None
 
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
@@ -47,7 +77,8 @@ class Ensemble(nn.Module):
             in_axes=0 if self.split_inputs else None,
             axis_size=self.size,
         )
-        return stacked(hidden=self.hidden, out=self.out, layer_norm=self.layer_norm)(x)
+        return stacked(hidden=self.hidden, out=self.out, layer_norm=self.layer_norm,
+                       orthogonal_gain=self.orthogonal_gain)(x)
 
 
 def mlp_layers(params, member: int | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -104,10 +135,11 @@ class GaussianPolicy(nn.Module):
     hidden: Sequence[int]
     act_dim: int
     log_std_init: float = 0.0  # the IQL and AWAC authors' code: std 1 at the start
+    orthogonal_gain: float | None = None  # as MLP's
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
-        mean = jnp.tanh(MLP(self.hidden, self.act_dim)(obs))
+        mean = jnp.tanh(MLP(self.hidden, self.act_dim, orthogonal_gain=self.orthogonal_gain)(obs))
         log_std = self.param("log_std", nn.initializers.constant(self.log_std_init), (self.act_dim,))
         return mean, jnp.broadcast_to(jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX), mean.shape)
 
@@ -143,9 +175,10 @@ class Critic(nn.Module):
     size: int = 2
     split_inputs: bool = False  # obs and actions are [size, ...], one slice per member (EDAC)
     layer_norm: bool = False  # LayerNorm after each hidden ReLU (ReBRAC)
+    orthogonal_gain: float | None = None  # as MLP's
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray, actions: jnp.ndarray) -> jnp.ndarray:
         x = jnp.concatenate([obs, actions], axis=-1)
         return Ensemble(self.hidden, 1, self.size, self.split_inputs, self.layer_norm,
-                        name="Ensemble_0")(x)[..., 0]
+                        self.orthogonal_gain, name="Ensemble_0")(x)[..., 0]

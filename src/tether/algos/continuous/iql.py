@@ -9,6 +9,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from tether.algos.continuous.common import (
@@ -47,6 +48,7 @@ class IQLConfig:  # Kostrikov et al. 2021, "Offline RL with Implicit Q-Learning"
     # are learned in those units, so β = 3 weighs any dataset's advantages on one scale
     normalize_rewards: bool = True
     actor_log_std_init: float = 0.0  # the actor's initial log std: 0 in the authors' code (d3rlpy: −1.5)
+    orthogonal_init: bool = True  # orthogonal kernels of gain √2 in every network, as the authors' code
 
 
 class IQLState(NamedTuple):
@@ -57,8 +59,9 @@ class IQLState(NamedTuple):
 
 
 def nets(spec: Spec, cfg: IQLConfig):
-    return (Critic(cfg.hidden, 2), MLP(cfg.hidden, 1),
-            GaussianPolicy(cfg.hidden, spec.act_dim, cfg.actor_log_std_init))
+    gain = float(np.sqrt(2.0)) if cfg.orthogonal_init else None
+    return (Critic(cfg.hidden, 2, orthogonal_gain=gain), MLP(cfg.hidden, 1, orthogonal_gain=gain),
+            GaussianPolicy(cfg.hidden, spec.act_dim, cfg.actor_log_std_init, gain))
 
 
 def _optimizer(cfg: IQLConfig) -> optax.GradientTransformation:
