@@ -400,7 +400,8 @@ def test_td3bc_and_iql_beat_random_on_pendulum():
     assert random_return < -1000 and noisy_return > -300
     returns = {}
     # IQL's actor needs a settled advantage: at 4 000 updates its weights are still mostly critic
-    # error and it scored −1400 here, below random; at 20 000, −805 (one seed)
+    # error and it scored −1400 here, below random (LeCun init); at 20 000 with the authors'
+    # orthogonal init, −481 and −335
     for name, steps in (("td3bc", 4000), ("bc", 4000), ("iql", 20_000)):
         run = train(data, name, {"hidden": (64, 64)}, steps=steps, seeds=2, chunk_size=1000,
                     progress=False)
@@ -418,9 +419,8 @@ def test_td3bc_rebrac_and_iql_beat_bc_on_pendulum_medium_expert():
     one; the Q term lets TD3+BC and ReBRAC prefer the expert's actions. TD3+BC's α is 10 here, not
     the paper's 2.5: at 2.5 its λ·Q term is too weak at Pendulum's value scale (−850 and −876 at
     20 000 updates, both seeds). IQL needs longer: its advantage weights are mostly the critics'
-    lag while V is still falling (V −59 at 6 000 updates, −100 at 20 000; −1 056 and −1 267 at
-    6 000), so it trains 30 000 updates, where it beats BC on both seeds (−637 and −791) but not yet
-    the behaviour."""
+    lag while V is still falling (V −49 at 5 000 updates, −96 at 20 000), so it trains 30 000
+    updates, where it beat BC on both seeds (−434 and −776) and the behaviour on one."""
     import tether
     from tether.evaluate import evaluate
 
