@@ -214,7 +214,7 @@ def merge(files: list[str], out: str) -> dict:
                 != first.get(k, "discrete" if k == "kind" else None)]
         if diff:
             fail(f"{f} differs from {files[0]} in {', '.join(diff)}; "
-                     f"results with different settings do not share a table")
+                 f"results with different settings do not share a table")
     results = {}
     for d in docs:
         results.update(d["results"])
