@@ -7,6 +7,11 @@ the continuous algorithms follow issue 4: obs 17, 6 action dimensions in [−1, 
 This machine's speed varies from run to run, so each algorithm is also given as a ratio to a
 reference measured in the same run: one Adam regression step of the same MLP on the same batch,
 the least any update that trains one such network can cost.
+
+Each update's floating-point work is XLA's own count for the compiled update (where the update
+branches, the costlier branch), so steps/s is also a rate in GFLOP/s. It is set against the
+matmul rate measured in the same run: a chain of 256×256×256 f32 matmuls, the networks' largest op.
+An algorithm near 100 % of it is bound by this machine's matmul speed, not by its code.
 """
 
 from __future__ import annotations
@@ -67,10 +72,38 @@ def measure(name: str, ds: Dataset, batch_size: int, chunk: int, repeats: int = 
     settings = Settings(steps=chunk, seeds=1, batch_size=batch_size, chunk_size=chunk)
     run = chunk_runner(algo, cfg, spec, batch_size)
     carry = (init_states(algo, spec, cfg, settings), init_keys(settings))
-    result = timed(run, carry, DeviceData.from_dataset(ds), chunk, repeats)
+    data = DeviceData.from_dataset(ds)
+    result = timed(run, carry, data, chunk, repeats)
+    result["update_mflop"] = update_flops(algo, cfg, spec, data, batch_size) / 1e6
+    result["gflop_per_s"] = result["update_mflop"] * result["steps_per_s"] / 1e3
     states = init_states(algo, spec, cfg, settings)  # the timed carry was donated to the runner
     result["diagnostics"] = diagnostics_cost(algo, cfg, spec, ds, states, result["steps_per_s"])
     return result
+
+
+def update_flops(algo, cfg, spec: Spec, data: DeviceData, batch_size: int) -> float:
+    """Floating-point operations of one update of one seed, as XLA counts them in the compiled
+    update (a lax.cond counts as its costlier branch)."""
+    state = algo.init(jax.random.PRNGKey(0), spec, cfg)
+    batch = data.sample(jax.random.PRNGKey(1), batch_size)
+    compiled = jax.jit(lambda s, b: algo.update(s, b, cfg, spec)).lower(state, batch).compile()
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost  # a list of one dict in older jax
+    return float(cost["flops"])
+
+
+def matmul_rate(n: int = 256, length: int = 200, repeats: int = 3) -> float:
+    """GFLOP/s of a chain of n×n by n×n f32 matmuls inside one jitted scan (best of `repeats`)."""
+    key_a, key_w = jax.random.split(jax.random.PRNGKey(0))
+    a, w = jax.random.normal(key_a, (n, n)), jax.random.normal(key_w, (n, n)) / np.sqrt(n)
+    run = jax.jit(lambda a, w: jax.lax.scan(lambda x, _: (jnp.tanh(x @ w), None), a, None, length=length)[0])
+    jax.block_until_ready(run(a, w))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(run(a, w))
+        times.append(time.perf_counter() - t0)
+    return 2 * n**3 * length / min(times) / 1e9
 
 
 def diagnostics_cost(algo, cfg, spec: Spec, ds: Dataset, states, steps_per_s: float) -> dict:
@@ -141,14 +174,19 @@ def timed(run, carry, data: DeviceData, chunk: int, repeats: int) -> dict:
 def run_set(ds: Dataset, names: list[str], args) -> dict:
     """The reference and each algorithm on one dataset, in this order, printed as they finish."""
     ref = reference(ds, args.batch_size, args.chunk)
-    print(f"{'reference':10s} {ref['steps_per_s']:6.0f} steps/s  (one Adam step of the same MLP)")
-    results = {"reference": ref}
+    matmul = matmul_rate()
+    print(f"{'reference':10s} {ref['steps_per_s']:6.0f} steps/s  (one Adam step of the same MLP); "
+          f"256×256×256 f32 matmul {matmul:.0f} GFLOP/s")
+    results = {"reference": ref, "matmul_gflop_per_s": matmul}
     for name in names:
         r = results[name] = measure(name, ds, args.batch_size, args.chunk)
         r["ratio_to_reference"] = r["steps_per_s"] / ref["steps_per_s"]
+        r["share_of_matmul_rate"] = r["gflop_per_s"] / matmul
         d = r["diagnostics"]
         print(f"{name:10s} {r['steps_per_s']:6.0f} steps/s  ({r['ratio_to_reference']:.2f}× reference; "
-              f"min {r['min']:.0f}, max {r['max']:.0f}, compile {r['compile_s']:.1f} s); diagnostics "
+              f"min {r['min']:.0f}, max {r['max']:.0f}, compile {r['compile_s']:.1f} s); "
+              f"{r['update_mflop']:.0f} MFLOP per update = {r['gflop_per_s']:.0f} GFLOP/s "
+              f"({100 * r['share_of_matmul_rate']:.0f} % of the matmul rate); diagnostics "
               f"{d['check_ms']:.1f} ms per {ENGINE_CHUNK}-update chunk = {100 * d['overhead']:.2f}% "
               f"(probe built once in {d['probe_build_s']:.1f} s)", flush=True)
     return results

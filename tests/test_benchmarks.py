@@ -68,3 +68,24 @@ def test_peers_merge_refuses_runs_that_differ_in_more_than_the_seed(tmp_path):
     b.write_text(json.dumps(peers_doc(0, [1.0], [1.0])))  # the same seed twice
     p = run(PEERS, "--merge", str(a), str(b), "--out", str(tmp_path / "m"))
     assert p.returncode == 2 and "seed 0 of iql is in two files" in p.stderr
+
+
+def test_throughput_counts_an_update_as_its_matmuls():
+    """throughput.py's FLOP count of one update is the networks' real work: for discrete BC (MLP
+    8 → 256 → 256 → 4, batch 256) the forward and backward matmuls, 2·B·(2·8·256 + 3·256·256 +
+    3·256·4) (the first layer needs no input gradient), plus a little elementwise work."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("throughput", ROOT / "benchmarks" / "throughput.py")
+    throughput = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(throughput)
+    from tether import algos
+    from tether.algos.core import Spec
+    from tether.train import DeviceData
+
+    ds = throughput.synthetic_discrete(8, 4, 1000)
+    algo = algos.get("bc", "discrete")
+    flops = throughput.update_flops(algo, algo.make_config({}), Spec(8, ds.action_space),
+                                    DeviceData.from_dataset(ds), 256)
+    matmuls = 2 * 256 * (2 * 8 * 256 + 3 * 256 * 256 + 3 * 256 * 4)
+    assert matmuls <= flops <= 1.05 * matmuls, (flops, matmuls)
