@@ -81,23 +81,28 @@ COMMON_DIFFERENCES = [
 # ------------------------------------------------------------------------ the configurations
 
 
-def configs(algo: str, hidden: tuple[int, ...], gamma: float, batch_size: int) -> dict:
-    """tether's overrides, its effective config, and d3rlpy's arguments derived from it."""
+def configs(algo: str, hidden: tuple[int, ...], gamma: float, batch_size: int,
+            sets: dict[str, str] | None = None) -> dict:
+    """tether's overrides (with the --set options of this algorithm), its effective config, and
+    d3rlpy's arguments derived from it."""
     from tether import algos
     from tether.algos.core import OBS_STD_EPS
 
     overrides: dict = {"hidden": tuple(hidden), "gamma": gamma}
     if algo == "cql":
         overrides["alpha_learning_rate"] = 1e-4  # the authors' SAC temperature rate = policy rate
-    cfg = algos.get(algo, "continuous").make_config(overrides)
+    cfg = algos.get(algo, "continuous").make_config({**overrides, **(sets or {})})
+    overrides.update((k, getattr(cfg, k)) for k in sets or {})  # typed, as the worker passes them on
     base = {"batch_size": batch_size, "gamma": cfg.gamma, "tau": cfg.tau}
     if algo == "iql":
         peer = {**base, "n_critics": 2, "expectile": cfg.expectile, "weight_temp": cfg.beta,
                 "max_weight": cfg.max_weight, "actor_learning_rate": cfg.learning_rate,
                 "critic_learning_rate": cfg.learning_rate}
         differences = [
-            "initial weights: tether's IQL draws orthogonal kernels of gain √2 in every layer (the "
-            "authors' code; orthogonal_init), d3rlpy torch's default",
+            "initial weights: the same distribution, torch.nn.Linear's (kernels and biases U(±1/√fan_in)), "
+            "drawn by each side (tether weight_init=torch)" if cfg.weight_init == "torch" else
+            f"initial weights: tether's IQL weight_init={cfg.weight_init} (orthogonal: kernels of gain √2 in "
+            "every layer, the authors' code), d3rlpy torch.nn.Linear's default",
             "actor log std: tether clips a free parameter to [−5, 2] (initial 0); d3rlpy maps it "
             "through a sigmoid into [−5, 2] (initial −1.5)",
             "update order: tether takes one gradient of the Q, V and actor losses at once (Adam per "
@@ -260,6 +265,9 @@ def main() -> None:
     p.add_argument("--torch-threads", type=int, default=1,
                    help="torch.set_num_threads on the d3rlpy side (0: torch's default); see TORCH_THREADS")
     p.add_argument("--peer-python", default=str(ROOT / ".venv-peers" / "bin" / "python"))
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="ALGO.KEY=VALUE",
+                   help="one tether option, e.g. --set iql.weight_init=torch (repeatable); d3rlpy's "
+                        "arguments follow where they are derived from it, and the output lists the rest")
     p.add_argument("--merge", nargs="+", metavar="FILE",
                    help="join runs of different --seed into one table of scores over seeds (no training)")
     p.add_argument("--worker", choices=["tether"], help=argparse.SUPPRESS)
@@ -277,6 +285,15 @@ def main() -> None:
 
     algos = [s for s in a.algos.split(",") if s]
     hidden = tuple(int(h) for h in a.hidden.split(","))
+    from scores import fail, machine, parse_sets  # benchmarks/ is the script's folder
+    from tether.errors import ConfigError
+
+    sets = parse_sets(a.sets, algos)
+    for algo, options in sets.items():  # bad options fail here in one line, before any training
+        try:
+            configs(algo, hidden, 0.99, a.batch_size, options)
+        except ConfigError as e:
+            fail(f"--set: {e}")
     if a.steps < 2 * a.window or a.steps % a.window:
         raise SystemExit(f"--steps ({a.steps}) must be a multiple of --window ({a.window}), at least two windows")
     epoch = min(a.steps, D3RLPY_EPOCH)
@@ -287,7 +304,6 @@ def main() -> None:
         raise SystemExit(f"no d3rlpy venv at {a.peer_python}: `make bench-peers` builds .venv-peers")
 
     import tether
-    from scores import machine  # benchmarks/ is the script's folder: one machine line
     from tether.algos.core import reward_scale
     from tether.train import fingerprint
 
@@ -317,11 +333,12 @@ def main() -> None:
         "torch_threads_option": a.torch_threads,
         "steps": a.steps, "window": a.window, "batch_size": a.batch_size, "hidden": list(hidden),
         "seed": a.seed, "eval_episodes": a.episodes, "eval_seed": a.eval_seed,
-        "algos": algos, "load_average_before": load_before, "common_differences": COMMON_DIFFERENCES,
+        "algos": algos, "sets": sets or None, "load_average_before": load_before,
+        "common_differences": COMMON_DIFFERENCES,
         "results": results,
     }
     for algo in algos:
-        cfg = configs(algo, hidden, gamma, a.batch_size)
+        cfg = configs(algo, hidden, gamma, a.batch_size, sets.get(algo))
         common = ["--algo", algo, "--steps", str(a.steps), "--window", str(a.window), "--seed", str(a.seed),
                   "--env-id", env_id, "--episodes", str(a.episodes), "--eval-seed", str(a.eval_seed)]
         load0 = os.getloadavg()
@@ -436,21 +453,20 @@ def markdown(doc: dict) -> str:
 # ------------------------------------------------------------------------ seeds merged
 
 # what runs must share to be seeds of one comparison
-SAME = ("dataset", "env_id", "steps", "batch_size", "hidden", "eval_episodes", "eval_seed")
+SAME = ("dataset", "env_id", "steps", "batch_size", "hidden", "eval_episodes", "eval_seed", "sets")
 
 
 def merge(files: list[str]) -> dict:
     """Runs of different training seeds as one comparison: per algorithm and side, each seed's
     mean return over its episodes, then the mean ± std of those over seeds."""
+    from scores import fail
     from tether.envs import suite
 
     docs = [json.loads(Path(f).read_text()) for f in files]
     for f, d in zip(files[1:], docs[1:], strict=True):
-        diff = [k for k in SAME if d[k] != docs[0][k]]
+        diff = [k for k in SAME if d.get(k) != docs[0].get(k)]  # runs before --set have no "sets"
         if diff:
-            print(f"peers.py: error: {f} differs from {files[0]} in {', '.join(diff)}; "
-                  "only runs that differ in --seed merge", file=sys.stderr)
-            sys.exit(2)
+            fail(f"{f} differs from {files[0]} in {', '.join(diff)}; only runs that differ in --seed merge")
     env_id = docs[0]["env_id"]
     normalize = getattr(suite, "normalized_score", None)
     rows = {}
@@ -459,8 +475,7 @@ def merge(files: list[str]) -> dict:
             row = rows.setdefault(r["algo"], {"seeds": [], "tether": [], "d3rlpy": [], "ratio": [],
                                               "target_ratio": r["target_ratio"]})
             if d["seed"] in row["seeds"]:
-                print(f"peers.py: error: seed {d['seed']} of {r['algo']} is in two files", file=sys.stderr)
-                sys.exit(2)
+                fail(f"seed {d['seed']} of {r['algo']} is in two files")
             row["seeds"].append(d["seed"])
             row["ratio"].append(r["ratio"])
             for side in ("tether", "d3rlpy"):
@@ -473,7 +488,7 @@ def merge(files: list[str]) -> dict:
                 "return_mean": float(seeds.mean()), "return_std": float(seeds.std()),
                 "normalized_mean": None if norm is None else float(np.mean(norm)),
                 "normalized_std": None if norm is None else float(np.std(norm))}
-    keep = {k: docs[0][k] for k in (*SAME, "machine", "behaviour_return", "behaviour_normalized", "normalizer")}
+    keep = {k: docs[0].get(k) for k in (*SAME, "machine", "behaviour_return", "behaviour_normalized", "normalizer")}
     return {**keep, "merged_from": [str(f) for f in files], "loads": [d["load_average_before"][0] for d in docs],
             "minutes": sum(d["minutes"] for d in docs), "algos": rows}
 
@@ -490,6 +505,7 @@ def merged_markdown(doc: dict) -> str:
         f"{doc['normalizer']}. Machine: {doc['machine']}; {doc['minutes']:.0f} min in all; load average at each "
         f"run's start {', '.join(f'{x:.1f}' for x in doc['loads'])} (the steps/s ratios are per seed and "
         f"come from these loads).",
+        *([f"tether's options changed by --set: `{json.dumps(doc['sets'])}`."] if doc.get("sets") else []),
         "",
         "| algorithm | seeds | return tether | return d3rlpy | normalized tether / d3rlpy | tether ≥ d3rlpy | steps/s ratio per seed |",
         "|---|---|---|---|---|---|---|",

@@ -50,7 +50,7 @@ COMPARABLE = ("kind", "steps", "seeds", "hidden", "batch_size", "chunk_size", "e
 
 def fail(message: str) -> None:
     """Bad input: one line on stderr, exit code 2 (as argparse's own errors)."""
-    print(f"scores.py: error: {message}", file=sys.stderr)
+    print(f"{Path(sys.argv[0]).name}: error: {message}", file=sys.stderr)  # scores.py or peers.py
     sys.exit(2)
 
 

@@ -108,6 +108,22 @@ def test_log_probs_exact():
                                rtol=1e-3, atol=1e-3)
 
 
+def test_torch_init_draws_kernels_and_biases_within_one_over_root_fan_in():
+    algo = algos.get("iql", "continuous")
+    spec = Spec(obs_dim=17, action_space=Box(low=(-1.0,) * 6, high=(1.0,) * 6))
+    params = algo.init(jax.random.PRNGKey(0), spec, algo.make_config({"weight_init": "torch"})).params
+    for net, fan_ins in (("v", (17, 256, 256)), ("pi", (17, 256, 256))):
+        tree = params[net]["params"] if net == "v" else params[net]["params"]["MLP_0"]
+        for i, fan_in in enumerate(fan_ins):
+            for leaf in ("kernel", "bias"):
+                w, bound = np.asarray(tree[f"Dense_{i}"][leaf]), fan_in**-0.5
+                assert np.all(np.abs(w) <= bound) and np.all(w != 0), (net, i, leaf)
+                if w.size >= 256:  # uniform on ±bound: its std is bound / √3
+                    np.testing.assert_allclose(w.std(), bound / np.sqrt(3.0), rtol=0.2)
+    with pytest.raises(ConfigError, match="iql option weight_init must be one of lecun, orthogonal, torch"):
+        algo.make_config({"weight_init": "xavier"})
+
+
 def test_orthogonal_init_is_orthonormal_and_runs_batched_under_jit():
     from tether.algos.nets import orthogonal
 
@@ -122,7 +138,7 @@ def test_orthogonal_init_is_orthonormal_and_runs_batched_under_jit():
         assert not np.allclose(w[0], w[1])  # each seed its own matrix
     # IQL with the authors' init trains on Hopper's shapes, two seeds at once
     algo = algos.get("iql", "continuous")
-    cfg = algo.make_config({"orthogonal_init": True, "hidden": (256, 256)})
+    cfg = algo.make_config({"weight_init": "orthogonal", "hidden": (256, 256)})
     spec = Spec(obs_dim=11, action_space=Box(low=(-1.0,) * 3, high=(1.0,) * 3))
     states = jax.jit(jax.vmap(lambda k: algo.init(k, spec, cfg)))(jax.random.split(jax.random.PRNGKey(0), 2))
     kernel = states.params["v"]["params"]["Dense_1"]["kernel"]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Sequence
 
 import flax.linen as nn
@@ -34,25 +33,44 @@ def orthogonal(gain: float):
     return init
 
 
+def uniform(bound: float):
+    """U(−bound, bound)."""
+
+    def init(key, shape, dtype=jnp.float32):
+        return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+    return init
+
+
+# How a Dense layer's kernel and bias are first drawn, by name; each takes the layer's fan-in.
+INITS = {
+    # Flax's default: LeCun-normal kernels, zero biases
+    "lecun": lambda fan_in: {},
+    # the IQL authors' code: orthogonal kernels of gain √2 in every layer, zero biases
+    "orthogonal": lambda fan_in: {"kernel_init": orthogonal(float(np.sqrt(2.0)))},
+    # torch.nn.Linear's default (so d3rlpy's): kernel and bias U(±1/√fan_in)
+    "torch": lambda fan_in: {"kernel_init": uniform(fan_in**-0.5), "bias_init": uniform(fan_in**-0.5)},
+}
+
+
 class MLP(nn.Module):
     """ReLU hidden layers, then a linear output layer of size `out`."""
 
     hidden: Sequence[int]
     out: int
     layer_norm: bool = False  # LayerNorm after each hidden ReLU (ReBRAC's critic, as its authors' code)
-    # kernels drawn orthogonal with this gain (the IQL authors' code: √2, every layer); None: Flax's
-    # default, LeCun normal
-    orthogonal_gain: float | None = None
+    weight_init: str = "lecun"  # a key of INITS
 
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
-        dense = nn.Dense if self.orthogonal_gain is None else functools.partial(
-            nn.Dense, kernel_init=orthogonal(self.orthogonal_gain))
+        def dense(width: int, x: jnp.ndarray) -> jnp.ndarray:
+            return nn.Dense(width, **INITS[self.weight_init](x.shape[-1]))(x)
+
         for width in self.hidden:
-            x = nn.relu(dense(width)(x))
+            x = nn.relu(dense(width, x))
             if self.layer_norm:
                 x = nn.LayerNorm()(x)
-        return dense(self.out)(x)
+        return dense(self.out, x)
 
 
 class Ensemble(nn.Module):
@@ -66,7 +84,7 @@ class Ensemble(nn.Module):
     size: int
     split_inputs: bool = False  # x is [size, ...]: member i sees x[i] (same parameters either way)
     layer_norm: bool = False
-    orthogonal_gain: float | None = None
+    weight_init: str = "lecun"  # as MLP's
 
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
@@ -77,8 +95,7 @@ class Ensemble(nn.Module):
             in_axes=0 if self.split_inputs else None,
             axis_size=self.size,
         )
-        return stacked(hidden=self.hidden, out=self.out, layer_norm=self.layer_norm,
-                       orthogonal_gain=self.orthogonal_gain)(x)
+        return stacked(hidden=self.hidden, out=self.out, layer_norm=self.layer_norm, weight_init=self.weight_init)(x)
 
 
 def mlp_layers(params, member: int | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -135,11 +152,11 @@ class GaussianPolicy(nn.Module):
     hidden: Sequence[int]
     act_dim: int
     log_std_init: float = 0.0  # the IQL and AWAC authors' code: std 1 at the start
-    orthogonal_gain: float | None = None  # as MLP's
+    weight_init: str = "lecun"  # as MLP's
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
-        mean = jnp.tanh(MLP(self.hidden, self.act_dim, orthogonal_gain=self.orthogonal_gain)(obs))
+        mean = jnp.tanh(MLP(self.hidden, self.act_dim, weight_init=self.weight_init)(obs))
         log_std = self.param("log_std", nn.initializers.constant(self.log_std_init), (self.act_dim,))
         return mean, jnp.broadcast_to(jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX), mean.shape)
 
@@ -175,10 +192,10 @@ class Critic(nn.Module):
     size: int = 2
     split_inputs: bool = False  # obs and actions are [size, ...], one slice per member (EDAC)
     layer_norm: bool = False  # LayerNorm after each hidden ReLU (ReBRAC)
-    orthogonal_gain: float | None = None  # as MLP's
+    weight_init: str = "lecun"  # as MLP's
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray, actions: jnp.ndarray) -> jnp.ndarray:
         x = jnp.concatenate([obs, actions], axis=-1)
         return Ensemble(self.hidden, 1, self.size, self.split_inputs, self.layer_norm,
-                        self.orthogonal_gain, name="Ensemble_0")(x)[..., 0]
+                        self.weight_init, name="Ensemble_0")(x)[..., 0]

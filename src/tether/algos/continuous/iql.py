@@ -9,7 +9,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
 from tether.algos.continuous.common import (
@@ -31,7 +30,8 @@ from tether.algos.core import (
     to_unit,
 )
 from tether.algos.iql import expectile_loss
-from tether.algos.nets import MLP, Critic, GaussianPolicy, gaussian_log_prob
+from tether.algos.nets import INITS, MLP, Critic, GaussianPolicy, gaussian_log_prob
+from tether.errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -48,7 +48,13 @@ class IQLConfig:  # Kostrikov et al. 2021, "Offline RL with Implicit Q-Learning"
     # are learned in those units, so β = 3 weighs any dataset's advantages on one scale
     normalize_rewards: bool = True
     actor_log_std_init: float = 0.0  # the actor's initial log std: 0 in the authors' code (d3rlpy: −1.5)
-    orthogonal_init: bool = True  # orthogonal kernels of gain √2 in every network, as the authors' code
+    # initial weights of every network (tether.algos.nets.INITS): "orthogonal" as the authors' code
+    # (kernels of gain √2), "torch" as torch.nn.Linear's default (d3rlpy), "lecun" as Flax's default
+    weight_init: str = "orthogonal"
+
+    def __post_init__(self):
+        if self.weight_init not in INITS:
+            raise ConfigError(f"iql option weight_init must be one of {', '.join(INITS)}, got {self.weight_init!r}")
 
 
 class IQLState(NamedTuple):
@@ -59,9 +65,8 @@ class IQLState(NamedTuple):
 
 
 def nets(spec: Spec, cfg: IQLConfig):
-    gain = float(np.sqrt(2.0)) if cfg.orthogonal_init else None
-    return (Critic(cfg.hidden, 2, orthogonal_gain=gain), MLP(cfg.hidden, 1, orthogonal_gain=gain),
-            GaussianPolicy(cfg.hidden, spec.act_dim, cfg.actor_log_std_init, gain))
+    return (Critic(cfg.hidden, 2, weight_init=cfg.weight_init), MLP(cfg.hidden, 1, weight_init=cfg.weight_init),
+            GaussianPolicy(cfg.hidden, spec.act_dim, cfg.actor_log_std_init, cfg.weight_init))
 
 
 def _optimizer(cfg: IQLConfig) -> optax.GradientTransformation:
