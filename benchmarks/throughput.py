@@ -92,7 +92,7 @@ def update_flops(algo, cfg, spec: Spec, data: DeviceData, batch_size: int) -> fl
     return float(cost["flops"])
 
 
-def matmul_rate(n: int = 256, length: int = 200, repeats: int = 3) -> float:
+def matmul_rate(n: int = 256, length: int = 500, repeats: int = 5) -> float:
     """GFLOP/s of a chain of n×n by n×n f32 matmuls inside one jitted scan (best of `repeats`)."""
     key_a, key_w = jax.random.split(jax.random.PRNGKey(0))
     a, w = jax.random.normal(key_a, (n, n)), jax.random.normal(key_w, (n, n)) / np.sqrt(n)
