@@ -67,7 +67,10 @@ def test_peers_merge_refuses_runs_that_differ_in_more_than_the_seed(tmp_path):
     assert not (tmp_path / "m.json").exists()
     b.write_text(json.dumps(peers_doc(0, [1.0], [1.0])))  # the same seed twice
     p = run(PEERS, "--merge", str(a), str(b), "--out", str(tmp_path / "m"))
-    assert p.returncode == 2 and "seed 0 of iql is in two files" in p.stderr
+    assert p.returncode == 2 and "peers.py: error: seed 0 of iql is in two files" in p.stderr
+    b.write_text(json.dumps({**peers_doc(1, [1.0], [1.0]), "sets": {"iql": {"weight_init": "torch"}}}))
+    p = run(PEERS, "--merge", str(a), str(b), "--out", str(tmp_path / "m"))  # a has no "sets" (older runs)
+    assert p.returncode == 2 and "differs from" in p.stderr and "sets" in p.stderr
 
 
 def test_throughput_counts_an_update_as_its_matmuls():
