@@ -108,6 +108,36 @@ def test_log_probs_exact():
                                rtol=1e-3, atol=1e-3)
 
 
+STOCHASTIC = {"iql": "clip", "awac": "clip", "bc": "clip", "sac": "tanh", "cql": "tanh", "sacn": "tanh",
+              "edac": "tanh"}
+
+
+@pytest.mark.parametrize("name", CONTINUOUS)
+def test_action_dist_is_the_actor_that_act_takes_the_mode_of(name):
+    algo = algos.get(name, "continuous")
+    if name not in STOCHASTIC:  # deterministic actors (td3, td3bc, rebrac, bcq) have no density
+        assert algo.action_dist is None
+        return
+    assert algo.squash == STOCHASTIC[name]
+    cfg = algo.make_config(tiny_config(name, **({"policy": "gaussian"} if name == "bc" else {})))
+    state = algo.init(jax.random.PRNGKey(1), SPEC, cfg)
+    obs = fixed_batch(8).observations
+    loc, scale = algo.action_dist(state, obs, cfg, SPEC)
+    assert loc.shape == scale.shape == (8, 2) and np.all(np.asarray(scale) > 0)
+    mode = np.tanh(loc) if algo.squash == "tanh" else np.clip(loc, -1.0, 1.0)
+    np.testing.assert_allclose(to_unit(algo.act(state, obs, cfg, SPEC), BOX), mode, atol=1e-5)
+    if algo.explore is not None:  # SAC's online sampler draws from exactly this distribution
+        keys = jax.random.split(jax.random.PRNGKey(2), 4000)
+        draws = jax.vmap(lambda k: algo.explore(state, obs[:1], k, cfg, SPEC))(keys)[:, 0]
+        u = np.arctanh(np.clip(np.asarray(to_unit(draws, BOX)), -1 + 1e-6, 1 - 1e-6))
+        np.testing.assert_allclose(u.mean(0), loc[0], atol=4 * float(scale[0].max()) / np.sqrt(4000))
+        np.testing.assert_allclose(u.std(0), scale[0], rtol=0.06)
+    if name == "bc":  # the deterministic choice has scale 0: no density to weigh by
+        det = algo.make_config(tiny_config(name))
+        _, zero = algo.action_dist(algo.init(jax.random.PRNGKey(1), SPEC, det), obs, det, SPEC)
+        assert np.all(np.asarray(zero) == 0)
+
+
 def test_torch_init_draws_kernels_and_biases_within_one_over_root_fan_in():
     algo = algos.get("iql", "continuous")
     spec = Spec(obs_dim=17, action_space=Box(low=(-1.0,) * 6, high=(1.0,) * 6))
@@ -370,6 +400,21 @@ def test_run_keeps_kind_and_observation_statistics(tiny_continuous, tmp_path):
                 "overestimation", "policy_distance", "q_data", "q_ood", "td_error"):
         assert np.isfinite(line[key]), key
     assert line["probe_q_ood"] - line["probe_q_data"] == pytest.approx(line["ood_gap"], abs=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["discrete", "continuous"])
+def test_every_default_config_survives_the_run_folders_json(kind):
+    """Run.load rebuilds the config from config.json's algo_config: every option, None included
+    (SAC's target_entropy), comes back as it was written."""
+    for name in algos.names(kind):
+        algo = algos.get(name, kind)
+        cfg = algo.config()
+        saved = json.loads(json.dumps(dataclasses.asdict(cfg)))
+        assert algo.make_config(saved) == cfg, name
+    sac = algos.get("sac", "continuous")
+    assert sac.make_config({"target_entropy": "-2.5"}).target_entropy == -2.5
+    with pytest.raises(ConfigError, match="sac option target_entropy must be float | None, got 'high'"):
+        sac.make_config({"target_entropy": "high"})
 
 
 def test_same_name_loads_the_kind_it_was_trained_with(tiny_continuous, tmp_path):

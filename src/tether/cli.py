@@ -404,7 +404,8 @@ def _ope_options(f):
         click.option("--gamma", type=click.FloatRange(0.0, 1.0, min_open=True), default=None,
                      help="Discount [default: the dataset's metadata gamma]."),
         click.option("--stochastic", is_flag=True,
-                     help="Evaluate each run's action probabilities instead of its greedy policy."),
+                     help="Evaluate each run's action probabilities (continuous: its actor's own "
+                          "Gaussian) instead of its greedy (deterministic) policy."),
         click.option("--smoothing", default=0.1, show_default=True, type=click.FloatRange(0.0, 10.0),
                      help="Continuous runs: σ (unit actions, [-1, 1] per dimension) of the Gaussian "
                           "smoothing of act that the IS family, DR and WDR evaluate (FQE evaluates "

@@ -124,6 +124,12 @@ class Run:
     def q_values(self, obs) -> np.ndarray:
         return self._all_seeds("q_values", obs)
 
+    def action_dist(self, obs) -> tuple[np.ndarray, np.ndarray]:
+        """(loc, scale) [S, B, d] of every seed's stochastic actor in unit actions, before the
+        algorithm's squash (Algorithm.action_dist)."""
+        loc, scale = self._all_seeds("action_dist", obs)  # the pair, stacked: [2, S, B, d]
+        return loc, scale
+
     @classmethod
     def load(cls, path: str | Path) -> Run:
         """Read a run folder; a run cut short loads from its latest checkpoint."""

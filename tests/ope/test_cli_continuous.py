@@ -23,8 +23,9 @@ def files(tmp_path_factory):
     root = tmp_path_factory.mktemp("cope")
     data = rollouts("Pendulum-v1", pendulum_controller(1.0), episodes=3, seed=0, metadata={"gamma": 0.97})
     data.save(root / "pendulum.parquet")
-    train(data, "bc", {"hidden": (16, 16)}, steps=200, batch_size=64, chunk_size=100, out=root / "bc",
-          progress=False)
+    for algo in ("bc", "sac", "td3bc"):
+        train(data, algo, {"hidden": (16, 16)}, steps=200, batch_size=64, chunk_size=100, out=root / algo,
+              progress=False)
     return root
 
 
@@ -66,13 +67,39 @@ def test_recommend_on_a_continuous_run(files, capsys):
     assert "RECOMMEND" in out and "evaluated: bc/seed0: FQE evaluates the deterministic policy" in out
 
 
-@pytest.mark.parametrize("extra, words", [
-    (["--stochastic"], "continuous actions, whose runs expose no action density"),
-    (["--behavior", "counts"], "behaviour counts need discrete actions"),
+def test_stochastic_evaluates_the_sac_actors_own_tanh_gaussian(files, capsys):
+    main(["ope", str(files / "sac"), "--dataset", str(files / "pendulum.parquet"), *FAST, "--stochastic",
+          "--json", "-"])
+    out = json.loads(capsys.readouterr().out)
+    words = "sac/seed0: the actor's own stochastic policy (sac: a Gaussian policy squashed into the action bounds by tanh)"
+    assert out["notes"][0].startswith(words)
+    est = out["policies"][0]["estimates"]
+    assert finite_or_none(est)
+    fqe = est["fqe"]  # 200 updates of naive SAC leave a few actions off the data: then refused, in words
+    assert fqe["details"]["policy"] == "the stochastic policy, sampled actions backed up"
+    assert fqe["supported"] or ("the data cannot price them" in fqe["unsupported"]
+                                and np.isfinite(fqe["details"]["unsupported_value"])), fqe
+    assert est["pdis"]["details"]["policy"].startswith(words)
+    for m in ("is", "pdis", "wis", "cwpdis", "dr", "wdr"):  # weights exist: never the deterministic refusal
+        e = est[m]
+        reasons = ("underflows to 0", "overflow", "the data cannot price them")
+        assert e["supported"] or any(r in e["unsupported"] for r in reasons), (m, e)
+    assert est["pdis"]["supported"] and est["cwpdis"]["supported"]
+    # the deterministic reading of the same run is another policy: FQE backs up tanh(loc) there
+    main(["ope", str(files / "sac"), "--dataset", str(files / "pendulum.parquet"), *FAST, "--method", "fqe",
+          "--json", "-"])
+    mode = json.loads(capsys.readouterr().out)["policies"][0]["estimates"]["fqe"]
+    assert mode["details"]["policy"] == "the deterministic policy itself"
+
+
+@pytest.mark.parametrize("run, extra, words", [
+    ("bc", ["--stochastic"], "(bc) has a deterministic actor, with no density at the logged actions"),
+    ("td3bc", ["--stochastic"], "(td3bc) has a deterministic actor, with no density at the logged actions"),
+    ("bc", ["--behavior", "counts"], "behaviour counts need discrete actions"),
 ])
-def test_misuse_is_one_line(files, capsys, extra, words):
+def test_misuse_is_one_line(files, capsys, run, extra, words):
     with pytest.raises(SystemExit) as exit_info:
-        main(["ope", str(files / "bc"), "--dataset", str(files / "pendulum.parquet"), *FAST, *extra])
+        main(["ope", str(files / run), "--dataset", str(files / "pendulum.parquet"), *FAST, *extra])
     assert exit_info.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("tether: error: ") and words in err[0]

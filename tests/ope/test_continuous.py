@@ -2,6 +2,7 @@
 behaviour and a quadratic reward (every policy's value in closed form), and a three-step
 linear-Gaussian system (truth by a million-episode Monte-Carlo sample)."""
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.stats import norm
@@ -65,6 +66,67 @@ def test_clipped_gaussian_is_a_distribution_on_the_box():
     # without atoms, a bound is valued by the density: the form logged densities can be compared to
     at_bound = c.clipped_gaussian_log_density(mean_u, std_u, np.array([[1.0]]), space, atoms=False)[0]
     assert np.exp(at_bound) == pytest.approx(norm.pdf(2.0, 2 * 0.7, 2 * 0.5), rel=1e-9)
+
+
+def test_tanh_gaussian_is_a_distribution_on_the_box_and_the_actors_own():
+    from tether.algos.nets import tanh_log_prob
+
+    space = Box((-2.0,), (2.0,))
+    loc, scale = np.array([[0.7]]), np.array([[0.5]])
+    edge = 1.0 - c.BOUND_TOL
+    grid = np.linspace(-2 * edge, 2 * edge, 200_001)
+    dens = np.exp(c.log_density(np.repeat(loc, len(grid), 0), scale, c.to_unit(grid[:, None], space), space,
+                                atoms=True, squash="tanh"))
+    atoms = [np.exp(c.log_density(loc, scale, np.array([[b]]), space, atoms=True, squash="tanh"))[0]
+             for b in (-1.0, 1.0)]
+    # the density in action units, with the mass tanh puts within BOUND_TOL of each bound, sums to 1
+    assert np.trapezoid(dens, grid) + sum(atoms) == pytest.approx(1.0, abs=1e-4)
+    assert atoms[1] == pytest.approx(norm.sf(np.arctanh(edge), 0.7, 0.5), rel=1e-9)
+    # inside the bounds it is the training loss's density (SAC's tanh_log_prob), per unit action
+    a_u = np.array([[-0.9], [0.0], [0.6], [0.99]])
+    ours = c.log_density(np.repeat(loc, 4, 0), scale, a_u, space, atoms=True, squash="tanh")
+    theirs = np.asarray(tanh_log_prob(jnp.asarray(np.repeat(loc, 4, 0), jnp.float32),
+                                      jnp.log(jnp.full((4, 1), 0.5)), jnp.asarray(a_u, jnp.float32)))
+    np.testing.assert_allclose(ours + np.log(2.0), theirs, rtol=1e-4)
+    # and the sampler draws from it: the mean of tanh(u) against the density's
+    draws = c.sample_unit(loc, scale, 200_000, np.random.default_rng(0), "tanh")[0, :, 0]
+    assert draws.mean() * 2 == pytest.approx(np.trapezoid(grid * dens, grid) + 2 * edge * (atoms[1] - atoms[0]),
+                                             abs=0.01)
+    with pytest.raises(ValueError, match="squash must be one of clip, tanh"):
+        GaussianPolicy(lambda o: o, 0.1, space, squash="sigmoid")
+
+
+# a tanh-squashed target on the bandit: a = 3 tanh(u), u ~ N(0.3 s + 0.07, 0.15²)
+TANH_TARGET = GaussianPolicy(lambda o: 0.3 * o + 0.07, 0.15, SPACE, "tanh target", squash="tanh")
+
+
+def tanh_truth() -> float:
+    """E_s E_u [1 − (3 tanh(u) − s)²] by Gauss–Legendre (s) × Gauss–Hermite (u) quadrature."""
+    s, ws = np.polynomial.legendre.leggauss(64)
+    z, wz = np.polynomial.hermite_e.hermegauss(64)
+    a = 3.0 * np.tanh(0.3 * s[:, None] + 0.07 + 0.15 * z[None, :])
+    r = 1.0 - (a - s[:, None]) ** 2
+    return float(np.einsum("i,j,ij->", ws / 2, wz / np.sqrt(2 * np.pi), r))
+
+
+def test_is_wis_and_fqe_evaluate_a_tanh_squashed_policy_on_the_bandit():
+    truth = tanh_truth()
+    values = []
+    for k in range(30):
+        d = bandit(1000, 3000 + k)
+        inp = prepare(TANH_TARGET, d, behavior=logged(d))
+        values.append(importance.from_inputs("is", inp, bootstrap=0).value)
+    values = np.array(values)
+    se = values.std(ddof=1) / np.sqrt(len(values))
+    assert abs(values.mean() - truth) < 3 * se and se < 0.01, (values.mean(), truth, se)
+    # the clip reading of the same Gaussian is another policy, with another value
+    assert abs(truth - bandit_value(0.9, 0.21, 0.45)) > 0.015  # 0.771 against 0.750
+    d = bandit(5000, 77)
+    inp = prepare(TANH_TARGET, d, behavior=logged(d))
+    assert importance.from_inputs("wis", inp).value == pytest.approx(truth, abs=0.02)
+    assert "squashed into the action bounds by tanh" in inp.policy_words
+    fitted = fqe_continuous.fit([TANH_TARGET], d, steps=2000, config=SMALL_FQE)
+    assert fitted.values(0)[0] == pytest.approx(truth, abs=0.03)
 
 
 def test_is_is_unbiased_and_its_intervals_cover_on_the_bandit():

@@ -80,3 +80,43 @@ def test_continuous_fqe_on_pendulum_matches_rollouts(tmp_path, capsys):
         assert not p["estimates"]["wis"]["supported"]  # 200 steps of density ratios: the weights collapse
         result = evaluate(Run.load(run_dir), "Pendulum-v1", episodes=20, seed=0)
         assert result.mean[0] == pytest.approx(t["return"], rel=1e-5)
+
+
+@pytest.mark.slow
+def test_continuous_stochastic_actor_on_pendulum_matches_rollouts(tmp_path, capsys):
+    """`tether ope --stochastic` on a Gaussian BC run: FQE of the actor's own clipped Gaussian
+    (sampled actions backed up) within 15 % of its discounted value by 200 sampled rollouts from
+    the data's 20 initial states, 10 each (measured: 10.5 % optimistic, see the README), and that
+    value below the deterministic mode's, which the same run deploys by default."""
+    import json
+    import sys
+    from pathlib import Path
+
+    from tether.cli import main
+    from tether.envs.collect import rollouts
+    from tether.ope.commands import load_policies
+    from tether.train import train
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from test_algos_continuous import pendulum_controller
+
+    data = rollouts("Pendulum-v1", pendulum_controller(1.0), episodes=20, seed=0, metadata={"gamma": 0.97})
+    data.save(tmp_path / "pendulum.parquet")
+    run = str(tmp_path / "bc-gaussian")
+    train(data, "bc", {"hidden": (64, 64), "policy": "gaussian"}, steps=2000, chunk_size=1000, out=run,
+          progress=False)
+    main(["ope", run, "--dataset", str(tmp_path / "pendulum.parquet"), "--stochastic", "--method",
+          "fqe,wdr,pdis", "--fqe-steps", "15000", "--bootstrap", "50", "--json", "-"])
+    (p,) = json.loads(capsys.readouterr().out)["policies"]
+    policies, _, _ = load_policies([run], data, stochastic=True)
+    runs = [rollout_values(policies, "Pendulum-v1", episodes=20, gamma=0.97, seed=0, action_seed=1 + k)[0]
+            for k in range(10)]
+    truth = np.mean([r["discounted"] for r in runs])
+    se = np.std([r["discounted"] for r in runs], ddof=1) / np.sqrt(len(runs))
+    mode, _, _ = load_policies([run], data)
+    mode_truth = rollout_values(mode, "Pendulum-v1", episodes=20, gamma=0.97, seed=0)[0]["discounted"]
+    print({m: e["value"] for m, e in p["estimates"].items()}, truth, se, mode_truth)
+    fqe_value = p["estimates"]["fqe"]["value"]
+    assert p["estimates"]["fqe"]["details"]["policy"] == "the stochastic policy, sampled actions backed up"
+    assert abs(fqe_value - truth) < 0.15 * abs(truth) + 2 * se, (fqe_value, truth, se)
+    assert truth < mode_truth - 5 * se  # the actor's noise costs: its own value is below its mode's

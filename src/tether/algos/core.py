@@ -107,6 +107,8 @@ def reward_scale(dataset) -> float:
     return 1000.0 / spread
 
 
+SQUASHES = ("clip", "tanh")
+OPTIONAL_TYPES = {"float": float, "int": int, "str": str}  # config fields `T | None = None`, by T
 POLICY_RULES = ("argmax", "constrained_argmax", "tanh_box")
 
 
@@ -170,6 +172,11 @@ class Algorithm:
     policy(state, cfg, spec) -> PolicyGraph: one seed's `act` as plain arrays, for export.
     explore(state, obs, key, cfg, spec) -> actions (continuous, optional): a sample from the
     algorithm's own stochastic policy, how it acts while collecting data online (SAC).
+    action_dist(state, obs, cfg, spec) -> (loc, scale) [B, d] (continuous, optional): that
+    stochastic policy as a Gaussian N(loc, scale²) in unit actions, mapped into [−1, 1] by
+    `squash`: "clip" (IQL, AWAC, Gaussian BC: a = clip(loc + scale·ε)) or "tanh" (SAC, CQL, SAC-N,
+    EDAC: a = tanh(loc + scale·ε)); scale 0 where the configured actor is deterministic. What
+    off-policy evaluation weighs by its density (`tether ope --stochastic`).
     """
 
     name: str
@@ -184,6 +191,11 @@ class Algorithm:
     summary: str = ""
     policy: Callable[[Any, Any, Spec], PolicyGraph] | None = None
     explore: Callable[[Any, jax.Array, jax.Array, Any, Spec], jax.Array] | None = None
+    action_dist: Callable[[Any, jax.Array, Any, Spec], tuple[jax.Array, jax.Array]] | None = None
+    squash: str = "clip"  # how action_dist's Gaussian maps into [−1, 1]: SQUASHES
+
+    def __post_init__(self):
+        assert self.squash in SQUASHES, self.squash
 
     def make_config(self, overrides: dict | None = None):
         """The config with overrides applied; unknown keys are refused by name."""
@@ -200,7 +212,10 @@ class Algorithm:
         for key, value in overrides.items():
             default = getattr(self.config(), key)
             try:
-                if isinstance(default, tuple):
+                if default is None:  # an optional number (`float | None`): None keeps the default rule
+                    typed[key] = None if value is None or str(value).lower() in ("none", "null") else (
+                        OPTIONAL_TYPES[str(names[key].type).split("|")[0].strip()](value))
+                elif isinstance(default, tuple):
                     items = value if isinstance(value, (list, tuple)) else [value]
                     cast = type(default[0]) if default else (lambda x: x)
                     typed[key] = tuple(cast(x) for x in items)
@@ -209,9 +224,8 @@ class Algorithm:
                 else:
                     typed[key] = type(default)(value)
             except (TypeError, ValueError, KeyError):
-                raise ConfigError(
-                    f"{self.name} option {key} must be {type(default).__name__}, got {value!r}"
-                ) from None
+                kind = str(names[key].type) if default is None else type(default).__name__
+                raise ConfigError(f"{self.name} option {key} must be {kind}, got {value!r}") from None
         return self.config(**typed)
 
 

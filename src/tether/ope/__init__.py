@@ -1,6 +1,7 @@
 """Off-policy evaluation: estimate a policy's value from logged data alone, with intervals, and
 a gate that recommends a policy only when the evidence supports it. Discrete and continuous
-actions (continuous: FQE of the deterministic policy, IS/DR of its stated Gaussian smoothing)."""
+actions (continuous: FQE of the deterministic policy, IS/DR of its stated Gaussian smoothing, or
+every estimator of a stochastic actor's own distribution)."""
 
 from tether.ope.behavior import Behavior, behavior_of
 from tether.ope.continuous import DEFAULT_SMOOTHING, DeterministicPolicy, GaussianPolicy
@@ -13,6 +14,7 @@ from tether.ope.core import (
     OPEError,
     Policy,
     RunPolicy,
+    StochasticRunPolicy,
     TabularPolicy,
     behavior_value,
     effective_sample_size,
@@ -37,6 +39,7 @@ __all__ = [
     "Policy",
     "Recommendation",
     "RunPolicy",
+    "StochasticRunPolicy",
     "TabularPolicy",
     "behavior_of",
     "behavior_value",

@@ -1,6 +1,7 @@
 """Continuous-action policies as off-policy evaluation sees them: a Gaussian clipped to the action
-bounds (a Gaussian policy, or the stated Gaussian smoothing of a deterministic one), its
-log-density at the logged actions, and a fitted Gaussian model of the behaviour.
+bounds (a Gaussian policy, or the stated Gaussian smoothing of a deterministic one) or squashed
+into them by tanh (SAC's actor), its log-density at the logged actions, and a fitted Gaussian
+model of the behaviour.
 
 Densities are taken in the action space's own units (what a dataset's behavior_probs hold for
 continuous actions). A policy clip(μ + σε, low, high) puts probability mass on the bounds; where
@@ -22,8 +23,8 @@ import optax
 from jax.scipy.special import log_ndtr as jax_log_ndtr
 from scipy.special import log_ndtr, ndtri
 
-from tether.algos.core import Algorithm, Spec, observation_stats
-from tether.algos.nets import MLP
+from tether.algos.core import SQUASHES, Algorithm, Spec, observation_stats
+from tether.algos.nets import MLP, TANH_CLIP
 from tether.data.dataset import Dataset
 from tether.data.spaces import Box
 
@@ -63,6 +64,37 @@ def clipped_gaussian_log_density(mean_u: np.ndarray, std_u: np.ndarray, a_u: np.
     return per.sum(axis=-1)
 
 
+TANH_EDGE = float(np.arctanh(1.0 - BOUND_TOL))  # tanh(u) lies within BOUND_TOL of 1 for u beyond it
+
+
+def tanh_gaussian_log_density(loc: np.ndarray, scale: np.ndarray, a_u: np.ndarray, space: Box,
+                              atoms: bool) -> np.ndarray:
+    """log density [N] of a_u under tanh(N(loc, scale²)) per dimension (a_u in unit actions),
+    returned in the action space's units: the Gaussian at atanh(a) minus log(1 − a²). atoms=True:
+    a dimension on a bound (within BOUND_TOL) is valued by the mass tanh puts within BOUND_TOL of
+    it, as the clipped Gaussian's is by the mass clipped onto it; False: by the density just
+    inside (TANH_CLIP)."""
+    scale = np.broadcast_to(np.asarray(scale, np.float64), np.shape(loc))
+    a = np.clip(a_u, -TANH_CLIP, TANH_CLIP)
+    z = (np.arctanh(a) - loc) / scale
+    per = (-0.5 * z * z - np.log(scale) - 0.5 * np.log(2.0 * np.pi) - np.log1p(-a * a)
+           - np.log(half_range(space)))
+    if atoms:
+        upper, lower = a_u >= 1.0 - BOUND_TOL, a_u <= -1.0 + BOUND_TOL
+        per = np.where(upper, log_ndtr((loc - TANH_EDGE) / scale),
+                       np.where(lower, log_ndtr((-TANH_EDGE - loc) / scale), per))
+    return per.sum(axis=-1)
+
+
+def log_density(loc: np.ndarray, scale: np.ndarray, a_u: np.ndarray, space: Box, atoms: bool,
+                squash: str) -> np.ndarray:
+    """log density [N] of unit actions a_u under the Gaussian N(loc, scale²) mapped into [−1, 1]
+    by `squash` (algos.core.SQUASHES), in the action space's units."""
+    if squash == "tanh":
+        return tanh_gaussian_log_density(loc, scale, a_u, space, atoms)
+    return clipped_gaussian_log_density(loc, scale, a_u, space, atoms)
+
+
 def tail_probability(mean_u: np.ndarray, std_u: np.ndarray, a_u: np.ndarray) -> np.ndarray:
     """[N] the smallest over dimensions of P(|X − μ| ≥ |a − μ|) under N(μ, σ²) per dimension, or
     the clipped mass where a sits on a bound: how ordinary the action is for that Gaussian."""
@@ -81,7 +113,9 @@ NEAR_ZERO_Z = float(ndtri(1.0 - NEAR_ZERO / 2))  # 3.29: |z| beyond it has tail 
 
 @dataclass
 class GaussianPolicy:
-    """a ~ clip(N(mean(s), diag std(s)²), low, high), in the action space's units.
+    """a ~ clip(N(mean(s), diag std(s)²), low, high), in the action space's units; or with
+    squash="tanh", a = from_unit(tanh(u)), u ~ N(mean(s), diag std(s)²), mean and std then being
+    u's (unitless, before the squash: SAC's actor).
 
     mean_fn(obs [N, d_obs]) -> [N, d]; std: a number, one per dimension, or a function of obs.
     Every estimator evaluates this policy: FQE backs up sampled actions, IS weighs by its density.
@@ -91,8 +125,13 @@ class GaussianPolicy:
     std: object
     action_space: Box
     name: str = "gaussian"
+    squash: str = "clip"
 
     smoothing = None  # the policy is itself stochastic: nothing is added for the IS family
+
+    def __post_init__(self):
+        if self.squash not in SQUASHES:
+            raise ValueError(f"squash must be one of {', '.join(SQUASHES)}, got {self.squash!r}")
 
     def gaussian(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         obs = np.asarray(observations, np.float32)
@@ -100,8 +139,20 @@ class GaussianPolicy:
         std = self.std(obs) if callable(self.std) else self.std
         return mean, np.broadcast_to(np.asarray(std, np.float64), mean.shape).copy()
 
+    def unit_gaussian(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(loc, scale) of the Gaussian in unit actions, before the squash."""
+        mean, std = self.gaussian(observations)
+        if self.squash == "tanh":
+            return mean, std
+        return to_unit(mean, self.action_space), std / half_range(self.action_space)
+
     def describe(self) -> str:
-        return f"{self.name}: a Gaussian policy clipped to the action bounds"
+        return f"{self.name}: {squash_words(self.squash)}"
+
+
+def squash_words(squash: str) -> str:
+    return {"clip": "a Gaussian policy clipped to the action bounds",
+            "tanh": "a Gaussian policy squashed into the action bounds by tanh"}[squash]
 
 
 @dataclass
@@ -135,29 +186,39 @@ def smoothing_words(name: str, sigma: float, space: Box) -> str:
             f"{name}: deterministic, smoothing 0: only FQE applies (no density for importance weights)")
 
 
-def fqe_action_stats(policy, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(mean, std) in unit actions of the actions FQE backs up: std 0 for a deterministic policy
-    (its own action, not the smoothing), the policy's own Gaussian otherwise."""
-    mean, std = policy.gaussian(observations)
-    space = policy.action_space
-    mean_u = np.clip(to_unit(mean, space), -1.0, 1.0) if policy.smoothing is not None else to_unit(mean, space)
-    std_u = np.zeros_like(mean_u) if policy.smoothing is not None else std / half_range(space)
-    return mean_u, std_u
+def squash_of(policy) -> str:
+    """How the policy's Gaussian maps into the bounds: "clip" unless it says "tanh"."""
+    return getattr(policy, "squash", "clip")
 
 
 def density_stats(policy, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(mean, std) in unit actions of the Gaussian the density-based estimators evaluate."""
+    """(loc, scale) in unit actions of the Gaussian the density-based estimators evaluate, before
+    the policy's squash (squash_of)."""
+    if hasattr(policy, "unit_gaussian"):
+        return policy.unit_gaussian(observations)
     mean, std = policy.gaussian(observations)
     space = policy.action_space
     return to_unit(mean, space), std / half_range(space)
 
 
-def sample_unit(mean_u: np.ndarray, std_u: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
-    """[N, k, d] clipped Gaussian samples in unit actions (k = 1 and no noise where std is 0)."""
+def fqe_action_stats(policy, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(loc, scale) in unit actions of the actions FQE backs up: scale 0 for a deterministic
+    policy (its own action, not the smoothing), the policy's own Gaussian otherwise."""
+    loc, scale = density_stats(policy, observations)
+    if policy.smoothing is not None:
+        return np.clip(loc, -1.0, 1.0), np.zeros_like(loc)
+    return loc, scale
+
+
+def sample_unit(mean_u: np.ndarray, std_u: np.ndarray, k: int, rng: np.random.Generator,
+                squash: str = "clip") -> np.ndarray:
+    """[N, k, d] samples in unit actions of N(mean, std²) clipped or tanh-squashed into [−1, 1]
+    (k = 1 and no noise where std is 0: a deterministic action, already in the bounds)."""
     if not np.any(std_u > 0):
         return np.clip(mean_u, -1.0, 1.0)[:, None, :]
     eps = rng.standard_normal((mean_u.shape[0], k, mean_u.shape[1]))
-    return np.clip(mean_u[:, None] + std_u[:, None] * eps, -1.0, 1.0)
+    u = mean_u[:, None] + std_u[:, None] * eps
+    return np.tanh(u) if squash == "tanh" else np.clip(u, -1.0, 1.0)
 
 
 def on_bounds(dataset: Dataset) -> float:

@@ -24,8 +24,10 @@ class Policy(Protocol):
     """What an estimator needs from the evaluated policy: its action distribution per observation.
 
     action_space: the space the policy acts in; action_probs(obs [N, d]) -> [N, n] rows summing to 1.
-    Continuous actions: a policy with `gaussian(obs) -> (mean, std)` in action units and
-    `smoothing` (tether.ope.continuous: GaussianPolicy, DeterministicPolicy, ContinuousRunPolicy).
+    Continuous actions: a policy with `gaussian(obs) -> (mean, std)` in action units, or
+    `unit_gaussian(obs) -> (loc, scale)` in unit actions and a `squash` ("clip" or "tanh"), and
+    `smoothing` (tether.ope.continuous: GaussianPolicy, DeterministicPolicy; ContinuousRunPolicy,
+    StochasticRunPolicy).
     """
 
     action_space: ActionSpace
@@ -133,10 +135,45 @@ class ContinuousRunPolicy:
         return smoothing_words(self.name, self.smoothing, self.action_space)
 
 
+@dataclass
+class StochasticRunPolicy:
+    """One seed of a trained continuous run as its actor's own stochastic policy (`--stochastic`):
+    the algorithm's action_dist N(loc(s), scale(s)²) in unit actions, clipped or tanh-squashed into
+    the bounds as `run.algo.squash` says. Every estimator evaluates it: IS weighs by its density,
+    FQE backs up sampled actions."""
+
+    run: object  # tether.train.Run
+    index: int
+
+    smoothing = None  # the policy is itself stochastic: nothing is added for the IS family
+    action_space = ContinuousRunPolicy.action_space
+    name = RunPolicy.name
+
+    @property
+    def squash(self) -> str:
+        return self.run.algo.squash
+
+    def unit_gaussian(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        obs = np.asarray(observations, np.float32)
+        locs, scales = [], []
+        for i in range(0, len(obs), 65_536):
+            loc, scale = self.run.action_dist(obs[i:i + 65_536])
+            locs.append(loc[self.index])
+            scales.append(scale[self.index])
+        return np.concatenate(locs).astype(np.float64), np.concatenate(scales).astype(np.float64)
+
+    def describe(self) -> str:
+        from tether.ope.continuous import squash_words
+
+        return (f"{self.name}: the actor's own stochastic policy ({self.run.algo.name}: "
+                f"{squash_words(self.squash)}); every estimator evaluates it, FQE by sampled actions")
+
+
 def run_policies(run, stochastic: bool = False, dataset: Dataset | None = None,
                  smoothing: float | None = None) -> list[RunPolicy] | list[ContinuousRunPolicy]:
     """Every seed's policy of a run; with a dataset, refuse a run trained on other spaces.
-    Continuous runs: `smoothing` σ (unit actions; default DEFAULT_SMOOTHING) for the IS family."""
+    Continuous runs: `smoothing` σ (unit actions; default DEFAULT_SMOOTHING) for the IS family, or
+    with stochastic=True the actor's own distribution (StochasticRunPolicy) where it has one."""
     if dataset is not None:
         where = run.path if run.path is not None else run.algo.name
         if run.spec.obs_dim != dataset.obs_dim:
@@ -150,9 +187,15 @@ def run_policies(run, stochastic: bool = False, dataset: Dataset | None = None,
 
         where = run.path if run.path is not None else run.algo.name
         if stochastic:
-            raise OPEError(f"run {where} ({run.algo.name}) has continuous actions, whose runs expose no "
-                           "action density: drop --stochastic (the IS family evaluates the Gaussian "
-                           "smoothing of act, --smoothing)")
+            deterministic = (f"run {where} ({run.algo.name}) has a deterministic actor, with no density "
+                             "at the logged actions: drop --stochastic (the IS family then evaluates the "
+                             "Gaussian smoothing of act, --smoothing)")
+            if run.algo.action_dist is None:
+                raise OPEError(deterministic)
+            _, scale = run.action_dist(np.zeros((1, run.spec.obs_dim), np.float32))
+            if not np.all(scale > 0):  # an algorithm whose config chose a deterministic actor (bc)
+                raise OPEError(deterministic)
+            return [StochasticRunPolicy(run, i) for i in range(len(run.seeds))]
         sigma = DEFAULT_SMOOTHING if smoothing is None else float(smoothing)
         if not 0.0 <= sigma <= 10.0:
             raise OPEError(f"smoothing must be between 0 and 10 (unit actions), got {sigma:g}")
@@ -219,7 +262,7 @@ def dataset_gamma(dataset: Dataset, gamma: float | None) -> float:
 def check_policy(policy: Policy, dataset: Dataset) -> None:
     """Refuse a policy whose action space differs from the dataset's, or of the wrong kind."""
     space = getattr(policy, "action_space", None)
-    if not dataset.discrete and not hasattr(policy, "gaussian"):
+    if not dataset.discrete and not (hasattr(policy, "gaussian") or hasattr(policy, "unit_gaussian")):
         raise OPEError(f"{dataset.origin} has continuous actions but the policy gives no action "
                        "distribution for them (use tether.ope.GaussianPolicy or DeterministicPolicy)")
     if space != dataset.action_space:

@@ -101,7 +101,7 @@ def evaluate(policies: list[Policy], dataset: Dataset, methods="all", *, names: 
                 est = fqe.estimate_from_fit(fitted, i, confidence)
                 if not discrete:
                     est.details["policy"] = ("the deterministic policy itself" if p.smoothing is not None
-                                             else "the Gaussian policy, sampled actions backed up")
+                                             else "the stochastic policy, sampled actions backed up")
                 problem = inp.support_problem() or diverged
                 if problem:
                     est = Estimate("fqe", None, None, None,

@@ -2,7 +2,8 @@
 
 FQE (Le, Voloshin & Yue 2019, Alg. 3) with a critic Q(s, a) on the concatenated observation and
 unit action (tether.algos.nets.Critic): y = r + γ (1 − terminal) Q_target(s', a'), a' the
-evaluated policy's action at s' — its deterministic action, or a fresh sample of its Gaussian.
+evaluated policy's action at s' — its deterministic action, or a fresh sample of its Gaussian,
+clipped or tanh-squashed as the policy is.
 The policy is queried once on the host for every observation (its action mean and std there), so
 the update stays a pure jitted function; several policies and bootstrap refits train at once as
 vmapped members that share the dataset and differ only in those statistics and their resample.
@@ -52,6 +53,7 @@ class CFQEData(NamedTuple):
     base: DeviceData
     next_mean: jax.Array  # [P, N + E, d]
     next_std: jax.Array  # [P, N + E, d], 0 for a deterministic policy
+    tanh: jax.Array  # [P] bool: the policy squashes its Gaussian by tanh (else clips it)
     policy: jax.Array  # [M] int32 (vmapped: a scalar per member)
     cum_counts: jax.Array  # [M, N] int32
 
@@ -62,12 +64,13 @@ class CFQEData(NamedTuple):
         b = self.base
         nxt = b.next_index[idx]
         mean, std = self.next_mean[self.policy, nxt], self.next_std[self.policy, nxt]
-        a_next = jnp.clip(mean + std * jax.random.normal(k_eps, mean.shape), -1.0, 1.0)
+        u = mean + std * jax.random.normal(k_eps, mean.shape)
+        a_next = jnp.where(self.tanh[self.policy], jnp.tanh(u), jnp.clip(u, -1.0, 1.0))
         return CFQEBatch(b.observations[idx], b.actions[idx], b.rewards[idx], b.observations[nxt],
                          b.terminals[idx], a_next)
 
 
-MEMBER_AXES = CFQEData(base=None, next_mean=None, next_std=None, policy=0, cum_counts=0)
+MEMBER_AXES = CFQEData(base=None, next_mean=None, next_std=None, tanh=None, policy=0, cum_counts=0)
 
 
 def critic(cfg: FQEConfig) -> Critic:
@@ -179,6 +182,7 @@ def fit(policies: list[Policy], dataset: Dataset, *, gamma: float | None = None,
         actions=jnp.asarray(c.to_unit(dataset.actions, space), jnp.float32))
     data = CFQEData(base, jnp.asarray(np.stack([m for m, _ in stats]), jnp.float32),
                     jnp.asarray(np.stack([s for _, s in stats]), jnp.float32),
+                    jnp.asarray([c.squash_of(p) == "tanh" for p in policies]),
                     jnp.asarray(np.repeat(np.arange(len(policies)), k1), jnp.int32),
                     jnp.asarray(np.tile(cum, (len(policies), 1))))
 
@@ -194,7 +198,7 @@ def fit(policies: list[Policy], dataset: Dataset, *, gamma: float | None = None,
         m, s = stats[i][0][: dataset.num_steps], stats[i][1][: dataset.num_steps]  # policy's own units
         sl = slice(i * k1, (i + 1) * k1)
         member = jax.tree.map(lambda x, sl=sl: x[sl], params)
-        v.append(_q(member, cfg, spec, obs, c.sample_unit(m, s, c.SAMPLES, rng)).mean(axis=2))
+        v.append(_q(member, cfg, spec, obs, c.sample_unit(m, s, c.SAMPLES, rng, c.squash_of(p))).mean(axis=2))
         if p.smoothing is not None and p.smoothing > 0:
             dm, ds = c.density_stats(p, dataset.observations)
             first = jax.tree.map(lambda x, i=i: x[i * k1:i * k1 + 1], params)

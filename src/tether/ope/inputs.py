@@ -108,8 +108,8 @@ def prepare(policy: Policy, dataset: Dataset, *, gamma: float | None = None,
 
 def prepare_continuous(policy: Policy, dataset: Dataset, gamma: float, behavior: Behavior | str,
                        seed: int) -> Inputs:
-    """Log-density ratios log π(a_i|s_i) − log π_b(a_i|s_i) of the policy's clipped Gaussian (its
-    own, or the smoothing of a deterministic policy) against the behaviour's, and the overlap of
+    """Log-density ratios log π(a_i|s_i) − log π_b(a_i|s_i) of the policy's clipped or tanh-squashed
+    Gaussian (its own, or the smoothing of a deterministic policy) against the behaviour's, and the overlap of
     the actions FQE backs up with the fitted behaviour."""
     b = behavior if isinstance(behavior, Behavior) else behavior_of(dataset, behavior, seed=seed)
     space = dataset.action_space
@@ -124,11 +124,11 @@ def prepare_continuous(policy: Policy, dataset: Dataset, gamma: float, behavior:
         log_ratios = np.zeros(dataset.num_steps)
     else:
         a_u = c.to_unit(dataset.actions, space)
-        log_pi = c.clipped_gaussian_log_density(mean_u, std_u, a_u, space, atoms=b.atoms)
+        log_pi = c.log_density(mean_u, std_u, a_u, space, b.atoms, c.squash_of(policy))
         log_ratios = log_pi - b.log_logged
     fqe_mean, fqe_std = c.fqe_action_stats(policy, obs)
     rng = np.random.default_rng(seed + 15_485_863)
-    ov = continuous_overlap(c.sample_unit(fqe_mean, fqe_std, c.SAMPLES, rng), b)
+    ov = continuous_overlap(c.sample_unit(fqe_mean, fqe_std, c.SAMPLES, rng, c.squash_of(policy)), b)
     with np.errstate(over="ignore"):
         ratios = np.exp(log_ratios)
     words = policy.describe() if hasattr(policy, "describe") else None

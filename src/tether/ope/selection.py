@@ -53,18 +53,19 @@ def compare(names: list[str], estimated: list[float | None], true: list[float], 
 
 
 def rollout_values(policies: list[Policy], env_id: str, *, episodes: int = 20, gamma: float,
-                   seed: int = 1_000_000, max_steps: int = 100_000) -> list[dict]:
+                   seed: int = 1_000_000, max_steps: int = 100_000, action_seed: int | None = None) -> list[dict]:
     """True values by rollouts: each policy's actions drawn from its action_probs (greedy
     policies are one-hot), env seeds seed, seed + 1, ... the same for every policy. Continuous
     policies act as FQE evaluates them: a deterministic policy (a run's act) by its own action,
-    a Gaussian policy by samples."""
+    a Gaussian policy by samples. action_seed (default: seed) seeds the actions' draws, so the
+    same initial states can be replayed with fresh action noise."""
     from tether.data.spaces import space_from_gymnasium
     from tether.evaluate import make_vector_env
     from tether.ope import continuous as c
 
     n_p = len(policies)
     env = make_vector_env(env_id, n_p * episodes)
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(seed if action_seed is None else action_seed)
     try:
         space = space_from_gymnasium(env.single_action_space)
         for p in policies:
@@ -81,7 +82,7 @@ def rollout_values(policies: list[Policy], env_id: str, *, episodes: int = 20, g
             for i, p in enumerate(policies):
                 if space.kind == "continuous":
                     mean_u, std_u = c.fqe_action_stats(p, o[i])
-                    actions.append(c.from_unit(c.sample_unit(mean_u, std_u, 1, rng)[:, 0], space))
+                    actions.append(c.from_unit(c.sample_unit(mean_u, std_u, 1, rng, c.squash_of(p))[:, 0], space))
                     continue
                 pr = p.action_probs(o[i])
                 u = rng.random((episodes, 1))

@@ -101,6 +101,12 @@ def act(state: AWACState, obs: jax.Array, cfg: AWACConfig, spec: Spec) -> jax.Ar
     return from_unit(mean, spec.action_space)
 
 
+def action_dist(state: AWACState, obs: jax.Array, cfg: AWACConfig, spec: Spec) -> tuple[jax.Array, jax.Array]:
+    """The actor itself, N(tanh mean, std²) in unit actions, clipped to the bounds when it acts."""
+    mean, log_std = nets(spec, cfg)[1].apply(state.params["pi"], spec.normalize(obs))
+    return mean, jnp.exp(log_std)
+
+
 def q_at(state: AWACState, obs: jax.Array, actions: jax.Array, cfg: AWACConfig, spec: Spec) -> jax.Array:
     unit = to_unit(actions, spec.action_space)
     return nets(spec, cfg)[0].apply(state.params["q"], spec.normalize(obs), unit).min(0)
@@ -119,5 +125,6 @@ ALGORITHM = Algorithm(
     act=act,
     policy=policy,
     q_at=q_at,
+    action_dist=action_dist,
     summary="advantage-weighted actor-critic (policy-evaluation critic, exp(A/λ)-weighted actor)",
 )

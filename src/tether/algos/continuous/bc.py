@@ -74,6 +74,15 @@ def act(state: BCState, obs: jax.Array, cfg: BCConfig, spec: Spec) -> jax.Array:
     return from_unit(_mean(_net(spec, cfg).apply(state.params, spec.normalize(obs))), spec.action_space)
 
 
+def action_dist(state: BCState, obs: jax.Array, cfg: BCConfig, spec: Spec) -> tuple[jax.Array, jax.Array]:
+    """The Gaussian policy N(tanh mean, std²) in unit actions (clipped when it acts); scale 0 for
+    the deterministic one, which has no density."""
+    out = _net(spec, cfg).apply(state.params, spec.normalize(obs))
+    if not isinstance(out, tuple):
+        return out, jnp.zeros_like(out)
+    return out[0], jnp.exp(out[1])
+
+
 def policy(state: BCState, cfg: BCConfig, spec: Spec):
     return tanh_actor_graph(state.params, spec)
 
@@ -86,5 +95,6 @@ ALGORITHM = Algorithm(
     update=update,
     act=act,
     policy=policy,
+    action_dist=action_dist,
     summary="behavioural cloning, deterministic (MSE) or Gaussian (likelihood) policy",
 )

@@ -95,5 +95,7 @@ ALGORITHM = Algorithm(
     act=sac.act,
     policy=sac.policy,
     q_at=sac.q_at,
+    action_dist=sac.action_dist,
+    squash="tanh",
     summary="conservative Q-learning on SAC (sampled-action logsumexp, optional Lagrange α′)",
 )

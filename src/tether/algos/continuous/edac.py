@@ -24,5 +24,7 @@ ALGORITHM = Algorithm(
     act=sac.act,
     policy=sac.policy,
     q_at=sac.q_at,
+    action_dist=sac.action_dist,
+    squash="tanh",
     summary="EDAC (SAC-N plus a penalty keeping the critics' action-gradients diverse)",
 )

@@ -135,6 +135,12 @@ def act(state: IQLState, obs: jax.Array, cfg: IQLConfig, spec: Spec) -> jax.Arra
     return from_unit(mean, spec.action_space)
 
 
+def action_dist(state: IQLState, obs: jax.Array, cfg: IQLConfig, spec: Spec) -> tuple[jax.Array, jax.Array]:
+    """The actor itself, N(tanh mean, std²) in unit actions, clipped to the bounds when it acts."""
+    mean, log_std = nets(spec, cfg)[2].apply(state.params["pi"], spec.normalize(obs))
+    return mean, jnp.exp(log_std)
+
+
 def q_at(state: IQLState, obs: jax.Array, actions: jax.Array, cfg: IQLConfig, spec: Spec) -> jax.Array:
     unit = to_unit(actions, spec.action_space)
     return nets(spec, cfg)[0].apply(state.params["q"], spec.normalize(obs), unit).min(0) / spec.reward_scale
@@ -153,5 +159,6 @@ ALGORITHM = Algorithm(
     act=act,
     policy=policy,
     q_at=q_at,
+    action_dist=action_dist,
     summary="implicit Q-learning (expectile V, twin Q, advantage-weighted Gaussian actor)",
 )

@@ -166,6 +166,12 @@ def explore(state: SACState, obs: jax.Array, key: jax.Array, cfg, spec: Spec) ->
     return from_unit(unit, spec.action_space)
 
 
+def action_dist(state: SACState, obs: jax.Array, cfg, spec: Spec) -> tuple[jax.Array, jax.Array]:
+    """The actor's Gaussian before its tanh squash, in unit actions (the policy explore samples)."""
+    mean, log_std = nets(spec, cfg)[0].apply(state.params["actor"], spec.normalize(obs))
+    return mean, jnp.exp(log_std)
+
+
 def q_at(state: SACState, obs: jax.Array, actions: jax.Array, cfg, spec: Spec) -> jax.Array:
     unit = to_unit(actions, spec.action_space)
     return nets(spec, cfg)[1].apply(state.params["critic"], spec.normalize(obs), unit).min(0)
@@ -185,5 +191,7 @@ ALGORITHM = Algorithm(
     policy=policy,
     q_at=q_at,
     explore=explore,
+    action_dist=action_dist,
+    squash="tanh",
     summary="SAC offline with no constraint (the naive stochastic baseline, automatic entropy α)",
 )

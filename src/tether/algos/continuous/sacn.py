@@ -56,5 +56,7 @@ ALGORITHM = Algorithm(
     act=sac.act,
     policy=sac.policy,
     q_at=sac.q_at,
+    action_dist=sac.action_dist,
+    squash="tanh",
     summary="SAC-N (SAC with the minimum of N critics, one vmapped ensemble)",
 )
