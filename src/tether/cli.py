@@ -410,6 +410,10 @@ def _ope_options(f):
                      help="Continuous runs: σ (unit actions, [-1, 1] per dimension) of the Gaussian "
                           "smoothing of act that the IS family, DR and WDR evaluate (FQE evaluates "
                           "act itself); 0: FQE only."),
+        click.option("--state-shift", is_flag=True,
+                     help="Also predict, in a dynamics model fitted on the data, how far from the "
+                          "logged states each policy leads the system; a flagged policy's fqe, dr, "
+                          "wdr and model estimates carry the warning."),
         click.option("--seed", default=0, show_default=True, type=int),
         click.option("--env", "env_id", default=None,
                      help="Also roll the policies out in this environment: true values, rank "
@@ -427,6 +431,7 @@ def _ope_settings(kw: dict) -> dict:
     return {"behavior": kw["behavior"], "bootstrap": kw["bootstrap"], "confidence": kw["confidence"],
             "fqe_steps": kw["fqe_steps"], "fqe_bootstrap": kw["fqe_bootstrap"], "gamma": kw["gamma"],
             "seed": kw["seed"], "stochastic": kw["stochastic"], "smoothing": kw["smoothing"],
+            "state_shift": kw["state_shift"],
             "env_id": kw["env_id"],
             "episodes": kw["episodes"]}
 

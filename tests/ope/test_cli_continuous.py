@@ -103,3 +103,16 @@ def test_misuse_is_one_line(files, capsys, run, extra, words):
     assert exit_info.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("tether: error: ") and words in err[0]
+
+
+def test_state_shift_is_printed_and_in_the_json(files, capsys):
+    args = ["ope", str(files / "bc"), "--dataset", str(files / "pendulum.parquet"), *FAST, "--method", "wis",
+            "--state-shift"]
+    main([*args, "--json", "-"])
+    (pol,) = json.loads(capsys.readouterr().out)["policies"]
+    r = pol["state_shift"]
+    assert r["checked"] and r["horizon"] == 34 and r["starts"] == 3  # 1 / (1 − 0.97), 3 episodes
+    assert 0.0 <= r["off_data"] <= 1.0 and len(r["off_data_by_step"]) == 34 and np.isfinite(r["model_loss"])
+    main(args)
+    out = " ".join(capsys.readouterr().out.split())
+    assert "state shift of bc/seed0: " in out and "the behaviour's nearest-neighbour clone: " in out

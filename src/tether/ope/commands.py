@@ -7,7 +7,7 @@ from pathlib import Path
 
 from tether.data.dataset import Dataset
 from tether.ope.core import OPEError, run_policies
-from tether.ope.evaluate import Evaluation, evaluate, observed, rows
+from tether.ope.evaluate import Evaluation, evaluate, observed, rows, shift_lines
 from tether.ope.gate import Recommendation, decide
 from tether.ope.selection import compare, rollout_values
 
@@ -82,6 +82,7 @@ def ope_tables(ev: Evaluation, sel: dict | None) -> list:
         t.add_row(*r)
     out: list = [t, observed(ev), f"behaviour probabilities: {ev.behavior_model}"]
     out += [f"evaluated: {n}" for n in ev.notes]
+    out += shift_lines(ev)
     out += [f"warning: {w}" for w in ev.warnings]
     if sel:
         s = Table(title=f"true values: {sel['episodes']} rollouts per policy in {sel['env_id']}",
@@ -121,6 +122,7 @@ def recommend_lines(rec: Recommendation) -> list:
     out = [t, head, rec.reason]
     if rec.evaluation is not None:
         out += [f"evaluated: {n}" for n in rec.evaluation.notes]
+        out += shift_lines(rec.evaluation)
     if rec.selection:
         for m, v in rec.selection["methods"].items():
             if "spearman" in v:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from tether.data.dataset import Dataset
-from tether.ope import dr, fqe, fqe_continuous, importance, model
+from tether.ope import dr, fqe, fqe_continuous, importance, model, shift
 from tether.ope.behavior import Behavior, behavior_of, tabular_states
 from tether.ope.core import (
     DEFAULT_BOOTSTRAP,
@@ -35,14 +35,18 @@ def parse_methods(text: str | list[str] | tuple[str, ...]) -> list[str]:
     return items
 
 
+NEEDS_Q = ("fqe", "dr", "wdr", "model")  # the estimates that rest on values off the data
+
+
 @dataclass
 class PolicyResult:
     name: str
     estimates: dict[str, Estimate]
     overlap: dict
+    state_shift: dict = field(default_factory=lambda: {"checked": False})
 
     def to_dict(self) -> dict:
-        return {"policy": self.name, "overlap": self.overlap,
+        return {"policy": self.name, "overlap": self.overlap, "state_shift": self.state_shift,
                 "estimates": {m: e.to_dict() for m, e in self.estimates.items()}}
 
 
@@ -69,8 +73,11 @@ class Evaluation:
 def evaluate(policies: list[Policy], dataset: Dataset, methods="all", *, names: list[str] | None = None,
              gamma: float | None = None, behavior: str | Behavior = "auto",
              bootstrap: int = DEFAULT_BOOTSTRAP, confidence: float = DEFAULT_CONFIDENCE, seed: int = 0,
-             fqe_steps: int = 20_000, fqe_bootstrap: int = 0, fqe_config: dict | None = None) -> Evaluation:
-    """Each method's Estimate for each policy; the behaviour model and FQE are fitted once."""
+             fqe_steps: int = 20_000, fqe_bootstrap: int = 0, fqe_config: dict | None = None,
+             state_shift: bool = False) -> Evaluation:
+    """Each method's Estimate for each policy; the behaviour model and FQE are fitted once.
+    state_shift=True also runs tether.ope.shift's check for each policy (a dynamics model fitted
+    once): a flagged policy's fqe, dr, wdr and model estimates carry its warning."""
     methods = parse_methods(methods)
     for p in policies:
         check_policy(p, dataset)
@@ -86,6 +93,8 @@ def evaluate(policies: list[Policy], dataset: Dataset, methods="all", *, names: 
         fitter = fqe.fit if discrete else fqe_continuous.fit
         fitted = fitter(policies, dataset, gamma=g, steps=fqe_steps, bootstrap=fqe_bootstrap, seed=seed,
                         config=fqe_config)
+    check = shift.prepare_check(dataset, g, seed=seed) if state_shift else None
+    control = check.control() if check is not None else None
     results = []
     for i, p in enumerate(policies):
         inp = prepare(p, dataset, gamma=g, behavior=b, seed=seed)
@@ -123,13 +132,18 @@ def evaluate(policies: list[Policy], dataset: Dataset, methods="all", *, names: 
                 else:
                     out[m] = model.estimate(p, dataset, gamma=g, bootstrap=bootstrap,
                                             confidence=confidence, seed=seed)
-        results.append(PolicyResult(names[i], out, inp.overlap))
+        moved = {"checked": False} if check is None else check.report(p, control)
+        words = shift.warning(moved)
+        for m in NEEDS_Q:
+            if words and m in out and out[m].supported:
+                out[m].warnings.append(words)
+        results.append(PolicyResult(names[i], out, inp.overlap, moved))
     return Evaluation(
         dataset=dataset.origin, gamma=g,
         behavior=behavior_value(dataset, g, bootstrap=bootstrap, confidence=confidence, seed=seed),
         behavior_model=b.describe(), policies=results,
         settings={"methods": methods, "bootstrap": bootstrap, "confidence": confidence, "seed": seed,
-                  "fqe_steps": fqe_steps, "fqe_bootstrap": fqe_bootstrap,
+                  "fqe_steps": fqe_steps, "fqe_bootstrap": fqe_bootstrap, "state_shift": state_shift,
                   "fqe_config": None if fitted is None else {"hidden": list(fitted.config.hidden),
                                                              "learning_rate": fitted.config.learning_rate,
                                                              "target_update_period": fitted.config.target_update_period}},
@@ -166,6 +180,19 @@ def rows(ev: Evaluation) -> list[list[str]]:
                 out.append([p.name, m, _fmt(e.value), interval, "—" if ess is None else f"{ess:.1f}", note])
             else:
                 out.append([p.name, m, "unsupported", "—", "—", e.unsupported])
+    return out
+
+
+def shift_lines(ev: Evaluation) -> list[str]:
+    """One line per policy whose state shift was checked."""
+    out = []
+    for p in ev.policies:
+        r = p.state_shift
+        if r.get("checked"):
+            out.append(f"state shift of {p.name}: {100 * r['off_data']:.1f}% of the states predicted over "
+                       f"{r['horizon']} steps from {r['starts']} logged starts are off the data (the "
+                       f"behaviour's nearest-neighbour clone: {100 * r['off_data_control']:.1f}%)"
+                       + (": FLAGGED" if r["flagged"] else ""))
     return out
 
 

@@ -1,7 +1,8 @@
 """The deployment gate: recommend a policy only when the evidence says it beats the behaviour.
 
 A candidate passes when its estimate is supported by the data (the policy stays on actions the
-behaviour took) and the lower end of its interval exceeds the behaviour's observed discounted
+behaviour took, and, where the state-shift check ran, a model-based estimate's policy is not
+flagged for leading the system off the data) and the lower end of its interval exceeds the behaviour's observed discounted
 return by more than `margin`; of those, the one with the largest excess is recommended.
 Otherwise the recommendation is to keep the behaviour policy, and the reason says why, with the
 numbers.
@@ -13,7 +14,7 @@ from dataclasses import dataclass, field
 
 from tether.data.dataset import Dataset
 from tether.ope.core import DEFAULT_CONFIDENCE, OPEError, Policy
-from tether.ope.evaluate import DESCRIPTIONS, METHODS, Evaluation, evaluate
+from tether.ope.evaluate import DESCRIPTIONS, METHODS, NEEDS_Q, Evaluation, evaluate
 
 BOUNDS = ("bootstrap", "hcope")
 
@@ -68,6 +69,10 @@ def decide(ev: Evaluation, *, method: str = "wdr", bound: str = "bootstrap", mar
             if p.overlap["unsupported_mass"] > MAX_UNSUPPORTED:
                 problem = (f"the policy puts {100 * p.overlap['unsupported_mass']:.1f}% of its choices "
                            "on actions the behaviour (nearly) never took")
+        if problem is None and p.state_shift.get("flagged") and method in NEEDS_Q:
+            r = p.state_shift  # a model of Q is priced where the data has been; this policy leaves it
+            problem = (f"{100 * r['off_data']:.0f}% of the states it reaches in a dynamics model of the data "
+                       f"lie off the data, against {100 * r['off_data_control']:.0f}% for the behaviour's clone")
         if problem is None and e.value is not None and ev.value_range is not None:
             lo, hi = ev.value_range  # a fact of the rewards: an estimate beyond it is biased
             slack = 0.01 * (hi - lo)

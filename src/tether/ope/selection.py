@@ -52,6 +52,21 @@ def compare(names: list[str], estimated: list[float | None], true: list[float], 
     return out
 
 
+def draw_actions(policy: Policy, observations: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """One action per observation as the policy acts (and FQE evaluates it): a draw from its
+    action_probs, or for continuous actions its deterministic action or a sample of its Gaussian,
+    in the action space's units."""
+    from tether.ope import continuous as c
+
+    space = policy.action_space
+    if space.kind == "continuous":
+        mean_u, std_u = c.fqe_action_stats(policy, observations)
+        return c.from_unit(c.sample_unit(mean_u, std_u, 1, rng, c.squash_of(policy))[:, 0], space)
+    pr = policy.action_probs(observations)
+    u = rng.random((len(observations), 1))
+    return np.minimum((u >= np.cumsum(pr, axis=1)).sum(axis=1), pr.shape[1] - 1)
+
+
 def rollout_values(policies: list[Policy], env_id: str, *, episodes: int = 20, gamma: float,
                    seed: int = 1_000_000, max_steps: int = 100_000, action_seed: int | None = None) -> list[dict]:
     """True values by rollouts: each policy's actions drawn from its action_probs (greedy
@@ -61,7 +76,6 @@ def rollout_values(policies: list[Policy], env_id: str, *, episodes: int = 20, g
     same initial states can be replayed with fresh action noise."""
     from tether.data.spaces import space_from_gymnasium
     from tether.evaluate import make_vector_env
-    from tether.ope import continuous as c
 
     n_p = len(policies)
     env = make_vector_env(env_id, n_p * episodes)
@@ -78,16 +92,7 @@ def rollout_values(policies: list[Policy], env_id: str, *, episodes: int = 20, g
         done = np.zeros(n_p * episodes, bool)
         for _ in range(max_steps):
             o = np.asarray(obs, np.float32).reshape(n_p, episodes, -1)
-            actions = []
-            for i, p in enumerate(policies):
-                if space.kind == "continuous":
-                    mean_u, std_u = c.fqe_action_stats(p, o[i])
-                    actions.append(c.from_unit(c.sample_unit(mean_u, std_u, 1, rng, c.squash_of(p))[:, 0], space))
-                    continue
-                pr = p.action_probs(o[i])
-                u = rng.random((episodes, 1))
-                actions.append(np.minimum((u >= np.cumsum(pr, axis=1)).sum(axis=1), pr.shape[1] - 1))
-            a = np.concatenate(actions)
+            a = np.concatenate([draw_actions(p, o[i], rng) for i, p in enumerate(policies)])
             obs, r, term, trunc, _ = env.step(a.astype(np.float32) if space.kind == "continuous"
                                               else a.astype(np.int64))
             live = ~done

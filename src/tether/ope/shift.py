@@ -1,0 +1,251 @@
+"""State-distribution shift: where would the policy take the system, and has the data been there?
+
+The overlap check (behavior.overlap, continuous_overlap) asks whether the policy's actions at the
+*logged* states are ones the behaviour takes. A policy can pass it and still lead the system,
+step by step, into states the data never visits, where every Q̂ (FQE's, the model term of DR) is
+extrapolation. This check predicts that drift:
+
+1. a one-step dynamics model s' − s = f(s, a) (an MLP on normalised observations and one-hot or
+   unit actions, least squares, trained on the engine) is fitted on the logged transitions;
+2. from up to STARTS logged initial states, the policy acts in that model for H steps (H = the
+   effective horizon 1/(1 − γ), at most MAX_HORIZON and the longest logged episode);
+3. every predicted state is "off the data" when its distance to the nearest logged observation
+   (normalised units) exceeds the 99th percentile of the same distance for held-out logged
+   observations: logged states themselves are off the data 1 % of the time.
+
+Model error alone also moves predicted states off the data, so the same model is driven by a
+control with no shift of its own: the nearest-neighbour clone of the behaviour, which at each
+predicted state takes the logged action of the nearest logged state. The policy is flagged when
+its share of off-data states is well above both the control's and FLAG_SHARE. The model has no
+termination: an episode that would end keeps being predicted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from tether.algos.core import Algorithm, Batch, Metrics, Spec
+from tether.algos.nets import MLP
+from tether.data.dataset import Dataset
+
+STARTS = 256  # logged initial states the rollouts begin from, at most
+MAX_HORIZON = 100
+REFERENCE = 20_000  # logged observations the nearest-neighbour distances are measured to, at most
+HELD_OUT = 2_000  # other logged observations that set the threshold
+QUANTILE = 0.99
+FLAG_SHARE = 0.05  # below this share of off-data states nothing is flagged
+FLAG_RATIO = 2.0  # ... nor when the policy's share is under this multiple of the control's
+
+
+@dataclass(frozen=True)
+class DynamicsConfig:  # a deterministic one-step model, least squares on Δs (as in MOPO's members, without the variance)
+    learning_rate: float = 1e-3
+    hidden: tuple[int, ...] = (64, 64)
+
+
+class DynamicsState(NamedTuple):
+    params: dict
+    opt_state: optax.OptState
+
+
+def _features(actions: jax.Array, spec: Spec) -> jax.Array:
+    if spec.action_space.kind == "discrete":
+        return jax.nn.one_hot(actions, spec.num_actions)
+    return actions  # unit actions: fit() hands the engine its data so
+
+
+def _net(spec: Spec, cfg: DynamicsConfig) -> MLP:
+    return MLP(cfg.hidden, spec.obs_dim)
+
+
+def init(key: jax.Array, spec: Spec, cfg: DynamicsConfig) -> DynamicsState:
+    width = spec.num_actions if spec.action_space.kind == "discrete" else spec.act_dim
+    params = _net(spec, cfg).init(key, jnp.zeros((1, spec.obs_dim + width)))
+    return DynamicsState(params, optax.adam(cfg.learning_rate).init(params))
+
+
+def predict(params, obs: jax.Array, actions: jax.Array, cfg: DynamicsConfig, spec: Spec) -> jax.Array:
+    """The next (normalised) observation: obs + f(obs, a)."""
+    return obs + _net(spec, cfg).apply(params, jnp.concatenate([obs, _features(actions, spec)], -1))
+
+
+def update(state: DynamicsState, batch: Batch, cfg: DynamicsConfig, spec: Spec) -> tuple[DynamicsState, Metrics]:
+    live = 1.0 - batch.terminals  # a terminal step's next observation need not follow the dynamics
+
+    def loss_fn(params):
+        err = predict(params, batch.observations, batch.actions, cfg, spec) - batch.next_observations
+        return jnp.sum(live * jnp.sum(err**2, -1)) / jnp.maximum(jnp.sum(live), 1.0)
+
+    loss, grads = jax.value_and_grad(loss_fn)(state.params)
+    updates, opt_state = optax.adam(cfg.learning_rate).update(grads, state.opt_state, state.params)
+    return DynamicsState(optax.apply_updates(state.params, updates), opt_state), {"loss": loss}
+
+
+def _no_act(state, obs, cfg, spec):
+    return jnp.zeros(obs.shape[:-1], jnp.int32)  # a model of the dynamics has no policy
+
+
+DYNAMICS = Algorithm(name="dynamics", config=DynamicsConfig, action_kind="any", init=init, update=update,
+                     act=_no_act, summary="one-step dynamics model (state-shift check)")
+
+
+@dataclass
+class DynamicsModel:
+    """The fitted model, on observations normalised by the dataset's statistics."""
+
+    params: dict
+    config: DynamicsConfig
+    spec: Spec
+    normalize: object  # obs -> normalised obs
+    mean: np.ndarray
+    std: np.ndarray
+    loss: float  # the last chunk's mean squared one-step error, normalised units
+
+    def step(self, obs_n: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        return np.asarray(_predict_jit(self.config, self.spec)(self.params, jnp.asarray(obs_n, jnp.float32),
+                                                               jnp.asarray(actions)), np.float64)
+
+    def raw(self, obs_n: np.ndarray) -> np.ndarray:
+        return (obs_n * self.std + self.mean).astype(np.float32)
+
+
+_PREDICT: dict = {}
+
+
+def _predict_jit(cfg: DynamicsConfig, spec: Spec):
+    if (cfg, spec) not in _PREDICT:
+        _PREDICT[(cfg, spec)] = jax.jit(lambda p, o, a: predict(p, o, a, cfg, spec))
+    return _PREDICT[(cfg, spec)]
+
+
+def fit_dynamics(dataset: Dataset, steps: int = 3000, seed: int = 0, hidden=(64, 64)) -> DynamicsModel:
+    from tether.algos.core import observation_stats
+    from tether.ope import continuous as c
+    from tether.train import DeviceData
+
+    space = dataset.action_space
+    spec = Spec(dataset.obs_dim, space)  # observations are normalised here, so runners are shared
+    mean, std = (np.asarray(x, np.float64) for x in observation_stats(dataset.observations))
+    normalize = c.normalizer(dataset)
+    base = DeviceData.from_dataset(dataset)
+    data = base._replace(observations=jnp.asarray(normalize(np.asarray(base.observations))))
+    if not dataset.discrete:
+        data = data._replace(actions=jnp.asarray(c.to_unit(dataset.actions, space), jnp.float32))
+    cfg = DynamicsConfig(hidden=tuple(hidden))
+    key = jax.random.PRNGKey(seed + 7_919)
+    states = jax.jit(jax.vmap(lambda k: init(k, spec, cfg)))(key[None])
+    carry = (states, jax.random.fold_in(key, 1)[None])
+    run = c.runner(DYNAMICS, cfg, spec, 256)
+    done, loss = 0, float("nan")
+    while done < steps:
+        n = min(1000, steps - done)
+        carry, metrics = run(carry, data, n)
+        done += n
+        loss = float(metrics["loss"][0])
+    params = jax.tree.map(lambda x: x[0], carry[0].params)
+    return DynamicsModel(params, cfg, spec, normalize, mean, std, loss)
+
+
+class Neighbours:
+    """Nearest logged observation (normalised, Euclidean) of any batch of points."""
+
+    def __init__(self, points: np.ndarray):
+        self.points = jnp.asarray(points, jnp.float32)
+        self.sq = jnp.sum(self.points**2, -1)
+        self._fn = jax.jit(self._nearest)
+
+    def _nearest(self, x):
+        d2 = jnp.sum(x**2, -1)[:, None] - 2.0 * x @ self.points.T + self.sq[None, :]
+        i = jnp.argmin(d2, -1)
+        return jnp.sqrt(jnp.maximum(jnp.take_along_axis(d2, i[:, None], -1)[:, 0], 0.0)), i
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        out_d, out_i = [], []
+        for k in range(0, len(x), 2048):
+            d, i = self._fn(jnp.asarray(x[k:k + 2048], jnp.float32))
+            out_d.append(np.asarray(d, np.float64))
+            out_i.append(np.asarray(i))
+        return np.concatenate(out_d), np.concatenate(out_i)
+
+
+@dataclass
+class ShiftCheck:
+    """The fitted model and the reference set, shared by every policy of one evaluation."""
+
+    dataset: Dataset
+    model: DynamicsModel
+    neighbours: Neighbours
+    reference_rows: np.ndarray  # the logged rows behind `neighbours`
+    threshold: float  # QUANTILE of held-out logged observations' nearest-neighbour distance
+    starts: np.ndarray  # [K] logged rows the rollouts begin from
+    horizon: int
+    seed: int
+
+    def rollout(self, choose) -> np.ndarray:
+        """[H, K] distance to the data of each predicted state, with actions choose(obs_n, raw obs)."""
+        from tether.ope import continuous as c
+
+        ds = self.dataset
+        obs_n = self.model.normalize(ds.observations[self.starts]).astype(np.float64)
+        out = []
+        for _ in range(self.horizon):
+            actions = choose(obs_n, self.model.raw(obs_n))  # in the dataset's own units
+            obs_n = self.model.step(obs_n, actions if ds.discrete else c.to_unit(actions, ds.action_space))
+            obs_n = np.clip(np.nan_to_num(obs_n, nan=1e6), -1e6, 1e6)  # a model run away is far off the data
+            out.append(self.neighbours(obs_n)[0])
+        return np.stack(out)
+
+    def control(self) -> np.ndarray:
+        """The behaviour's nearest-neighbour clone: the logged action of the nearest logged state."""
+        actions = self.dataset.actions[self.reference_rows]
+        return self.rollout(lambda obs_n, raw: actions[self.neighbours(obs_n)[1]])
+
+    def report(self, policy, control: np.ndarray) -> dict:
+        from tether.ope.selection import draw_actions
+
+        rng = np.random.default_rng(self.seed + 65_537)
+        dist = self.rollout(lambda obs_n, raw: draw_actions(policy, raw, rng))
+        off, off_control = dist > self.threshold, control > self.threshold
+        share, share_control = float(off.mean()), float(off_control.mean())
+        out = {"checked": True, "horizon": self.horizon, "starts": int(len(self.starts)),
+               "threshold": self.threshold, "model_loss": self.model.loss,
+               "off_data": share, "off_data_control": share_control,
+               "off_data_by_step": [float(x) for x in off.mean(axis=1)],
+               "off_data_control_by_step": [float(x) for x in off_control.mean(axis=1)],
+               "flagged": bool(share > FLAG_SHARE and share > FLAG_RATIO * share_control)}
+        return out
+
+
+def prepare_check(dataset: Dataset, gamma: float, *, seed: int = 0, steps: int = 3000,
+                  hidden=(64, 64)) -> ShiftCheck:
+    rng = np.random.default_rng(seed + 104_729)
+    n = dataset.num_steps
+    rows = rng.permutation(n)
+    held = rows[:min(HELD_OUT, n // 10)]
+    ref = np.sort(rows[len(held):len(held) + REFERENCE])
+    model = fit_dynamics(dataset, steps, seed, hidden)
+    points = model.normalize(dataset.observations[ref])
+    neighbours = Neighbours(points)
+    threshold = float(np.quantile(neighbours(model.normalize(dataset.observations[held]))[0], QUANTILE))
+    starts = dataset.episode_starts
+    if len(starts) > STARTS:
+        starts = np.sort(rng.choice(starts, STARTS, replace=False))
+    horizon = int(min(MAX_HORIZON, np.ceil(1.0 / (1.0 - gamma)), dataset.episode_lengths.max()))
+    return ShiftCheck(dataset, model, neighbours, ref, max(threshold, 1e-6), starts, horizon, seed)
+
+
+def warning(report: dict) -> str | None:
+    """The one-line warning of a flagged policy, or None."""
+    if not report.get("flagged"):
+        return None
+    return (f"state shift: in a dynamics model fitted on the data, {100 * report['off_data']:.0f}% of the "
+            f"states the policy reaches within {report['horizon']} steps lie farther from every logged "
+            f"state than {100 * QUANTILE:g}% of held-out logged states do (the behaviour's "
+            f"nearest-neighbour clone in the same model: {100 * report['off_data_control']:.0f}%); "
+            "values there are extrapolation")

@@ -1,0 +1,109 @@
+"""The state-shift check on a system whose states are known: s' ≈ s + 0.1 a on the line, logged by
+a behaviour that holds s near 0. A policy that holds it too stays on the data; one that pushes
+steadily leaves it, and the check (a dynamics model fitted on the data) must say so, in the
+numbers the true system gives, for continuous and for discrete actions."""
+
+import numpy as np
+import pytest
+
+from tether.data import Box, Dataset, Discrete
+from tether.ope import DeterministicPolicy, FunctionPolicy, evaluate, shift
+from tether.ope.gate import decide
+
+GAMMA = 0.95  # horizon 1 / (1 − γ) = 20 steps
+EPISODES, LENGTH = 200, 50
+SPACE = Box((-1.0,), (1.0,))
+PUSH = 0.3 * np.ones(1)  # the drifting policy's action: inside what the behaviour does at s = 0
+
+
+def line_data(discrete: bool, seed: int = 0) -> Dataset:
+    """Episodes of s' = s + 0.1 a + N(0, 0.01²), r = −s², from s0 ~ U(−0.5, 0.5); the behaviour pulls s to 0 with
+    a = clip(−2 s + 0.5 ε, −1, 1), or for discrete actions {−1, 0, +1} picks the pull with
+    probability 0.8 and another action otherwise."""
+    rng = np.random.default_rng(seed)
+    s = rng.uniform(-0.5, 0.5, EPISODES)
+    cols = {k: [] for k in ("s", "a", "r", "s2")}
+    for _ in range(LENGTH):
+        if discrete:
+            pull = np.where(s > 0.05, 0, np.where(s < -0.05, 2, 1))
+            other = rng.integers(0, 3, EPISODES)
+            a = np.where(rng.random(EPISODES) < 0.8, pull, other)
+            push = a - 1.0
+        else:
+            a = np.clip(-2.0 * s + 0.5 * rng.standard_normal(EPISODES), -1.0, 1.0)
+            push = a
+        s2 = s + 0.1 * push + 0.01 * rng.standard_normal(EPISODES)  # (no state repeats: not tabular)
+        for k, v in (("s", s), ("a", a), ("r", -(s**2)), ("s2", s2)):
+            cols[k].append(v)
+        s = s2
+    col = {k: np.stack(v, axis=1).reshape(-1) for k, v in cols.items()}  # episode-major rows
+    ends = np.zeros((EPISODES, LENGTH), bool)
+    ends[:, -1] = True
+    space = Discrete(3) if discrete else SPACE
+    actions = col["a"].astype(np.int64) if discrete else col["a"][:, None].astype(np.float32)
+    return Dataset.from_transitions(col["s"][:, None].astype(np.float32), actions, col["r"],
+                                    col["s2"][:, None].astype(np.float32), np.zeros(EPISODES * LENGTH, bool),
+                                    ends.reshape(-1), space, metadata={"gamma": GAMMA},
+                                    origin=f"line {'discrete' if discrete else 'continuous'}")
+
+
+def policies(discrete: bool):
+    if discrete:
+        hold = FunctionPolicy(lambda o: np.eye(3)[np.where(o[:, 0] > 0.05, 0, np.where(o[:, 0] < -0.05, 2, 1))],
+                              3, "hold")
+        drift = FunctionPolicy(lambda o: np.tile([0.0, 0.0, 1.0], (len(o), 1)), 3, "drift")
+    else:
+        hold = DeterministicPolicy(lambda o: np.clip(-2.0 * o, -1, 1), SPACE, name="hold")
+        drift = DeterministicPolicy(lambda o: np.tile(PUSH, (len(o), 1)), SPACE, name="drift")
+    return hold, drift
+
+
+def true_off_share(check: shift.ShiftCheck, push_of) -> np.ndarray:
+    """[H] per step, the share of off-data states along the *true* system's rollouts, measured as
+    the check measures its model's."""
+    s = check.dataset.observations[check.starts].astype(np.float64)
+    off = []
+    for _ in range(check.horizon):
+        s = s + 0.1 * push_of(s)
+        off.append(check.neighbours(check.model.normalize(s))[0] > check.threshold)
+    return np.mean(off, axis=1)
+
+
+@pytest.mark.parametrize("discrete", [False, True])
+def test_a_drifting_policy_is_flagged_and_a_holding_one_is_not(discrete):
+    data = line_data(discrete)
+    hold, drift = policies(discrete)
+    ev = evaluate([hold, drift], data, "fqe" if not discrete else "fqe,wis", fqe_steps=500, bootstrap=20,
+                  state_shift=True)
+    h, d = (p.state_shift for p in ev.policies)
+    assert h["checked"] and d["checked"] and h["horizon"] == 20 and h["starts"] == EPISODES
+    print(h["off_data"], h["off_data_control"], d["off_data"], d["off_data_control"])
+    # the control (the behaviour's clone in the same model) and the holding policy stay on the data
+    assert h["off_data_control"] < 0.05 and h["off_data"] < 0.05 and not h["flagged"]
+    # the drifting one leaves it: s grows by 0.03 a step, past the logged states of its start
+    assert d["off_data"] > 0.3 and d["flagged"]
+    assert d["off_data_by_step"][-1] > d["off_data_by_step"][0]
+    # ... as the true system does, step for step
+    check = shift.prepare_check(data, GAMMA)
+    truth = true_off_share(check, lambda s: np.ones_like(s) * (1.0 if discrete else PUSH[0]))
+    print(np.round(truth, 2), np.round(d["off_data_by_step"], 2))
+    assert d["off_data"] == pytest.approx(truth.mean(), abs=0.1), (d["off_data"], truth.mean())
+    np.testing.assert_allclose(d["off_data_by_step"], truth, atol=0.1)
+    hold_truth = true_off_share(check, lambda s: (np.where(s > 0.05, -1.0, np.where(s < -0.05, 1.0, 0.0))
+                                                  if discrete else np.clip(-2.0 * s, -1, 1)))
+    assert hold_truth.mean() < 0.05
+    # the flag travels with the model-based estimates (not with IS) and the gate refuses on it
+    fqe = ev.policies[1].estimates["fqe"]
+    assert any(w.startswith("state shift: in a dynamics model fitted on the data") for w in fqe.warnings)
+    assert not any("state shift" in w for w in ev.policies[0].estimates["fqe"].warnings)
+    if discrete:
+        assert not any("state shift" in w for w in ev.policies[1].estimates["wis"].warnings)
+    rec = decide(ev, method="fqe")
+    assert "lie off the data" in rec.candidates[1]["why"] and not rec.candidates[1]["passed"]
+
+
+def test_without_the_option_nothing_is_checked():
+    data = line_data(False)
+    ev = evaluate(list(policies(False)), data, "wis", bootstrap=0)
+    assert all(p.state_shift == {"checked": False} for p in ev.policies)
+    assert all(not any("state shift" in w for w in p.estimates["wis"].warnings) for p in ev.policies)
