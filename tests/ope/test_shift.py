@@ -86,7 +86,7 @@ def test_a_drifting_policy_is_flagged_and_a_holding_one_is_not(discrete):
     # ... as the true system does, step for step
     check = shift.prepare_check(data, GAMMA)
     truth = true_off_share(check, lambda s: np.ones_like(s) * (1.0 if discrete else PUSH[0]))
-    print(np.round(truth, 2), np.round(d["off_data_by_step"], 2))
+    print("max step difference", np.abs(np.asarray(d["off_data_by_step"]) - truth).max())
     assert d["off_data"] == pytest.approx(truth.mean(), abs=0.1), (d["off_data"], truth.mean())
     np.testing.assert_allclose(d["off_data_by_step"], truth, atol=0.1)
     hold_truth = true_off_share(check, lambda s: (np.where(s > 0.05, -1.0, np.where(s < -0.05, 1.0, 0.0))
