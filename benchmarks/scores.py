@@ -17,9 +17,9 @@ algorithm's option (repeatable); that algorithm's column is then labelled with i
 
     python benchmarks/scores.py --datasets cartpole-mixed-v0,acrobot-mixed-v0 --out benchmarks/results/mixed
     python benchmarks/scores.py --merge benchmarks/results/mixed.json benchmarks/results/rest.json
-    python benchmarks/scores.py --kind continuous --datasets hopper-medium-replay-v0 --steps 50000 \
+    python benchmarks/scores.py --kind continuous --datasets hopper-medium-replay-v0 --steps 50000 \\
         --seeds 3 --out benchmarks/results/locomotion-hopper
-    python benchmarks/scores.py --kind continuous --algos rebrac --set rebrac.actor_bc_coef=0.01 \
+    python benchmarks/scores.py --kind continuous --algos rebrac --set rebrac.actor_bc_coef=0.01 \\
         --datasets walker2d-medium-expert-v0 --out benchmarks/results/rebrac-walker-beta
 """
 

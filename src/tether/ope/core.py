@@ -170,7 +170,7 @@ class StochasticRunPolicy:
 
 
 def run_policies(run, stochastic: bool = False, dataset: Dataset | None = None,
-                 smoothing: float | None = None) -> list[RunPolicy] | list[ContinuousRunPolicy]:
+                 smoothing: float | None = None) -> list[RunPolicy] | list[ContinuousRunPolicy] | list[StochasticRunPolicy]:
     """Every seed's policy of a run; with a dataset, refuse a run trained on other spaces.
     Continuous runs: `smoothing` σ (unit actions; default DEFAULT_SMOOTHING) for the IS family, or
     with stochastic=True the actor's own distribution (StochasticRunPolicy) where it has one."""
