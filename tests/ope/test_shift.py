@@ -107,3 +107,46 @@ def test_without_the_option_nothing_is_checked():
     ev = evaluate(list(policies(False)), data, "wis", bootstrap=0)
     assert all(p.state_shift == {"checked": False} for p in ev.policies)
     assert all(not any("state shift" in w for w in p.estimates["wis"].warnings) for p in ev.policies)
+
+
+def ending_line_data(seed: int = 1) -> Dataset:
+    """The continuous line with a boundary: an episode terminates on the step that takes |s| past
+    END; a looser behaviour (a = clip(−0.5 s + 0.8 ε, −1, 1)) crosses it now and then."""
+    rng = np.random.default_rng(seed)
+    rows = {k: [] for k in ("s", "a", "r", "s2", "term", "trunc")}
+    for _ in range(EPISODES):
+        s = rng.uniform(-0.4, 0.4)
+        for t in range(LENGTH):
+            a = float(np.clip(-0.5 * s + 0.8 * rng.standard_normal(), -1.0, 1.0))
+            s2 = s + 0.1 * a + 0.01 * rng.standard_normal()
+            term = abs(s2) > END
+            for k, v in (("s", s), ("a", a), ("r", -(s**2)), ("s2", s2), ("term", term),
+                         ("trunc", t == LENGTH - 1 and not term)):
+                rows[k].append(v)
+            s = s2
+            if term:
+                break
+    col = {k: np.asarray(v) for k, v in rows.items()}
+    return Dataset.from_transitions(col["s"][:, None].astype(np.float32), col["a"][:, None].astype(np.float32),
+                                    col["r"], col["s2"][:, None].astype(np.float32), col["term"], col["trunc"],
+                                    SPACE, metadata={"gamma": GAMMA}, origin="line with a boundary")
+
+
+END = 0.45
+
+
+def test_the_model_ends_the_episodes_the_system_would_end():
+    data = ending_line_data()
+    assert 0.2 < data.terminals.sum() / EPISODES < 0.9  # some cross, not all
+    hold, drift = policies(False)
+    check = shift.prepare_check(data, GAMMA)
+    control = check.control()
+    report = check.report(drift, control)
+    # the true system: pushing at +0.3, s rises by 0.03 a step from its start and ends past END
+    s0 = data.observations[check.starts][:, 0].astype(np.float64)
+    true_running = [int(np.sum(s0 + 0.03 * (t + 1) <= END)) for t in range(check.horizon)]
+    print(report["running_by_step"], true_running)
+    assert report["running_by_step"][-1] < 0.8 * report["starts"]  # many end within the horizon
+    np.testing.assert_allclose(report["running_by_step"], true_running, atol=0.1 * report["starts"])
+    # the holding policy keeps |s| small: (almost) nothing ends
+    assert check.report(hold, control)["running_by_step"][-1] > 0.9 * report["starts"]

@@ -5,10 +5,13 @@ The overlap check (behavior.overlap, continuous_overlap) asks whether the policy
 step by step, into states the data never visits, where every Q̂ (FQE's, the model term of DR) is
 extrapolation. This check predicts that drift:
 
-1. a one-step dynamics model s' − s = f(s, a) (an MLP on normalised observations and one-hot or
-   unit actions, least squares, trained on the engine) is fitted on the logged transitions;
+1. a one-step model of the dynamics and of termination is fitted on the logged transitions, on
+   the engine: an MLP of normalised observations and one-hot or unit actions gives s' − s (least
+   squares on the steps that continue), and a second MLP of (s, a, s') the probability that the
+   step ends the episode (cross-entropy);
 2. from up to STARTS logged initial states, the policy acts in that model for H steps (H = the
-   effective horizon 1/(1 − γ), at most MAX_HORIZON and the longest logged episode);
+   effective horizon 1/(1 − γ), at most MAX_HORIZON and the longest logged episode), and each
+   predicted episode ends at a step with the model's probability of it ending there;
 3. every predicted state is "off the data" when its distance to the nearest logged observation
    (normalised units) exceeds the 99th percentile of the same distance for held-out logged
    observations: logged states themselves are off the data 1 % of the time.
@@ -16,8 +19,8 @@ extrapolation. This check predicts that drift:
 Model error alone also moves predicted states off the data, so the same model is driven by a
 control with no shift of its own: the nearest-neighbour clone of the behaviour, which at each
 predicted state takes the logged action of the nearest logged state. The policy is flagged when
-its share of off-data states is well above both the control's and FLAG_SHARE. The model has no
-termination: an episode that would end keeps being predicted.
+its share of off-data states (over the predicted episodes still running) is well above both the
+control's and FLAG_SHARE.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ from tether.algos.core import Algorithm, Batch, Metrics, Spec
 from tether.algos.nets import MLP
 from tether.data.dataset import Dataset
 
+STEPS = 20_000  # the model's updates: at 3 000 the line test's episodes ended 2 to 3 steps late
 STARTS = 256  # logged initial states the rollouts begin from, at most
 MAX_HORIZON = 100
 REFERENCE = 20_000  # logged observations the nearest-neighbour distances are measured to, at most
@@ -44,7 +48,7 @@ FLAG_RATIO = 2.0  # ... nor when the policy's share is under this multiple of th
 
 
 @dataclass(frozen=True)
-class DynamicsConfig:  # a deterministic one-step model, least squares on Δs (as in MOPO's members, without the variance)
+class DynamicsConfig:  # a deterministic one-step model: least squares on Δs (MOPO's members without their variance) and a termination logit
     learning_rate: float = 1e-3
     hidden: tuple[int, ...] = (64, 64)
 
@@ -60,31 +64,49 @@ def _features(actions: jax.Array, spec: Spec) -> jax.Array:
     return actions  # unit actions: fit() hands the engine its data so
 
 
-def _net(spec: Spec, cfg: DynamicsConfig) -> MLP:
-    return MLP(cfg.hidden, spec.obs_dim)
+def _nets(spec: Spec, cfg: DynamicsConfig) -> tuple[MLP, MLP]:
+    # two networks, so that fitting termination leaves the fit of the dynamics as it would be alone
+    return MLP(cfg.hidden, spec.obs_dim), MLP(cfg.hidden, 1)
+
+
+def _width(spec: Spec) -> int:
+    return spec.num_actions if spec.action_space.kind == "discrete" else spec.act_dim
 
 
 def init(key: jax.Array, spec: Spec, cfg: DynamicsConfig) -> DynamicsState:
-    width = spec.num_actions if spec.action_space.kind == "discrete" else spec.act_dim
-    params = _net(spec, cfg).init(key, jnp.zeros((1, spec.obs_dim + width)))
+    delta, end = _nets(spec, cfg)
+    params = {"delta": delta.init(key, jnp.zeros((1, spec.obs_dim + _width(spec)))),
+              "end": end.init(jax.random.fold_in(key, 1), jnp.zeros((1, 2 * spec.obs_dim + _width(spec))))}
     return DynamicsState(params, optax.adam(cfg.learning_rate).init(params))
 
 
-def predict(params, obs: jax.Array, actions: jax.Array, cfg: DynamicsConfig, spec: Spec) -> jax.Array:
-    """The next (normalised) observation: obs + f(obs, a)."""
-    return obs + _net(spec, cfg).apply(params, jnp.concatenate([obs, _features(actions, spec)], -1))
+def _end_logit(params, x: jax.Array, next_obs: jax.Array, cfg: DynamicsConfig, spec: Spec) -> jax.Array:
+    # on (s, a, s'): where an episode ends is mostly a fact about the state it reaches (a fall, a
+    # discharge), and s' shows a boundary the logged data reaches only from one side of s
+    return _nets(spec, cfg)[1].apply(params["end"], jnp.concatenate([x, next_obs], -1))[..., 0]
+
+
+def predict(params, obs: jax.Array, actions: jax.Array, cfg: DynamicsConfig, spec: Spec) -> tuple[jax.Array, jax.Array]:
+    """(the next normalised observation obs + f(obs, a), the logit of the step ending the episode)."""
+    x = jnp.concatenate([obs, _features(actions, spec)], -1)
+    nxt = obs + _nets(spec, cfg)[0].apply(params["delta"], x)
+    return nxt, _end_logit(params, x, nxt, cfg, spec)
 
 
 def update(state: DynamicsState, batch: Batch, cfg: DynamicsConfig, spec: Spec) -> tuple[DynamicsState, Metrics]:
     live = 1.0 - batch.terminals  # a terminal step's next observation need not follow the dynamics
 
     def loss_fn(params):
-        err = predict(params, batch.observations, batch.actions, cfg, spec) - batch.next_observations
-        return jnp.sum(live * jnp.sum(err**2, -1)) / jnp.maximum(jnp.sum(live), 1.0)
+        x = jnp.concatenate([batch.observations, _features(batch.actions, spec)], -1)
+        nxt = batch.observations + _nets(spec, cfg)[0].apply(params["delta"], x)
+        mse = jnp.sum(live * jnp.sum((nxt - batch.next_observations) ** 2, -1)) / jnp.maximum(jnp.sum(live), 1.0)
+        logit = _end_logit(params, x, batch.next_observations, cfg, spec)
+        bce = optax.sigmoid_binary_cross_entropy(logit, batch.terminals).mean()
+        return mse + bce, (mse, bce)
 
-    loss, grads = jax.value_and_grad(loss_fn)(state.params)
+    (loss, (mse, bce)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     updates, opt_state = optax.adam(cfg.learning_rate).update(grads, state.opt_state, state.params)
-    return DynamicsState(optax.apply_updates(state.params, updates), opt_state), {"loss": loss}
+    return DynamicsState(optax.apply_updates(state.params, updates), opt_state), {"loss": mse, "end_loss": bce}
 
 
 def _no_act(state, obs, cfg, spec):
@@ -107,9 +129,11 @@ class DynamicsModel:
     std: np.ndarray
     loss: float  # the last chunk's mean squared one-step error, normalised units
 
-    def step(self, obs_n: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        return np.asarray(_predict_jit(self.config, self.spec)(self.params, jnp.asarray(obs_n, jnp.float32),
-                                                               jnp.asarray(actions)), np.float64)
+    def step(self, obs_n: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(next normalised observations, the probability that each episode ends at this step)."""
+        nxt, logit = _predict_jit(self.config, self.spec)(self.params, jnp.asarray(obs_n, jnp.float32),
+                                                          jnp.asarray(actions))
+        return np.asarray(nxt, np.float64), np.asarray(jax.nn.sigmoid(logit), np.float64)
 
     def raw(self, obs_n: np.ndarray) -> np.ndarray:
         return (obs_n * self.std + self.mean).astype(np.float32)
@@ -124,7 +148,7 @@ def _predict_jit(cfg: DynamicsConfig, spec: Spec):
     return _PREDICT[(cfg, spec)]
 
 
-def fit_dynamics(dataset: Dataset, steps: int = 3000, seed: int = 0, hidden=(64, 64)) -> DynamicsModel:
+def fit_dynamics(dataset: Dataset, steps: int = STEPS, seed: int = 0, hidden=(64, 64)) -> DynamicsModel:
     from tether.algos.core import observation_stats
     from tether.ope import continuous as c
     from tether.train import DeviceData
@@ -188,17 +212,22 @@ class ShiftCheck:
     seed: int
 
     def rollout(self, choose) -> np.ndarray:
-        """[H, K] distance to the data of each predicted state, with actions choose(obs_n, raw obs)."""
+        """[H, K] distance to the data of each predicted state, with actions choose(obs_n, raw obs);
+        NaN once the model has ended that episode (the state a step ends in is not counted, as a
+        real episode's last observation is not)."""
         from tether.ope import continuous as c
 
         ds = self.dataset
         obs_n = self.model.normalize(ds.observations[self.starts]).astype(np.float64)
+        alive = np.ones(len(obs_n), bool)
+        ends = np.random.default_rng(self.seed + 31_337)  # the same draws for the policy and the control
         out = []
         for _ in range(self.horizon):
             actions = choose(obs_n, self.model.raw(obs_n))  # in the dataset's own units
-            obs_n = self.model.step(obs_n, actions if ds.discrete else c.to_unit(actions, ds.action_space))
+            obs_n, p_end = self.model.step(obs_n, actions if ds.discrete else c.to_unit(actions, ds.action_space))
             obs_n = np.clip(np.nan_to_num(obs_n, nan=1e6), -1e6, 1e6)  # a model run away is far off the data
-            out.append(self.neighbours(obs_n)[0])
+            alive &= ends.random(len(obs_n)) >= p_end
+            out.append(np.where(alive, self.neighbours(obs_n)[0], np.nan))
         return np.stack(out)
 
     def control(self) -> np.ndarray:
@@ -211,18 +240,27 @@ class ShiftCheck:
 
         rng = np.random.default_rng(self.seed + 65_537)
         dist = self.rollout(lambda obs_n, raw: draw_actions(policy, raw, rng))
-        off, off_control = dist > self.threshold, control > self.threshold
-        share, share_control = float(off.mean()), float(off_control.mean())
-        out = {"checked": True, "horizon": self.horizon, "starts": int(len(self.starts)),
-               "threshold": self.threshold, "model_loss": self.model.loss,
-               "off_data": share, "off_data_control": share_control,
-               "off_data_by_step": [float(x) for x in off.mean(axis=1)],
-               "off_data_control_by_step": [float(x) for x in off_control.mean(axis=1)],
-               "flagged": bool(share > FLAG_SHARE and share > FLAG_RATIO * share_control)}
-        return out
+        share, by_step, live = off_data(dist, self.threshold)
+        share_control, by_step_control, live_control = off_data(control, self.threshold)
+        return {"checked": True, "horizon": self.horizon, "starts": int(len(self.starts)),
+                "threshold": self.threshold, "model_loss": self.model.loss,
+                "off_data": share, "off_data_control": share_control,
+                "off_data_by_step": by_step, "off_data_control_by_step": by_step_control,
+                "running_by_step": live, "running_control_by_step": live_control,
+                "flagged": bool(share > FLAG_SHARE and share > FLAG_RATIO * share_control)}
 
 
-def prepare_check(dataset: Dataset, gamma: float, *, seed: int = 0, steps: int = 3000,
+def off_data(dist: np.ndarray, threshold: float) -> tuple[float, list[float], list[int]]:
+    """(share of the running predicted states off the data, the same per step (0 where none
+    runs), how many run per step) of distances [H, K] with NaN for ended episodes."""
+    running = ~np.isnan(dist)
+    off = running & (np.nan_to_num(dist, nan=0.0) > threshold)
+    counts = running.sum(axis=1)
+    by_step = [float(o / n) if n else 0.0 for o, n in zip(off.sum(axis=1), counts, strict=True)]
+    return float(off.sum() / max(int(running.sum()), 1)), by_step, [int(n) for n in counts]
+
+
+def prepare_check(dataset: Dataset, gamma: float, *, seed: int = 0, steps: int = STEPS,
                   hidden=(64, 64)) -> ShiftCheck:
     rng = np.random.default_rng(seed + 104_729)
     n = dataset.num_steps
