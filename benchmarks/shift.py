@@ -6,8 +6,8 @@ the dynamics model fitted on the data over the check's horizon, that lie off the
 policy is then rolled out in the real environment (--episodes episodes from env seeds 1,000,000
 on, for the same horizon) and the share of its *real* states off the data is measured with the
 same nearest-neighbour threshold: the check's prediction against what happens. An episode that
-ends (a fall) stops counting at its end; the model, which has no termination, keeps predicting.
-The return of the full episodes (time limit 1 000) is printed next to it. Writes OUT.json and
+ends (a fall) stops counting at its end, in the model (its termination head) and in the real
+environment; the share of episodes still running after the horizon is printed for both. The return of the full episodes (time limit 1 000) is printed next to it. Writes OUT.json and
 OUT.md.
 
     python benchmarks/shift.py --datasets hopper-medium-replay-v0 --out benchmarks/results/shift
@@ -57,6 +57,11 @@ def real_off_data(check: shift.ShiftCheck, policy, env_id: str, episodes: int, s
     return {"off_data": float(share), "off_data_by_step": by_step, "live_by_step": counts}
 
 
+def running(counts: list[int], episodes: int) -> float:
+    """The share of the episodes still running at the last step of the horizon."""
+    return counts[-1] / episodes if counts else float("nan")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--datasets", default="hopper-medium-replay-v0")
@@ -85,20 +90,23 @@ def main() -> None:
                          "normalized": None if score is None else float(score[0])})
             print(f"{name} {algo:6s} model off-data {100 * model['off_data']:5.1f}% (control "
                   f"{100 * model['off_data_control']:.1f}%, flagged {model['flagged']})  real "
-                  f"{100 * real['off_data']:5.1f}%  return {rows[-1]['return']:.1f}", flush=True)
+                  f"{100 * real['off_data']:5.1f}%  running at H: model {100 * running(model['running_by_step'], model['starts']):.0f}% "
+                  f"real {100 * running(real['live_by_step'], args.episodes):.0f}%  return {rows[-1]['return']:.1f}", flush=True)
         results["datasets"][name] = {"horizon": check.horizon, "threshold": check.threshold,
                                      "starts": int(len(check.starts)), "model_loss": check.model.loss,
                                      "rows": rows, "seconds": time.perf_counter() - t0}
     atomic_write(f"{args.out}.json", json.dumps(results, indent=1).encode())
     lines = [f"One training seed per algorithm, {args.steps} updates, 256×256; {machine()}.", "",
              "| dataset | algo | predicted off-data (model) | control (model) | flagged | real off-data | "
-             "return (normalized) |", "|---|---|---|---|---|---|---|"]
+             "running at H (model / real) | return (normalized) |", "|---|---|---|---|---|---|---|---|"]
     for name, d in results["datasets"].items():
         for r in d["rows"]:
             m = r["model"]
             norm = "" if r["normalized"] is None else f" ({r['normalized']:.0f})"
             lines.append(f"| `{name}` | {r['algo']} | {100 * m['off_data']:.1f}% | {100 * m['off_data_control']:.1f}% "
                          f"| {'yes' if m['flagged'] else 'no'} | {100 * r['real']['off_data']:.1f}% | "
+                         f"{100 * running(m['running_by_step'], m['starts']):.0f}% / "
+                         f"{100 * running(r['real']['live_by_step'], results['episodes']):.0f}% | "
                          f"{r['return']:.1f}{norm} |")
     atomic_write(f"{args.out}.md", ("\n".join(lines) + "\n").encode())
     print("\n".join(lines))
