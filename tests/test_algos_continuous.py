@@ -4,6 +4,7 @@ statistics, and (slow) learning on a small Pendulum-v1 set."""
 
 import dataclasses
 import json
+import re
 
 import jax
 import jax.numpy as jnp
@@ -413,7 +414,7 @@ def test_every_default_config_survives_the_run_folders_json(kind):
         assert algo.make_config(saved) == cfg, name
     sac = algos.get("sac", "continuous")
     assert sac.make_config({"target_entropy": "-2.5"}).target_entropy == -2.5
-    with pytest.raises(ConfigError, match="sac option target_entropy must be float | None, got 'high'"):
+    with pytest.raises(ConfigError, match=re.escape("sac option target_entropy must be float | None, got 'high'")):
         sac.make_config({"target_entropy": "high"})
 
 

@@ -26,6 +26,8 @@ def files(tmp_path_factory):
     for algo in ("bc", "sac", "td3bc"):
         train(data, algo, {"hidden": (16, 16)}, steps=200, batch_size=64, chunk_size=100, out=root / algo,
               progress=False)
+    train(data, "bc", {"hidden": (16, 16), "policy": "gaussian"}, steps=1000, batch_size=64, chunk_size=500,
+          out=root / "gbc", progress=False)
     return root
 
 
@@ -90,6 +92,20 @@ def test_stochastic_evaluates_the_sac_actors_own_tanh_gaussian(files, capsys):
           "--json", "-"])
     mode = json.loads(capsys.readouterr().out)["policies"][0]["estimates"]["fqe"]
     assert mode["details"]["policy"] == "the deterministic policy itself"
+
+
+def test_recommending_a_stochastic_actor_says_how_to_deploy_it(files, capsys):
+    # a margin far below the behaviour lets the candidate pass, so that the reason is the deploy one
+    main(["recommend", str(files / "gbc"), "--dataset", str(files / "pendulum.parquet"), *FAST, "--stochastic",
+          "--method", "dr", "--margin", "-100000", "--json", "-"])
+    rec = json.loads(capsys.readouterr().out)
+    assert rec["deploy"] and rec["choice"] == "gbc/seed0", rec["candidates"]
+    assert "the value of gbc/seed0's stochastic actor: tether's act and export give its mode" in rec["reason"]
+    # on 3 episodes, per-decision IS's weights are worth about one: the gate refuses to read its interval
+    main(["recommend", str(files / "gbc"), "--dataset", str(files / "pendulum.parquet"), *FAST, "--stochastic",
+          "--method", "pdis", "--margin", "-100000", "--json", "-"])
+    rec = json.loads(capsys.readouterr().out)
+    assert not rec["deploy"] and "of the 3 episodes, fewer than 10" in rec["candidates"][0]["why"]
 
 
 @pytest.mark.parametrize("run, extra, words", [

@@ -109,18 +109,32 @@ def tanh_truth() -> float:
     return float(np.einsum("i,j,ij->", ws / 2, wz / np.sqrt(2 * np.pi), r))
 
 
+def test_a_deterministic_sample_is_squashed_as_the_policy_says():
+    loc = np.array([[2.0, -0.5]])
+    zero = np.zeros_like(loc)
+    rng = np.random.default_rng(0)
+    np.testing.assert_allclose(c.sample_unit(loc, zero, 5, rng, "tanh")[:, 0], np.tanh(loc))
+    np.testing.assert_allclose(c.sample_unit(loc, zero, 5, rng, "clip")[:, 0], [[1.0, -0.5]])
+
+
 def test_is_wis_and_fqe_evaluate_a_tanh_squashed_policy_on_the_bandit():
     truth = tanh_truth()
-    values = []
+    # the clip reading of the same Gaussian (a = 3 u clipped, in action units N(0.9 s + 0.21, 0.45²)) is
+    # another policy, with another value: 0.750 against the tanh one's 0.771
+    clip_reading = GaussianPolicy(lambda o: 0.9 * o + 0.21, 0.45, SPACE, "clip reading")
+    values, clipped = [], []
     for k in range(30):
         d = bandit(1000, 3000 + k)
-        inp = prepare(TANH_TARGET, d, behavior=logged(d))
-        values.append(importance.from_inputs("is", inp, bootstrap=0).value)
-    values = np.array(values)
+        b = logged(d)
+        values.append(importance.from_inputs("is", prepare(TANH_TARGET, d, behavior=b), bootstrap=0).value)
+        clipped.append(importance.from_inputs("is", prepare(clip_reading, d, behavior=b), bootstrap=0).value)
+    values, clipped = np.array(values), np.array(clipped)
     se = values.std(ddof=1) / np.sqrt(len(values))
     assert abs(values.mean() - truth) < 3 * se and se < 0.01, (values.mean(), truth, se)
-    # the clip reading of the same Gaussian is another policy, with another value
-    assert abs(truth - bandit_value(0.9, 0.21, 0.45)) > 0.015  # 0.771 against 0.750
+    clip_truth = bandit_value(0.9, 0.21, 0.45)
+    diff = values - clipped  # paired: the same data
+    assert abs(clipped.mean() - clip_truth) < 3 * clipped.std(ddof=1) / np.sqrt(30)
+    assert diff.mean() > 3 * diff.std(ddof=1) / np.sqrt(30), (values.mean(), clipped.mean())
     d = bandit(5000, 77)
     inp = prepare(TANH_TARGET, d, behavior=logged(d))
     assert importance.from_inputs("wis", inp).value == pytest.approx(truth, abs=0.02)

@@ -150,3 +150,21 @@ def test_the_model_ends_the_episodes_the_system_would_end():
     np.testing.assert_allclose(report["running_by_step"], true_running, atol=0.1 * report["starts"])
     # the holding policy keeps |s| small: (almost) nothing ends
     assert check.report(hold, control)["running_by_step"][-1] > 0.9 * report["starts"]
+
+
+def test_the_check_refuses_what_it_cannot_measure_and_takes_gamma_one():
+    rng = np.random.default_rng(0)
+    n = 2000
+    s = np.arange(n) % 5  # five tabular states, one-hot, visited in turn
+    obs, nxt = np.eye(5, dtype=np.float32)[s], np.eye(5, dtype=np.float32)[(s + 1) % 5]
+
+    def data(k: int, origin: str) -> Dataset:
+        return Dataset.from_transitions(obs[:k], rng.uniform(-1, 1, (k, 1)).astype(np.float32), np.zeros(k),
+                                        nxt[:k], np.zeros(k, bool), np.arange(k) % 50 == 49, SPACE, origin=origin)
+
+    with pytest.raises(shift.OPEError, match="repeat logged ones exactly .* tab.parquet|tab.parquet.*repeat"):
+        shift.prepare_check(data(n, "tab.parquet"), GAMMA, steps=10)
+    with pytest.raises(shift.OPEError, match="at least 100 logged steps.*small.parquet has 50"):
+        shift.prepare_check(data(50, "small.parquet"), GAMMA, steps=10)
+    # γ = 1 has no effective horizon: the rollouts run to MAX_HORIZON or the longest episode
+    assert shift.prepare_check(line_data(False), 1.0, steps=10).horizon == LENGTH

@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from tether.data.dataset import Dataset
-from tether.ope.core import OPEError, run_policies
+from tether.ope.core import OPEError, StochasticRunPolicy, run_policies
 from tether.ope.evaluate import Evaluation, evaluate, observed, rows, shift_lines
 from tether.ope.gate import Recommendation, decide
 from tether.ope.selection import compare, rollout_values
@@ -62,6 +62,10 @@ def run_recommend(run_dirs, dataset: Dataset, *, method="wdr", bound="bootstrap"
         raise OPEError("the hcope bound is trajectory-wise IS's: use it with --method is")
     ev = evaluate(policies, dataset, [method], names=names, **options)
     rec = decide(ev, method=method, bound=bound, margin=margin, kinds=kinds)
+    chosen = next((p for p, n in zip(policies, names, strict=True) if n == rec.choice), None)
+    if isinstance(chosen, StochasticRunPolicy):
+        rec.reason += (f" This is the value of {rec.choice}'s stochastic actor: tether's act and export give its "
+                       "mode, a different policy, so deploy by sampling from the actor.")
     if env_id:
         rec.selection = with_truth(ev, policies, env_id, episodes, env_seed)
     return rec

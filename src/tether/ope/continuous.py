@@ -215,7 +215,7 @@ def sample_unit(mean_u: np.ndarray, std_u: np.ndarray, k: int, rng: np.random.Ge
     """[N, k, d] samples in unit actions of N(mean, std²) clipped or tanh-squashed into [−1, 1]
     (k = 1 and no noise where std is 0: a deterministic action, already in the bounds)."""
     if not np.any(std_u > 0):
-        return np.clip(mean_u, -1.0, 1.0)[:, None, :]
+        return (np.tanh(mean_u) if squash == "tanh" else np.clip(mean_u, -1.0, 1.0))[:, None, :]
     eps = rng.standard_normal((mean_u.shape[0], k, mean_u.shape[1]))
     u = mean_u[:, None] + std_u[:, None] * eps
     return np.tanh(u) if squash == "tanh" else np.clip(u, -1.0, 1.0)

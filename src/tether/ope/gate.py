@@ -2,8 +2,9 @@
 
 A candidate passes when its estimate is supported by the data (the policy stays on actions the
 behaviour took, and, where the state-shift check ran, a model-based estimate's policy is not
-flagged for leading the system off the data) and the lower end of its interval exceeds the behaviour's observed discounted
-return by more than `margin`; of those, the one with the largest excess is recommended.
+flagged for leading the system off the data; an importance-sampling estimate's weights are worth
+at least MIN_ESS episodes) and the lower end of its interval exceeds the behaviour's observed
+discounted return by more than `margin`; of those, the one with the largest excess is recommended.
 Otherwise the recommendation is to keep the behaviour policy, and the reason says why, with the
 numbers.
 """
@@ -13,10 +14,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from tether.data.dataset import Dataset
+from tether.ope import importance
 from tether.ope.core import DEFAULT_CONFIDENCE, OPEError, Policy
 from tether.ope.evaluate import DESCRIPTIONS, METHODS, NEEDS_Q, Evaluation, evaluate
 
 BOUNDS = ("bootstrap", "hcope")
+MIN_ESS = 10  # effective episodes below which an IS-family interval is not evidence
 
 
 @dataclass
@@ -69,6 +72,11 @@ def decide(ev: Evaluation, *, method: str = "wdr", bound: str = "bootstrap", mar
             if p.overlap["unsupported_mass"] > MAX_UNSUPPORTED:
                 problem = (f"the policy puts {100 * p.overlap['unsupported_mass']:.1f}% of its choices "
                            "on actions the behaviour (nearly) never took")
+        if problem is None and e.supported and method in importance.VALUES:
+            ess = importance.gate_ess(method, e.details)  # a bootstrap over a few effective episodes says little
+            if ess is not None and ess < MIN_ESS:
+                problem = (f"its importance weights are worth {ess:.3g} of the {e.details['episodes']} episodes, "
+                           f"fewer than {MIN_ESS}: the interval cannot be trusted")
         if problem is None and p.state_shift.get("flagged") and method in NEEDS_Q:
             r = p.state_shift  # a model of Q is priced where the data has been; this policy leaves it
             problem = (f"{100 * r['off_data']:.0f}% of the states it reaches in a dynamics model of the data "

@@ -26,6 +26,20 @@ from tether.ope.inputs import Inputs, prepare
 LOW_ESS = 0.05  # an effective sample size below this share of the episodes: warn
 
 
+def horizon_step(inp: Inputs) -> int:
+    """The steps that carry most of a discounted return: 1/(1 − γ), at most the longest episode."""
+    d = inp.episodes.discount
+    t = d.shape[0]
+    gamma = float(d[1]) if t > 1 else 0.0
+    return t if gamma >= 1.0 else int(min(t, max(1, np.ceil(1.0 / (1.0 - gamma)))))
+
+
+def gate_ess(method: str, details: dict) -> float | None:
+    """The effective sample size an IS-family estimate rests on: the whole trajectories' weights
+    for is and wis; for the per-decision ones, the cumulative weights at the effective horizon."""
+    return details.get("ess" if method in ("is", "wis") else "ess_horizon")
+
+
 def _safe_div(num: np.ndarray, den: np.ndarray) -> np.ndarray:
     return np.divide(num, den, out=np.zeros_like(num), where=den > 0)
 
@@ -73,6 +87,7 @@ def from_inputs(method: str, inp: Inputs, *, bootstrap: int = DEFAULT_BOOTSTRAP,
         "behavior": inp.behavior.source,
         "ess": effective_sample_size(w),
         "ess_first_step": effective_sample_size(first),
+        "ess_horizon": effective_sample_size(inp.weights[:, horizon_step(inp) - 1]),
         "episodes": e,
         "nonzero_weight_episodes": int((w > 0).sum()),
         "max_weight": float(w.max()) if np.isfinite(w).all() else None,
@@ -85,7 +100,7 @@ def from_inputs(method: str, inp: Inputs, *, bootstrap: int = DEFAULT_BOOTSTRAP,
         details["policy"] = inp.policy_words
     warnings = inp.warnings()
     if inp.overflow():
-        details.update(ess=None, ess_first_step=None, max_weight=None)
+        details.update(ess=None, ess_first_step=None, ess_horizon=None, max_weight=None)
         return Estimate(method, None, None, None, details, warnings=warnings, unsupported=inp.overflow())
     if method in ("is", "wis") and not (w > 0).any():
         return Estimate(method, None, None, None, details, warnings=warnings, unsupported=(

@@ -36,6 +36,7 @@ import optax
 from tether.algos.core import Algorithm, Batch, Metrics, Spec
 from tether.algos.nets import MLP
 from tether.data.dataset import Dataset
+from tether.ope.core import OPEError
 
 STEPS = 20_000  # the model's updates: at 3 000 the line test's episodes ended 2 to 3 steps late
 STARTS = 256  # logged initial states the rollouts begin from, at most
@@ -44,6 +45,8 @@ REFERENCE = 20_000  # logged observations the nearest-neighbour distances are me
 HELD_OUT = 2_000  # other logged observations that set the threshold
 QUANTILE = 0.99
 FLAG_SHARE = 0.05  # below this share of off-data states nothing is flagged
+TIE = 1e-6  # a held-out quantile distance at or below this: the observations repeat (float32 noise)
+MIN_STEPS = 100  # below this the check refuses: too few steps to fit a model and hold out
 FLAG_RATIO = 2.0  # ... nor when the policy's share is under this multiple of the control's
 
 
@@ -187,7 +190,9 @@ class Neighbours:
     def _nearest(self, x):
         d2 = jnp.sum(x**2, -1)[:, None] - 2.0 * x @ self.points.T + self.sq[None, :]
         i = jnp.argmin(d2, -1)
-        return jnp.sqrt(jnp.maximum(jnp.take_along_axis(d2, i[:, None], -1)[:, 0], 0.0)), i
+        # the distance itself from the difference: the expanded form cancels in float32, and a
+        # repeated observation would read as ~1e-3 away rather than 0
+        return jnp.linalg.norm(x - self.points[i], axis=-1), i
 
     def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         out_d, out_i = [], []
@@ -262,20 +267,32 @@ def off_data(dist: np.ndarray, threshold: float) -> tuple[float, list[float], li
 
 def prepare_check(dataset: Dataset, gamma: float, *, seed: int = 0, steps: int = STEPS,
                   hidden=(64, 64)) -> ShiftCheck:
-    rng = np.random.default_rng(seed + 104_729)
+    from tether.ope import continuous as c
+
     n = dataset.num_steps
+    if n < MIN_STEPS:
+        raise OPEError(f"the state-shift check needs at least {MIN_STEPS} logged steps to fit a dynamics model "
+                       f"and hold some out; {dataset.origin} has {n}")
+    # 1/(1 − γ) is the effective horizon; γ = 1 has none, and the rollouts stop at MAX_HORIZON
+    effective = MAX_HORIZON if gamma >= 1.0 else np.ceil(1.0 / (1.0 - gamma))
+    horizon = int(min(MAX_HORIZON, effective, dataset.episode_lengths.max()))
+    rng = np.random.default_rng(seed + 104_729)
     rows = rng.permutation(n)
     held = rows[:min(HELD_OUT, n // 10)]
     ref = np.sort(rows[len(held):len(held) + REFERENCE])
+    normalize = c.normalizer(dataset)  # as the model's
+    neighbours = Neighbours(normalize(dataset.observations[ref]))
+    threshold = float(np.quantile(neighbours(normalize(dataset.observations[held]))[0], QUANTILE))
+    if threshold <= TIE:
+        raise OPEError(f"the state-shift check cannot measure distance to the data of {dataset.origin}: "
+                       f"{100 * QUANTILE:g}% of held-out logged observations repeat logged ones exactly "
+                       "(tabular states?), so any model error reads as off the data; drop --state-shift "
+                       "(the overlap check covers tabular states)")
     model = fit_dynamics(dataset, steps, seed, hidden)
-    points = model.normalize(dataset.observations[ref])
-    neighbours = Neighbours(points)
-    threshold = float(np.quantile(neighbours(model.normalize(dataset.observations[held]))[0], QUANTILE))
     starts = dataset.episode_starts
     if len(starts) > STARTS:
         starts = np.sort(rng.choice(starts, STARTS, replace=False))
-    horizon = int(min(MAX_HORIZON, np.ceil(1.0 / (1.0 - gamma)), dataset.episode_lengths.max()))
-    return ShiftCheck(dataset, model, neighbours, ref, max(threshold, 1e-6), starts, horizon, seed)
+    return ShiftCheck(dataset, model, neighbours, ref, threshold, starts, horizon, seed)
 
 
 def warning(report: dict) -> str | None:
