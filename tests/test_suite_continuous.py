@@ -46,9 +46,17 @@ def test_small_regeneration_is_bit_identical(name):
 @pytest.mark.parametrize("name", PENDULUM)
 def test_pendulum_sets_match_the_registry(name, data_dir, caplog):
     ds = tether.load(name)
-    assert "differs" not in caplog.text  # the registry's digests, not this platform's own
     e = suite.get(name)
     assert (ds.num_steps, ds.num_episodes) == (e.steps, e.episodes)
+    if e.level in ("medium", "expert", "medium-expert") and not suite.on_actor_reference_platform():
+        # the actor's float32 exp/tanh round otherwise without AVX-512: this platform's own
+        # generation, said once, tagged, and taken from the cache as such
+        assert "differs from the registry's digest" in caplog.text
+        assert ds.metadata["generated_here"]["platform"] == suite.platform_tag()
+        assert ds.episode_returns.mean() == pytest.approx(e.return_mean, rel=0.02)
+        assert suite.is_cached(name) and fingerprint(tether.load(name)) == fingerprint(ds)
+        return
+    assert "differs" not in caplog.text  # the registry's digests, not this platform's own
     assert fingerprint(ds) == e.digest
     assert ds.episode_returns.mean() == pytest.approx(e.return_mean, abs=1e-6)
     assert suite.is_cached(name) and fingerprint(tether.load(name)) == e.digest  # from the cache

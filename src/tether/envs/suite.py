@@ -415,19 +415,33 @@ def _warn_not_reference(name: str) -> None:
     if name not in _warned:
         _warned.add(name)
         log.warning("tether: %s as generated on this platform differs from the registry's "
-                    "digest (floating-point rounding of the simulator differs from the reference "
-                    "platform's, x86-64 Linux with FMA); using this platform's generation", name)
+                    "digest (floating-point rounding of the simulator or the behaviour policy differs "
+                    "from the reference platform's, x86-64 Linux with FMA and AVX-512); using this "
+                    "platform's generation", name)
+
+
+def _cpu_features() -> dict:
+    features = getattr(getattr(np, "_core", None), "_multiarray_umath", None)
+    return getattr(features, "__cpu_features__", {})
 
 
 def on_reference_platform() -> bool:
     """Whether this machine computes like the one that recorded the registry's digests."""
     import platform
 
-    features = getattr(getattr(np, "_core", None), "_multiarray_umath", None)
-    features = getattr(features, "__cpu_features__", {})
+    features = _cpu_features()
     return (sys.platform == "linux" and platform.machine() in ("x86_64", "AMD64")
             and platform.libc_ver()[0] == "glibc" and bool(features.get("FMA3"))
             and bool(features.get("AVX2")))
+
+
+def on_actor_reference_platform() -> bool:
+    """Whether the continuous sets a SAC actor samples (medium, expert, medium-expert) come out as
+    recorded: the NumPy actor's float32 kernels (its matmuls in OpenBLAS, exp and tanh in NumPy)
+    take AVX-512 paths where the CPU has it, and the registry's digests were recorded on such a
+    CPU. Without AVX-512 (an AMD EPYC with AVX2 and FMA; OpenBLAS's Haswell and Zen kernels gave
+    the same other digest) the last bits differ and those sets are this platform's own."""
+    return on_reference_platform() and bool(_cpu_features().get("AVX512_SKX"))
 
 
 def platform_tag() -> str:
@@ -436,7 +450,7 @@ def platform_tag() -> str:
 
     import gymnasium
 
-    fma = "fma" if on_reference_platform() else "other"
+    fma = ("fma" if on_reference_platform() else "other") + ("-avx512" if on_actor_reference_platform() else "")
     return (f"{sys.platform} {platform.machine()} {'-'.join(platform.libc_ver())} {fma} "
             f"numpy {np.__version__} gymnasium {gymnasium.__version__}")
 
