@@ -72,8 +72,9 @@ def decide(ev: Evaluation, *, method: str = "wdr", bound: str = "bootstrap", mar
             if p.overlap["unsupported_mass"] > MAX_UNSUPPORTED:
                 problem = (f"the policy puts {100 * p.overlap['unsupported_mass']:.1f}% of its choices "
                            "on actions the behaviour (nearly) never took")
-        if problem is None and e.supported and method in importance.VALUES:
-            ess = importance.gate_ess(method, e.details)  # a bootstrap over a few effective episodes says little
+        if problem is None and e.supported and method in importance.VALUES and bound == "bootstrap":
+            # a bootstrap over a few effective episodes says little (HCOPE's bound holds at any size)
+            ess = importance.gate_ess(method, e.details)
             if ess is not None and ess < MIN_ESS:
                 problem = (f"its importance weights are worth {ess:.3g} of the {e.details['episodes']} episodes, "
                            f"fewer than {MIN_ESS}: the interval cannot be trusted")
