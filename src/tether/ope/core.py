@@ -365,6 +365,14 @@ def percentile_interval(samples: np.ndarray, confidence: float) -> tuple[float |
     return float(np.quantile(s, alpha / 2)), float(np.quantile(s, 1 - alpha / 2))
 
 
+def effective_horizon(gamma: float, longest: int) -> int:
+    """The steps that carry most of a discounted return, 1/(1 − γ), at most the longest episode
+    (all of it for γ = 1)."""
+    if gamma >= 1.0:
+        return int(longest)
+    return int(min(longest, max(1, np.ceil(1.0 / (1.0 - gamma)))))
+
+
 def effective_sample_size(weights: np.ndarray) -> float | None:
     """(Σ w)² / Σ w² (Kong 1992): how many on-policy episodes the weights are worth."""
     w = np.asarray(weights, np.float64)

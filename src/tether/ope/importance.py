@@ -17,6 +17,7 @@ from tether.ope.core import (
     DEFAULT_CONFIDENCE,
     Estimate,
     Policy,
+    effective_horizon,
     effective_sample_size,
     percentile_interval,
     resample_counts,
@@ -27,11 +28,9 @@ LOW_ESS = 0.05  # an effective sample size below this share of the episodes: war
 
 
 def horizon_step(inp: Inputs) -> int:
-    """The steps that carry most of a discounted return: 1/(1 − γ), at most the longest episode."""
+    """The effective horizon of the episodes' discount (γ^t per step)."""
     d = inp.episodes.discount
-    t = d.shape[0]
-    gamma = float(d[1]) if t > 1 else 0.0
-    return t if gamma >= 1.0 else int(min(t, max(1, np.ceil(1.0 / (1.0 - gamma)))))
+    return effective_horizon(float(d[1]) if d.shape[0] > 1 else 0.0, d.shape[0])
 
 
 def gate_ess(method: str, details: dict) -> float | None:

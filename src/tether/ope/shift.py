@@ -36,7 +36,7 @@ import optax
 from tether.algos.core import Algorithm, Batch, Metrics, Spec
 from tether.algos.nets import MLP
 from tether.data.dataset import Dataset
-from tether.ope.core import OPEError
+from tether.ope.core import OPEError, effective_horizon
 
 STEPS = 20_000  # the model's updates: at 3 000 the line test's episodes ended 2 to 3 steps late
 STARTS = 256  # logged initial states the rollouts begin from, at most
@@ -273,9 +273,7 @@ def prepare_check(dataset: Dataset, gamma: float, *, seed: int = 0, steps: int =
     if n < MIN_STEPS:
         raise OPEError(f"the state-shift check needs at least {MIN_STEPS} logged steps to fit a dynamics model "
                        f"and hold some out; {dataset.origin} has {n}")
-    # 1/(1 − γ) is the effective horizon; γ = 1 has none, and the rollouts stop at MAX_HORIZON
-    effective = MAX_HORIZON if gamma >= 1.0 else np.ceil(1.0 / (1.0 - gamma))
-    horizon = int(min(MAX_HORIZON, effective, dataset.episode_lengths.max()))
+    horizon = min(MAX_HORIZON, effective_horizon(gamma, int(dataset.episode_lengths.max())))
     rng = np.random.default_rng(seed + 104_729)
     rows = rng.permutation(n)
     held = rows[:min(HELD_OUT, n // 10)]
