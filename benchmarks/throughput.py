@@ -11,7 +11,10 @@ the least any update that trains one such network can cost.
 Each update's floating-point work is XLA's own count for the compiled update (where the update
 branches, the costlier branch), so steps/s is also a rate in GFLOP/s. It is set against the
 matmul rate measured in the same run: a chain of 256×256×256 f32 matmuls, the networks' largest op.
-An algorithm near 100 % of it is bound by this machine's matmul speed, not by its code.
+An algorithm near 100 % of it is bound by this machine's matmul speed, not by its code. The
+ceiling above both is NumPy's BLAS on a large f32 matmul (2048³, every core): the most f32 work per
+second this machine does in any library, so no update of these sizes can run faster than its FLOP
+count divided by that rate.
 """
 
 from __future__ import annotations
@@ -106,6 +109,19 @@ def matmul_rate(n: int = 256, length: int = 500, repeats: int = 5) -> float:
     return 2 * n**3 * length / min(times) / 1e9
 
 
+def blas_rate(n: int = 2048, repeats: int = 5) -> float:
+    """GFLOP/s of NumPy's BLAS on one n×n by n×n f32 matmul (best of `repeats`, after one warm-up)."""
+    rng = np.random.default_rng(0)
+    a, b = rng.standard_normal((n, n), dtype=np.float32), rng.standard_normal((n, n), dtype=np.float32)
+    a @ b
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        a @ b
+        times.append(time.perf_counter() - t0)
+    return 2 * n**3 / min(times) / 1e9
+
+
 def diagnostics_cost(algo, cfg, spec: Spec, ds: Dataset, states, steps_per_s: float) -> dict:
     """What the engine's monitors add: one probe check per chunk of ENGINE_CHUNK updates (the
     default --chunk-size), as a share of that chunk's training time; the probe is built once."""
@@ -174,19 +190,21 @@ def timed(run, carry, data: DeviceData, chunk: int, repeats: int) -> dict:
 def run_set(ds: Dataset, names: list[str], args) -> dict:
     """The reference and each algorithm on one dataset, in this order, printed as they finish."""
     ref = reference(ds, args.batch_size, args.chunk)
-    matmul = matmul_rate()
+    matmul, blas = matmul_rate(), blas_rate()
     print(f"{'reference':10s} {ref['steps_per_s']:6.0f} steps/s  (one Adam step of the same MLP); "
-          f"256×256×256 f32 matmul {matmul:.0f} GFLOP/s")
-    results = {"reference": ref, "matmul_gflop_per_s": matmul}
+          f"256×256×256 f32 matmul {matmul:.0f} GFLOP/s; NumPy BLAS 2048³ f32 {blas:.0f} GFLOP/s")
+    results = {"reference": ref, "matmul_gflop_per_s": matmul, "blas_gflop_per_s": blas}
     for name in names:
         r = results[name] = measure(name, ds, args.batch_size, args.chunk)
         r["ratio_to_reference"] = r["steps_per_s"] / ref["steps_per_s"]
         r["share_of_matmul_rate"] = r["gflop_per_s"] / matmul
+        r["blas_bound_steps_per_s"] = blas * 1e3 / r["update_mflop"]  # FLOP count at the BLAS rate
         d = r["diagnostics"]
         print(f"{name:10s} {r['steps_per_s']:6.0f} steps/s  ({r['ratio_to_reference']:.2f}× reference; "
               f"min {r['min']:.0f}, max {r['max']:.0f}, compile {r['compile_s']:.1f} s); "
               f"{r['update_mflop']:.0f} MFLOP per update = {r['gflop_per_s']:.0f} GFLOP/s "
-              f"({100 * r['share_of_matmul_rate']:.0f} % of the matmul rate); diagnostics "
+              f"({100 * r['share_of_matmul_rate']:.0f} % of the matmul rate; at the BLAS rate "
+              f"{r['blas_bound_steps_per_s']:.0f} steps/s); diagnostics "
               f"{d['check_ms']:.1f} ms per {ENGINE_CHUNK}-update chunk = {100 * d['overhead']:.2f}% "
               f"(probe built once in {d['probe_build_s']:.1f} s)", flush=True)
     return results
