@@ -11,10 +11,10 @@ the least any update that trains one such network can cost.
 Each update's floating-point work is XLA's own count for the compiled update (where the update
 branches, the costlier branch), so steps/s is also a rate in GFLOP/s. It is set against the
 matmul rate measured in the same run: a chain of 256×256×256 f32 matmuls, the networks' largest op.
-An algorithm near 100 % of it is bound by this machine's matmul speed, not by its code. The
-ceiling above both is NumPy's BLAS on a large f32 matmul (2048³, every core): the most f32 work per
-second this machine does in any library, so no update of these sizes can run faster than its FLOP
-count divided by that rate.
+An algorithm near 100 % of it is bound by this machine's matmul speed, not by its code. Above
+both is NumPy's BLAS on a large f32 matmul (2048³, every core), a practical ceiling: a tuned
+library on the shape it runs best, so an update of small matmuls running near its FLOP count at
+that rate has little left to gain. The hard ceiling is the CPU's FMA peak (benchmarks/fma_peak.c).
 """
 
 from __future__ import annotations
