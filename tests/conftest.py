@@ -1,9 +1,14 @@
 """Shared fixtures for the test suite."""
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from tether.data import Box, Dataset, Discrete
+
+sys.path.insert(0, str(Path(__file__).parent))  # tests/helpers.py, for every test folder
 
 
 @pytest.fixture(autouse=True, scope="session")

@@ -1,21 +1,49 @@
 """The benchmark scripts' own input handling and merging (no training): bad options fail in one
 line with exit code 2, and peers.py --merge turns runs of several seeds into one score table."""
 
+import contextlib
+import importlib.util
+import io
 import json
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+
+from helpers import Result
 
 ROOT = Path(__file__).resolve().parent.parent
 SCORES = ROOT / "benchmarks" / "scores.py"
 PEERS = ROOT / "benchmarks" / "peers.py"
 
 
-def run(script: Path, *args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(script), *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=300)
+def run(script: Path, *args: str) -> Result:
+    """`python SCRIPT ARGS...`, in-process: the script's main() with that argv, stdout, stderr and
+    exit code."""
+    module = load_script(script)
+    out, err = io.StringIO(), io.StringIO()
+    code, argv, path = 0, sys.argv, list(sys.path)
+    sys.argv = [str(script), *args]
+    sys.path.insert(0, str(script.parent))  # as `python SCRIPT` puts the script's folder first
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            module.main()
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    finally:
+        sys.argv, sys.path[:] = argv, path
+    return Result([str(script), *args], code, out.getvalue(), err.getvalue())
+
+
+def load_script(script: Path):
+    """A benchmark script as a module (benchmarks/ is not a package), loaded once."""
+    name = f"benchmarks_{script.stem}"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, script)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+    return sys.modules[name]
 
 
 @pytest.mark.parametrize("item, says", [
@@ -77,11 +105,7 @@ def test_throughput_counts_an_update_as_its_matmuls():
     """throughput.py's FLOP count of one update is the networks' real work: for discrete BC (MLP
     8 → 256 → 256 → 4, batch 256) the forward and backward matmuls, 2·B·(2·8·256 + 3·256·256 +
     3·256·4) (the first layer needs no input gradient), plus a little elementwise work."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("throughput", ROOT / "benchmarks" / "throughput.py")
-    throughput = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(throughput)
+    throughput = load_script(ROOT / "benchmarks" / "throughput.py")
     from tether import algos
     from tether.algos.core import Spec
     from tether.train import DeviceData

@@ -1,28 +1,14 @@
-"""The `tether` command as a person uses it: real processes, real files, one-line errors."""
+"""The `tether` command as a person uses it: its entry point in-process, real files, one-line errors.
+(tests/test_end_to_end.py runs it as a real process.)"""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
+from helpers import assert_one_line_error
+from helpers import run_cli as tether
 from tether.envs.collect import rollouts
-
-
-def tether(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "tether", *map(str, args)], capture_output=True,
-                          text=True, cwd=cwd, timeout=300)
-
-
-def assert_one_line_error(proc, *fragments):
-    assert proc.returncode == 2, proc.stderr
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1, proc.stderr
-    assert lines[0].startswith("tether: error: ")
-    assert "Traceback" not in proc.stderr
-    for f in fragments:
-        assert f in lines[0], lines[0]
 
 
 @pytest.fixture(scope="module")

@@ -15,6 +15,7 @@ import onnxruntime
 import pytest
 
 import tether.export_loader
+from helpers import run_cli
 from tether import algos
 from tether.algos import bc
 from tether.algos.core import Algorithm, Spec
@@ -209,9 +210,7 @@ def test_the_loader_needs_only_numpy(runs, tmp_path):
 
 def test_export_command(runs, tmp_path):
     out = tmp_path / "policy.onnx"
-    proc = subprocess.run([sys.executable, "-m", "tether", "export", str(runs["bcq"].path), "--seed", "1",
-                           "--format", "onnx", "--out", str(out)], capture_output=True, text=True,
-                          timeout=300)
+    proc = run_cli("export", runs["bcq"].path, "--seed", "1", "--format", "onnx", "--out", out)
     assert proc.returncode == 0, proc.stderr
     assert "wrote" in proc.stdout and "bcq seed 1" in proc.stdout
     obs = observations()

@@ -3,12 +3,11 @@ page checked in a real headless Chromium."""
 
 import json
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
+from helpers import assert_one_line_error, run_cli
 from tether.envs.collect import rollouts
 from tether.errors import ConfigError
 from tether.report.runs import Verdict, compare, read_run_folder, report, verdict
@@ -87,10 +86,7 @@ def test_incomplete_run_reports_what_it_has(runs, tmp_path):
 def test_not_a_run_folder_is_one_line_exit_2(tmp_path):
     with pytest.raises(ConfigError, match="is not a run folder"):
         read_run_folder(tmp_path)
-    proc = subprocess.run([sys.executable, "-m", "tether", "report", str(tmp_path), "--out",
-                           str(tmp_path / "x.html")], capture_output=True, text=True)
-    assert proc.returncode == 2 and proc.stderr.count("\n") == 1
-    assert proc.stderr.startswith("tether: error:") and "not a run folder" in proc.stderr
+    assert_one_line_error(run_cli("report", tmp_path, "--out", tmp_path / "x.html"), "not a run folder")
     assert not (tmp_path / "x.html").exists()
 
 

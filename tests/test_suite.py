@@ -3,14 +3,13 @@ registry, cached under TETHER_DATA_DIR, loadable by name from the library and th
 
 import json
 import logging
-import subprocess
-import sys
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
 import tether
+from helpers import run_cli as tether_cli
 from tether.data import Dataset, Discrete
 from tether.envs import suite
 from tether.envs.behavior import EpsilonGreedy, acrobot_expert, cartpole_expert
@@ -288,11 +287,6 @@ def test_an_unwritable_cache_says_what_to_set(tmp_path, monkeypatch):
 
 
 # ---------------------------------------------------------------------- the command line
-
-
-def tether_cli(*args):
-    return subprocess.run([sys.executable, "-m", "tether", *map(str, args)], capture_output=True,
-                          text=True, timeout=300)
 
 
 def test_dataset_list_shows_every_name_and_generates_nothing(data_dir):

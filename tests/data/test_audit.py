@@ -1,12 +1,11 @@
 """`tether audit`: coverage numbers that can be checked by hand, and the warnings they raise."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
+from helpers import assert_one_line_error, run_cli
 from tether.data import Dataset, Discrete
 from tether.data.audit import audit, nearest, neighbour_action_shares
 
@@ -73,11 +72,8 @@ def test_cli_audit_table_and_json(tmp_path):
 
     save(_two_regions(), path)
     out = tmp_path / "audit.json"
-    proc = subprocess.run([sys.executable, "-m", "tether", "audit", str(path), "--json", str(out),
-                           "--neighbours", "10"], capture_output=True, text=True)
+    proc = run_cli("audit", path, "--json", out, "--neighbours", "10")
     assert proc.returncode == 0, proc.stderr
     assert "warning: action 2 appears" in proc.stdout.replace("\n", " ")
     assert json.loads(out.read_text())["action_counts"] == [199, 200, 1]
-    bad = subprocess.run([sys.executable, "-m", "tether", "audit", str(tmp_path / "nope.npz")],
-                         capture_output=True, text=True)
-    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "Traceback" not in bad.stderr
+    assert_one_line_error(run_cli("audit", tmp_path / "nope.npz"), "nope.npz")

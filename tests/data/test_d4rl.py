@@ -1,13 +1,12 @@
 """D4RL HDF5 files: episodes cut at terminals and timeouts, the transitions D4RL's own
 qlearning_dataset makes, next_observations, infos/* and the refusals of bad files."""
 
-import subprocess
-import sys
 
 import h5py
 import numpy as np
 import pytest
 
+from helpers import run_cli
 from tether.data import Box, DatasetError, Discrete, load
 from tether.data.formats import save
 
@@ -124,8 +123,7 @@ def test_single_row_timeout_episode_and_discrete_actions(tmp_path):
 def test_convert_and_info_through_the_cli(tmp_path):
     src = write_d4rl(tmp_path / "hopper.hdf5")
     out = tmp_path / "hopper.parquet"
-    proc = subprocess.run([sys.executable, "-m", "tether", "dataset", "convert", src, out],
-                          capture_output=True, text=True, timeout=120)
+    proc = run_cli("dataset", "convert", src, out)
     assert proc.returncode == 0, proc.stderr
     assert np.array_equal(load(out).observations, load(src).observations)
     with pytest.raises(DatasetError, match=r"reads \.hdf5 files \(D4RL HDF5\) but does not write"):

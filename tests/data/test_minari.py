@@ -1,9 +1,6 @@
 """Minari datasets: one recorded by Minari's own DataCollector, read by tether; tether datasets
 written as Minari datasets, read back by tether and by Minari itself."""
 
-import os
-import subprocess
-import sys
 from dataclasses import replace
 
 import gymnasium as gym
@@ -12,6 +9,7 @@ import numpy as np
 import pytest
 from minari import DataCollector
 
+from helpers import assert_one_line_error, run_cli
 from tether.data import Discrete, load
 from tether.data.formats.minari import read_minari, write_minari
 from tether.errors import DatasetError
@@ -76,18 +74,15 @@ def test_datacollector_dataset_read_by_id_and_by_folder(collected, minari_root):
 
 def test_import_minari_cli(collected, minari_root, tmp_path):
     out = tmp_path / "cartpole.parquet"
-    proc = subprocess.run([sys.executable, "-m", "tether", "dataset", "import-minari",
-                           "cartpole/random-v0", "--out", out], capture_output=True, text=True,
-                          timeout=120, env={**os.environ, "MINARI_DATASETS_PATH": str(minari_root)})
+    proc = run_cli("dataset", "import-minari", "cartpole/random-v0", "--out", out,
+                   env={"MINARI_DATASETS_PATH": minari_root})
     assert proc.returncode == 0, proc.stderr
     assert "12 episodes" in proc.stdout
     ds = load(out)
     assert ds.timeouts.tolist() == [bool(t) for s in collected for t in s["trunc"]]
-    proc = subprocess.run([sys.executable, "-m", "tether", "dataset", "import-minari",
-                           "cartpole/nothing-v0", "--out", out], capture_output=True, text=True,
-                          timeout=120, env={**os.environ, "MINARI_DATASETS_PATH": str(minari_root)})
-    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
-    assert "no Minari dataset 'cartpole/nothing-v0' in" in proc.stderr
+    proc = run_cli("dataset", "import-minari", "cartpole/nothing-v0", "--out", out,
+                   env={"MINARI_DATASETS_PATH": minari_root})
+    assert_one_line_error(proc, "no Minari dataset 'cartpole/nothing-v0' in")
 
 
 @pytest.mark.parametrize("which", ["tiny_discrete", "tiny_continuous", "no_probs"])
@@ -115,13 +110,11 @@ def test_write_then_read_is_exact_and_minari_reads_it(which, request, tmp_path, 
 
 def test_export_by_id_then_minari_load_dataset(tiny_discrete, tmp_path, minari_root):
     src = tiny_discrete.save(tmp_path / "tiny.parquet")
-    proc = subprocess.run([sys.executable, "-m", "tether", "dataset", "export-minari", src, "--id",
-                           "tether/tiny-v0"], capture_output=True, text=True, timeout=120,
-                          env={**os.environ, "MINARI_DATASETS_PATH": str(minari_root)})
+    proc = run_cli("dataset", "export-minari", src, "--id", "tether/tiny-v0",
+                   env={"MINARI_DATASETS_PATH": minari_root})
     assert proc.returncode == 0, proc.stderr
     # a relative --out, from another folder
-    proc2 = subprocess.run([sys.executable, "-m", "tether", "dataset", "export-minari", src, "--out",
-                            "rel"], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    proc2 = run_cli("dataset", "export-minari", src, "--out", "rel", cwd=tmp_path)
     assert proc2.returncode == 0, proc2.stderr
     assert read_minari(tmp_path / "rel").num_steps == 7
     md = minari.load_dataset("tether/tiny-v0")

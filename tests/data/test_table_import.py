@@ -1,9 +1,8 @@
 """Event-log tables into Datasets: CSV and Parquet files, rows in any order, encodings, episode
-ends, and every bad input as one line from a real `tether` process with no output file left."""
+ends, and every bad input as one line from the `tether` command (in-process) with no output file
+left."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pyarrow as pa
@@ -11,6 +10,8 @@ import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 import pytest
 
+import helpers
+from helpers import run_cli as tether
 from tether.data import Discrete, load
 from tether.data.formats.table import TableMapping, import_table
 from tether.errors import ConfigError, DatasetError
@@ -49,20 +50,9 @@ def log_csv(tmp_path):
     return write_csv(tmp_path / "logs.csv", log_table())
 
 
-def tether(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "tether", *map(str, args)], capture_output=True,
-                          text=True, cwd=cwd, timeout=120)
-
-
 def assert_one_line_error(proc, *fragments):
-    assert proc.returncode == 2, proc.stderr
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1, proc.stderr
-    assert lines[0].startswith("tether: error: ")
-    assert "Traceback" not in proc.stderr
-    for f in fragments:
-        assert f in lines[0], lines[0]
-    return lines[0]
+    helpers.assert_one_line_error(proc, *fragments)
+    return proc.stderr.strip()
 
 
 # ---------------------------------------------------------------- conversion

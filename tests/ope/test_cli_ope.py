@@ -1,11 +1,10 @@
 """`tether ope` and `tether recommend` on the two-state MDP: tables, JSON, one-line errors."""
 
 import json
-import subprocess
-import sys
 
 import pytest
 
+from helpers import assert_one_line_error, run_cli
 from tether.cli import main
 from tether.envs import two_state as ts
 from tether.envs.collect import rollouts
@@ -61,12 +60,8 @@ def test_recommend_margin_keeps_behaviour(files, capsys):
 
 
 def test_mismatched_run_and_dataset_is_one_line(files):
-    proc = subprocess.run([sys.executable, "-m", "tether", "ope", str(files / "bc"), "--dataset",
-                           str(files / "cartpole.parquet")], capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 2, proc.stderr
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("tether: error: run ")
-    assert "observations of 2 values" in lines[0] and "Traceback" not in proc.stderr
+    proc = run_cli("ope", files / "bc", "--dataset", files / "cartpole.parquet")
+    assert_one_line_error(proc, "tether: error: run ", "observations of 2 values")
 
 
 def test_ope_with_env_reports_truth_and_selection(files, capsys):

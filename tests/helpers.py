@@ -1,0 +1,61 @@
+"""Running the `tether` command in-process, as a person would from a shell: the same entry point
+(`tether.cli.main`), its stdout, its stderr and its exit code, without starting an interpreter."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass
+class Result:
+    """What a shell sees of one command: the fields of subprocess.CompletedProcess it uses."""
+
+    args: list[str]
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+@contextlib.contextmanager
+def _environment(cwd, env):
+    old_cwd, old_env = os.getcwd(), dict(os.environ)
+    try:
+        if cwd is not None:
+            os.chdir(cwd)
+        if env is not None:
+            os.environ.update({k: str(v) for k, v in env.items()})
+        yield
+    finally:
+        os.chdir(old_cwd)
+        os.environ.clear()
+        os.environ.update(old_env)
+
+
+def run_cli(*args, cwd: str | Path | None = None, env: dict | None = None) -> Result:
+    """`tether ARGS...` through tether.cli.main; `env` adds variables for this call only."""
+    from tether.cli import main
+
+    argv = [str(a) for a in args]
+    out, err = io.StringIO(), io.StringIO()
+    code = 0
+    with _environment(cwd, env), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            main(argv)
+        except SystemExit as e:
+            code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    return Result(["tether", *argv], code, out.getvalue(), err.getvalue())
+
+
+def assert_one_line_error(proc, *fragments) -> None:
+    """Exit code 2, one line on stderr that starts `tether: error: ` and names each fragment."""
+    assert proc.returncode == 2, (proc.returncode, proc.stderr)
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("tether: error: "), lines[0]
+    assert "Traceback" not in proc.stderr
+    for f in fragments:
+        assert f in lines[0], lines[0]
