@@ -7,7 +7,7 @@ import pytest
 
 from tether import diagnostics as diag
 from tether.data.audit import value_range
-from tether.envs.suite import load_any
+from tether.data.registry import load_any
 from tether.train import Run, train
 
 

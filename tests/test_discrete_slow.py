@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from tether.envs.suite import load_any
+from tether.data.registry import load_any
 from tether.evaluate import evaluate
 from tether.lesson import CARTPOLE_CONFIG
 from tether.train import train

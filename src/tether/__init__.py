@@ -1,17 +1,25 @@
 """tether: offline reinforcement learning from a fixed dataset, with the evidence to trust it."""
 
-__version__ = "0.1.0"
+from tether._version import __version__
+from tether.data import Box, Dataset, DatasetError, Discrete, registry
+from tether.errors import ConfigError, TetherError
 
-from tether.data import Box, Dataset, DatasetError, Discrete  # noqa: E402
-from tether.errors import ConfigError, TetherError  # noqa: E402
+
+def _suite():
+    # imported when a name is asked about, so that loading a file never imports the suite
+    from tether.envs import suite
+
+    return suite
+
+
+registry.register("tether.envs.suite", names=lambda: _suite().names(),
+                  load=lambda name: _suite().load(name))
 
 
 def load(name_or_path):
-    """A dataset file (.parquet or .npz), validated, or a benchmark dataset by name
+    """A dataset file (.parquet, .npz, D4RL .hdf5), validated, or a benchmark dataset by name
     (`tether dataset list`), generated on first use and cached."""
-    from tether.envs.suite import load_any
-
-    return load_any(name_or_path)
+    return registry.load_any(name_or_path)
 
 
 def train(dataset, algo, config=None, **kwargs):

@@ -12,6 +12,7 @@ import numpy as np
 from tether.atomic import atomic_write
 from tether.data.spaces import Discrete, space_from_gymnasium
 from tether.errors import ConfigError
+from tether.extras import require_env
 from tether.train import Run
 
 EVALUATION_FILE = "evaluation.json"  # in a run folder: what `tether report` reads
@@ -72,6 +73,7 @@ class Evaluation:
 def make_vector_env(env_id: str, num_envs: int):
     import gymnasium as gym
 
+    require_env(env_id)
     try:
         # NEXT_STEP: after an episode ends, the following step() only resets that sub-env;
         # the online loop relies on it to keep reset steps out of its replay buffer

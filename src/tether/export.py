@@ -10,13 +10,16 @@ from pathlib import Path
 
 import numpy as np
 
+from tether._version import __version__
 from tether.algos.core import PolicyGraph
 from tether.atomic import atomic_write
 from tether.errors import ConfigError
+from tether.extras import require
 
 FORMATS = ("numpy", "onnx")
 NPZ_FORMAT = "tether-policy"  # the `format` field the loader (tether/export_loader.py) accepts
 NPZ_VERSION = 1
+ONNX_FEATURE = "tether export --format onnx"
 ONNX_OPSET = 17  # ReduceMax still takes `axes` as an attribute here; runtimes from 2022 on read it
 ONNX_IR_VERSION = 8
 CHECK_ROWS = 256
@@ -77,6 +80,9 @@ def export(run, out: str | Path, format: str, seed: int | None = None) -> Export
 
     if format not in FORMATS:
         raise ConfigError(f"unknown export format {format!r}; known: {', '.join(FORMATS)}")
+    if format == "onnx":  # before the run is loaded: a missing extra is the first thing to say
+        for module in ("onnx", "onnxruntime"):
+            require(module, extra="onnx", feature=ONNX_FEATURE)
     out = Path(out)
     if out.is_dir():
         raise ConfigError(f"--out {out} is a folder; give a file name")
@@ -95,7 +101,7 @@ def export(run, out: str | Path, format: str, seed: int | None = None) -> Export
         "obs_dim": run.spec.obs_dim,
         **({"act_dim": graph.act_dim} if graph.continuous else {"num_actions": run.spec.num_actions}),
         "run": run.path.name if run.path is not None else None,
-        "tether_version": _version(),
+        "tether_version": __version__,
     }
     data = to_npz(graph, meta) if format == "numpy" else to_onnx(graph, meta)
     outputs = ("action", *graph.nets)
@@ -141,8 +147,8 @@ def _npz_runner(data: bytes):
 def to_onnx(graph: PolicyGraph, meta: dict) -> bytes:
     """An ONNX model: input `obs` float32 [batch, obs_dim]; outputs `action` int64 [batch] and
     each net's output float32 [batch, n] under its name."""
-    import onnx
-    from onnx import TensorProto, helper, numpy_helper
+    onnx = require("onnx", extra="onnx", feature=ONNX_FEATURE)
+    TensorProto, helper, numpy_helper = onnx.TensorProto, onnx.helper, onnx.numpy_helper
 
     nodes, inits = [], []
 
@@ -206,7 +212,7 @@ def to_onnx(graph: PolicyGraph, meta: dict) -> bytes:
 
 
 def _onnx_runner(data: bytes):
-    import onnxruntime
+    onnxruntime = require("onnxruntime", extra="onnx", feature=ONNX_FEATURE)
 
     options = onnxruntime.SessionOptions()
     options.intra_op_num_threads = 1
@@ -273,8 +279,3 @@ def _softmax(logits: np.ndarray) -> np.ndarray:
     z = np.exp(logits - logits.max(-1, keepdims=True))
     return z / z.sum(-1, keepdims=True)
 
-
-def _version() -> str:
-    from tether import __version__
-
-    return __version__

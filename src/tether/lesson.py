@@ -234,7 +234,7 @@ def render(result: dict) -> list:
 
 def cartpole(folder: Path, mode: Mode, *, seeds: int | None, seed: int, progress: bool) -> dict:
     """Naive dqn vs bc, bcq, cql, iql on a low-coverage CartPole dataset; dqn online; sizes."""
-    from tether.envs.suite import load_any
+    from tether.data import load_any
     from tether.evaluate import evaluate
     from tether.online import train_online
 

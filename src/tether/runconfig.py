@@ -46,7 +46,7 @@ def algo_options(algo: str) -> dict:
 
 def check_dataset(ds) -> None:
     """A run repeated from its config.json must read the very dataset it was trained on."""
-    from tether.train import fingerprint
+    from tether.data.dataset import fingerprint
 
     ctx = click.get_current_context()
     loaded = ctx.meta.get(_META)

@@ -4,7 +4,6 @@ of updates, vmap over seeds, atomic checkpoints and bit-identical resume. Knows 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import time
 from dataclasses import dataclass, field
@@ -19,9 +18,10 @@ import numpy as np
 
 from tether import algos
 from tether import diagnostics as diag
+from tether._version import __version__
 from tether.algos.core import Algorithm, Batch, Spec, observation_stats, reward_scale
 from tether.atomic import atomic_write
-from tether.data.dataset import Dataset
+from tether.data.dataset import Dataset, fingerprint
 from tether.errors import ConfigError, DatasetError
 
 CONFIG_FILE = "config.json"
@@ -237,7 +237,7 @@ def train(
             "behavior_return_std": float(dataset.episode_returns.std()),
         },
         "diagnostics": {"enabled": bool(diagnostics), "stop_on_divergence": bool(stop_on_divergence)},
-        "tether_version": _version(),
+        "tether_version": __version__,
     }
 
     carry = init_states(algorithm, spec, cfg, settings), init_keys(settings)
@@ -443,21 +443,6 @@ def _latest_checkpoint(out: Path) -> Path | None:
 def _append_lines(path: Path, lines: list[dict]) -> None:
     with open(path, "a") as f:
         f.write("".join(json.dumps(m) + "\n" for m in lines))
-
-
-def fingerprint(ds: Dataset) -> str:
-    """A digest of the arrays that training reads, so a resume cannot silently switch data."""
-    h = hashlib.sha256()
-    for arr in (ds.observations, ds.actions, ds.rewards, ds.terminals, ds.timeouts,
-                ds.episode_starts, ds.final_observations):
-        h.update(np.ascontiguousarray(arr).tobytes())
-    return h.hexdigest()
-
-
-def _version() -> str:
-    from tether import __version__
-
-    return __version__
 
 
 class progress_bar:

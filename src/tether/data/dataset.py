@@ -7,6 +7,7 @@ apart (``final_observations``), so observations live once in memory.
 
 from __future__ import annotations
 
+import hashlib
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -14,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tether.data import formats
 from tether.data.spaces import ActionSpace, Box, Discrete
 from tether.errors import DatasetError
 
@@ -226,9 +228,7 @@ class Dataset:
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write to path atomically, in the format its extension names (.parquet, .npz)."""
-        from tether.data.formats import save
-
-        return save(self, path)
+        return formats.save(self, path)
 
     # ------------------------------------------------------------------ validation
 
@@ -337,6 +337,22 @@ class Dataset:
                 f"and it is not the last episode of the log"
             )
         return self
+
+
+def load(path: str | os.PathLike) -> Dataset:
+    """Read a dataset file (.parquet, .npz, D4RL .hdf5) and validate it; errors name the file."""
+    return Dataset(**formats.read(path)).validate()
+
+
+def fingerprint(ds: Dataset) -> str:
+    """SHA-256 of the arrays that training reads (not behavior_probs, metadata or origin): the
+    run record keeps it so a resume cannot silently switch data, the benchmark suite checks its
+    sets against it."""
+    h = hashlib.sha256()
+    for arr in (ds.observations, ds.actions, ds.rewards, ds.terminals, ds.timeouts,
+                ds.episode_starts, ds.final_observations):
+        h.update(np.ascontiguousarray(arr).tobytes())
+    return h.hexdigest()
 
 
 def _as_float32(a: np.ndarray) -> np.ndarray:

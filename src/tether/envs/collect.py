@@ -2,15 +2,22 @@
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable
 
 import numpy as np
 
 from tether.data.dataset import Dataset
 from tether.data.spaces import Discrete, space_from_gymnasium
+from tether.extras import require_env
 
 # policy(observation, rng) -> (action, probability of that action, or None if unknown)
 Policy = Callable[[np.ndarray, np.random.Generator], tuple[object, float | None]]
+
+
+def seed_of(label: str) -> int:
+    """A 31-bit seed from a label, the same on every machine and Python (unlike hash())."""
+    return int.from_bytes(hashlib.sha256(label.encode()).digest()[:4], "big") & 0x7FFF_FFFF
 
 
 def uniform_policy(space) -> Policy:
@@ -36,6 +43,7 @@ def rollouts(env_id: str, policy: Policy | None = None, *, episodes: int | None 
 
     if episodes is None and steps is None:
         raise ValueError("rollouts needs episodes=, steps= or both")
+    require_env(env_id)
     env = gym.make(env_id, max_episode_steps=max_episode_steps)
     space = space_from_gymnasium(env.action_space)
     policy = policy or uniform_policy(space)

@@ -2,18 +2,18 @@
 Hopper-v5, HalfCheetah-v5 and Walker2d-v5, with SAC behaviour policies trained here.
 
 D4RL's MuJoCo sets cannot be downloaded here, so tether builds the same kind of suite itself. A SAC
-run per environment (tether.online, `train_behaviour`, run once by a maintainer) snapshots its actor
-every `snapshot_every` steps; `select` rolls every snapshot out and keeps the best as `expert` and the
-one whose return is closest to a third of the way from random to expert as `medium`, and cuts that
-run's replay buffer at the medium snapshot as `medium-replay`. The two actors (as arrays, run with
-NumPy) and the buffer are committed in src/tether/envs/assets/, so every set regenerates from its
-name: `random` (uniform actions), `medium` and `expert` (the actor's own tanh-Gaussian samples),
-`medium-replay` (the buffer as it was) and `medium-expert` (the medium set followed by the expert set).
+run per environment (tools/train_behaviour.py, run once by a maintainer) snapshots its actor every
+`snapshot_every` steps, keeps the best snapshot as `expert` and the one whose return is closest to a
+third of the way from random to expert as `medium`, and cuts that run's replay buffer at the medium
+snapshot as `medium-replay`. The two actors (as arrays, run with NumPy) and the buffer ship in
+src/tether/envs/assets/, so every set regenerates from its name: `random` (uniform actions), `medium`
+and `expert` (the actor's own tanh-Gaussian samples), `medium-replay` (the buffer as it was) and
+`medium-expert` (the medium set followed by the expert set). The MuJoCo environments need the
+mujoco extra; the Pendulum sets and every medium-replay set do not.
 """
 
 from __future__ import annotations
 
-import io
 import json
 import math
 from dataclasses import dataclass
@@ -21,14 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-from tether.atomic import atomic_write
-from tether.data.dataset import Dataset
+from tether.data.dataset import Dataset, load
+from tether.envs.collect import rollouts, seed_of
+from tether.extras import require_env
 
 ASSETS = Path(__file__).parent / "assets"
 LEVELS = ("random", "medium", "medium-replay", "expert", "medium-expert")
 REFERENCE_EPISODES = 100  # episodes behind each reference return
-SNAPSHOT_EPISODES = 10  # episodes behind each snapshot's return when the levels are chosen
-MEDIUM_FRACTION = 1 / 3  # of the way from random to expert (D4RL: a third of the expert's return)
 
 
 @dataclass(frozen=True)
@@ -60,6 +59,7 @@ class ControlEnv:
     def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         import gymnasium as gym
 
+        require_env(self.env_id)
         space = gym.make(self.env_id).action_space
         return space.low.astype(np.float32), space.high.astype(np.float32)
 
@@ -74,17 +74,13 @@ class ControlEnv:
     # -------------------------------------------------------------- what suite.py asks a family
 
     def generate(self, name: str, level: str, steps: int | None, seed_of) -> Dataset:
-        from tether.envs.collect import rollouts
-
         target = self.dataset_steps if steps is None else steps
         if level == "random":
             return rollouts(self.env_id, None, steps=target, seed=seed_of(name))
         if level in ("medium", "expert"):
             return rollouts(self.env_id, self.policy(level), steps=target, seed=seed_of(name))
         if level == "medium-replay":
-            from tether.data.formats import load as load_file
-
-            ds = load_file(self.replay_file)
+            ds = load(self.replay_file)
             if steps is not None:
                 ends = np.asarray(ds.episode_ends)
                 ds = ds.first_episodes(int(np.searchsorted(ends, steps)) + 1)
@@ -150,7 +146,7 @@ class ActorPolicy:
         self.act_dim = self.layers[-1][1].shape[0] // 2
 
     def mean_log_std(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        from tether.algos.nets import LOG_STD_MAX, LOG_STD_MIN
+        from tether.algos.nets import LOG_STD_MAX, LOG_STD_MIN  # imported here: it pulls in JAX
 
         x = np.asarray(obs, np.float32)
         for i, (w, b) in enumerate(self.layers):
@@ -170,22 +166,9 @@ class ActorPolicy:
         return np.clip(action, self.low, self.high), None
 
 
-def actor_layers(state) -> list[tuple[np.ndarray, np.ndarray]]:
-    """One seed's SAC actor (seed axis already removed) as (kernel, bias) pairs."""
-    from tether.algos.nets import mlp_layers
-
-    return mlp_layers({"params": state.params["actor"]["params"]["MLP_0"]})
-
-
-def save_layers(path: Path, named: dict[str, list[tuple[np.ndarray, np.ndarray]]], info: dict) -> None:
-    arrays = {f"{name}/{i}/{part}": arr for name, layers in named.items()
-              for i, (w, b) in enumerate(layers) for part, arr in (("w", w), ("b", b))}
-    buf = io.BytesIO()
-    np.savez_compressed(buf, info=np.asarray(json.dumps(info)), **arrays)
-    atomic_write(path, buf.getvalue())
-
-
 def load_layers(path: Path) -> tuple[dict[str, list[tuple[np.ndarray, np.ndarray]]], dict]:
+    """The named actors ({name: [(kernel, bias), ...]}) and the JSON info of a policies file, as
+    tools/train_behaviour.py writes it."""
     with np.load(path) as z:
         info = json.loads(str(z["info"]))
         named: dict[str, dict[int, list]] = {}
@@ -196,117 +179,11 @@ def load_layers(path: Path) -> tuple[dict[str, list[tuple[np.ndarray, np.ndarray
     return {n: [tuple(layers[i]) for i in sorted(layers)] for n, layers in named.items()}, info
 
 
-# ---------------------------------------------------------------------- made once, committed
-
-
-def train_behaviour(key: str, out: Path, steps: int | None = None, seed: int = 0) -> Path:
-    """The SAC behaviour run of CONTROL[key] (SAC's defaults): writes OUT/KEY-run.npz (the actor
-    snapshots and the training returns) and OUT/KEY-replay.npz (every transition, in order)."""
-    import dataclasses
-
-    import jax
-
-    from tether import algos
-    from tether.online import train_online
-
-    env = CONTROL[key]
-    steps = env.train_steps if steps is None else steps
-    snapshots: dict[str, list] = {}
-    kept: dict[str, list] = {k: [] for k in ("obs", "act", "rew", "next", "term", "cut", "valid")}
-
-    out.mkdir(parents=True, exist_ok=True)
-    returns: list = []
-
-    def save(steps_done: int) -> None:
-        # written at every snapshot, so a run stopped early keeps what it reached
-        info = {"env_id": env.env_id, "steps": steps_done, "planned_steps": steps, "seed": seed,
-                "algo": "sac", "config": dataclasses.asdict(algos.get("sac", "continuous").make_config()),
-                "returns_during_training": returns}
-        save_layers(out / f"{key}-run.npz", snapshots, info)
-        buf = io.BytesIO()
-        np.savez_compressed(buf, **{k: np.concatenate(v) for k, v in kept.items()})
-        atomic_write(out / f"{key}-replay.npz", buf.getvalue())
-
-    def on_chunk(c) -> None:
-        for k, arr in zip(("obs", "act", "rew", "next", "term"), c.rows, strict=True):
-            kept[k].append(arr[0])
-        kept["cut"].append(c.truncated[0])
-        kept["valid"].append(c.valid[0])
-        returns.append((c.step, c.lines[0].get("episode_return")))
-        if c.step % env.snapshot_every == 0:
-            snapshots[f"step{c.step}"] = actor_layers(jax.tree.map(lambda x: np.asarray(x[0]), c.state))
-            save(c.step)
-        print(f"{key} {c.step} episode_return {c.lines[0].get('episode_return')}", flush=True)
-
-    train_online(env.env_id, "sac", steps=steps, seed=seed, chunk_size=min(1000, env.snapshot_every),
-                 learning_starts=env.learning_starts, progress=False, on_chunk=on_chunk)
-    return out / f"{key}-run.npz"
-
-
-def select(key: str, work: Path) -> dict:
-    """Choose the expert and medium snapshots of a behaviour run and write the assets."""
-    import gymnasium as gym
-
-    from tether.data.spaces import space_from_gymnasium
-    from tether.envs.collect import rollouts
-    from tether.envs.suite import seed_of
-
-    env = CONTROL[key]
-    named, info = load_layers(work / f"{key}-run.npz")
-    random_return = float(rollouts(env.env_id, None, episodes=REFERENCE_EPISODES,
-                                   seed=seed_of(f"{key}-reference-v0")).episode_returns.mean())
-    steps = sorted(named, key=lambda s: int(s.removeprefix("step")))
-    bounds = env.action_bounds()
-    returns = {s: float(rollouts(env.env_id, ActorPolicy(named[s], *bounds), episodes=SNAPSHOT_EPISODES,
-                                 seed=seed_of(f"{key}-select")).episode_returns.mean()) for s in steps}
-    expert = max(steps, key=lambda s: (returns[s], int(s.removeprefix("step"))))
-    target = random_return + MEDIUM_FRACTION * (returns[expert] - random_return)
-    before = steps[: steps.index(expert) + 1]
-    medium = min(before, key=lambda s: abs(returns[s] - target))
-    chosen = {"expert": {"step": int(expert.removeprefix("step")), "return": returns[expert]},
-              "medium": {"step": int(medium.removeprefix("step")), "return": returns[medium],
-                         "target": target},
-              "random_return": random_return,
-              "snapshot_returns": {s: returns[s] for s in steps},
-              "snapshot_episodes": SNAPSHOT_EPISODES, "training": info}
-    ASSETS.mkdir(exist_ok=True)
-    save_layers(env.policies_file, {"expert": named[expert], "medium": named[medium]}, chosen)
-
-    with np.load(work / f"{key}-replay.npz") as z:
-        rows = {k: z[k] for k in z.files}
-    upto = chosen["medium"]["step"]
-    keep = rows["valid"][:upto].astype(bool)
-    space = space_from_gymnasium(gym.make(env.env_id).action_space)
-    term = rows["term"][:upto][keep].astype(bool)
-    replay = Dataset.from_transitions(
-        rows["obs"][:upto][keep], rows["act"][:upto][keep].astype(np.float32),
-        rows["rew"][:upto][keep], rows["next"][:upto][keep], term,
-        rows["cut"][:upto][keep].astype(bool) & ~term, space,
-        metadata={"source": "tether.envs.continuous", "env_id": env.env_id,
-                  "description": f"the SAC behaviour run's replay buffer, steps 0–{upto}"},
-        origin=f"{key}-medium-replay-v0")
-    replay.validate()
-    replay.save(env.replay_file)
-    return chosen
-
-
 def reference_returns(key: str) -> tuple[float, float]:
     """(uniform random, expert) mean returns over REFERENCE_EPISODES, as CONTROL records them."""
-    from tether.envs.collect import rollouts
-    from tether.envs.suite import seed_of
-
     env = CONTROL[key]
     seed = seed_of(f"{key}-reference-v0")
     return tuple(float(rollouts(env.env_id, policy, episodes=REFERENCE_EPISODES,
                                 seed=seed).episode_returns.mean())
                  for policy in (None, env.policy("expert")))
 
-
-if __name__ == "__main__":
-    import sys
-
-    what, key, work = sys.argv[1], sys.argv[2], Path(sys.argv[3])
-    if what == "train":
-        train_behaviour(key, work, int(sys.argv[4]) if len(sys.argv) > 4 else None)
-    else:
-        print(json.dumps(select(key, work), indent=1)[:4000])

@@ -4,6 +4,7 @@ bit-identical on every run, and cached as Parquet so each is generated once.
 Every seed (environment resets and the policy's Generator) is derived from the dataset's name, and
 the registry records what a generation produces (steps, episodes, behaviour return, SHA-256), so
 `tether dataset list` needs no generation and a cached file can be checked against its name.
+tether.load(NAME) reaches `load` through tether.data.registry, where the package face plugs it in.
 """
 
 from __future__ import annotations
@@ -18,8 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from tether.data.dataset import Dataset
+from tether.data.dataset import Dataset, fingerprint
+from tether.data.dataset import load as load_file
 from tether.envs.behavior import EpsilonGreedy, Expert, acrobot_expert, cartpole_expert
+from tether.envs.collect import rollouts, seed_of
 from tether.errors import DatasetError
 
 log = logging.getLogger(__name__)
@@ -63,8 +66,6 @@ class Env:
     levels = LEVELS
 
     def generate(self, name: str, level: str, steps: int | None, seed_of) -> Dataset:
-        from tether.envs.collect import rollouts
-
         target = STEPS if steps is None else steps
         if level == "mixed":
             # each part has its own label, so its env seeds differ from every other part's and set's
@@ -118,7 +119,7 @@ class Entry:
     episodes: int
     return_mean: float  # undiscounted behaviour return over the set's episodes
     return_std: float
-    digest: str  # tether.train.fingerprint of the generated set
+    digest: str  # tether.data.dataset.fingerprint of the generated set
     probs_digest: str  # SHA-256 of its behavior_probs (the fingerprint leaves them out)
 
     @property
@@ -262,11 +263,6 @@ def get(name: str) -> Entry:
 # ---------------------------------------------------------------------- generation
 
 
-def seed_of(label: str) -> int:
-    """A 31-bit seed from a label, the same on every machine and Python (unlike hash())."""
-    return int.from_bytes(hashlib.sha256(label.encode()).digest()[:4], "big") & 0x7FFF_FFFF
-
-
 def generate(name: str, steps: int | None = None) -> Dataset:
     """The dataset `name`, generated now. `steps` overrides the size (tests use small sets)."""
     entry = get(name)
@@ -278,8 +274,6 @@ def generate(name: str, steps: int | None = None) -> Dataset:
 
 def reference_returns(key: str) -> tuple[float, float]:
     """(uniform random, pure expert) mean returns over REFERENCE_EPISODES, as Env records them."""
-    from tether.envs.collect import rollouts
-
     env = ENVS[key]
     seed = seed_of(f"{key}-reference-v0")
     return tuple(
@@ -344,8 +338,6 @@ def probs_digest(ds: Dataset) -> str:
 
 def digests(ds: Dataset) -> tuple[str, str]:
     """(fingerprint, behavior_probs SHA-256): what the registry records of a set."""
-    from tether.train import fingerprint
-
     return fingerprint(ds), probs_digest(ds)
 
 
@@ -365,8 +357,6 @@ def cache_path(name: str) -> Path:
 def load(name: str) -> Dataset:
     """The named dataset: from the cache when its digests match the registry, else generated
     and cached (atomically)."""
-    from tether.data.formats import load as load_file
-
     entry = get(name)
     reference = (entry.digest, entry.probs_digest)
     path = cache_path(name)
@@ -453,18 +443,6 @@ def platform_tag() -> str:
     fma = ("fma" if on_reference_platform() else "other") + ("-avx512" if on_actor_reference_platform() else "")
     return (f"{sys.platform} {platform.machine()} {'-'.join(platform.libc_ver())} {fma} "
             f"numpy {np.__version__} gymnasium {gymnasium.__version__}")
-
-
-def load_any(name_or_path) -> Dataset:
-    """An existing file (.parquet, .npz) by path, else a registered dataset by name."""
-    from tether.data.formats import load as load_file
-
-    if Path(name_or_path).is_file():
-        return load_file(name_or_path)
-    if str(name_or_path) in REGISTRY:
-        return load(str(name_or_path))
-    raise DatasetError(f"no such file or dataset name {str(name_or_path)!r}; known dataset "
-                       f"names: {', '.join(REGISTRY)}")
 
 
 def is_cached(name: str) -> bool:

@@ -14,16 +14,21 @@ from pathlib import Path
 
 import numpy as np
 
-from tether.data.dataset import Dataset
 from tether.data.spaces import Box, Discrete
 from tether.errors import DatasetError
+from tether.extras import require
 
 REQUIRED = ("observations", "actions", "rewards", "terminals")
 KEYS = "observations, actions, rewards, terminals, timeouts, next_observations, infos/*"
 
 
-def read(path: Path) -> Dataset:
-    import h5py
+def _h5py():
+    return require("h5py", extra="d4rl", feature="reading D4RL .hdf5 files")
+
+
+def read(path: Path) -> dict:
+    """The Dataset's fields of a D4RL file."""
+    h5py = _h5py()
 
     origin = path.name
     try:
@@ -38,7 +43,7 @@ def read(path: Path) -> Dataset:
 
 
 def _array(f, key: str, origin: str, n: int | None) -> np.ndarray:
-    import h5py
+    h5py = _h5py()
 
     item = f.get(key)
     if not isinstance(item, h5py.Dataset):
@@ -49,8 +54,8 @@ def _array(f, key: str, origin: str, n: int | None) -> np.ndarray:
     return a
 
 
-def _read(f, origin: str) -> Dataset:
-    import h5py
+def _read(f, origin: str) -> dict:
+    h5py = _h5py()
 
     if any(k.startswith("episode_") for k in f.keys()):
         raise DatasetError(f"{origin} holds episode_0, episode_1, ...: it is a Minari data file, "
@@ -134,7 +139,7 @@ def _read(f, origin: str) -> Dataset:
     else:
         starts_kept = starts
 
-    return Dataset(
+    return dict(
         observations=obs[keep].astype(np.float32),
         actions=actions[keep],
         rewards=rewards[keep].astype(np.float32),

@@ -19,12 +19,19 @@ from pathlib import Path
 import numpy as np
 
 from tether.data.dataset import Dataset
-from tether.data.formats import header_json
+from tether.data.formats.header import header_json
 from tether.data.spaces import Box, Discrete, space_from_gymnasium
 from tether.errors import DatasetError
+from tether.extras import require
 
 _ID = re.compile(r"^[\w.-]+(/[\w.-]+){0,2}$")
 _VERSIONED_ID = re.compile(r"^[\w.-]+(/[\w.-]+){0,2}-v\d+$")
+
+
+def _minari(feature: str):
+    """minari, and h5py for the HDF5 storage Minari datasets use by default (both in the extra)."""
+    require("h5py", extra="minari", feature=feature)
+    return require("minari", extra="minari", feature=feature)
 
 
 def datasets_root() -> Path:
@@ -57,7 +64,8 @@ def data_folder(ref: str | os.PathLike) -> Path:
 def read_minari(ref: str | os.PathLike) -> Dataset:
     """A local Minari dataset, by id or folder, as a validated Dataset."""
     import gymnasium as gym
-    import minari
+
+    minari = _minari("reading Minari datasets (tether dataset import-minari)")
 
     folder = data_folder(ref)
     origin = f"Minari dataset {ref}"
@@ -155,9 +163,13 @@ def write_minari(ds: Dataset, out: str | os.PathLike | None = None, dataset_id: 
     """Write ds as a Minari dataset folder (OUT/data/...); by id under MINARI_DATASETS_PATH when
     out is None. Atomic: built beside the destination and renamed into place."""
     import gymnasium as gym
-    import minari
-    from minari.data_collector.episode_buffer import EpisodeBuffer
-    from minari.dataset.minari_storage import MinariStorage
+
+    feature = "writing Minari datasets (tether dataset export-minari)"
+    minari = _minari(feature)
+    EpisodeBuffer = require("minari.data_collector.episode_buffer", extra="minari",
+                            feature=feature).EpisodeBuffer
+    MinariStorage = require("minari.dataset.minari_storage", extra="minari",
+                            feature=feature).MinariStorage
 
     ds.validate()
     if out is None and dataset_id is None:
@@ -203,12 +215,13 @@ def write_minari(ds: Dataset, out: str | os.PathLike | None = None, dataset_id: 
         })
         storage.update_episodes(_buffers(ds, EpisodeBuffer))
         if out is None:  # Minari lists a namespaced id only under a namespace it knows
-            from minari.dataset.minari_dataset import parse_dataset_id
-            from minari.namespace import create_namespace, list_local_namespaces
+            parse_dataset_id = require("minari.dataset.minari_dataset", extra="minari",
+                                       feature=feature).parse_dataset_id
+            ns = require("minari.namespace", extra="minari", feature=feature)
 
             namespace = parse_dataset_id(dataset_id)[0]
-            if namespace is not None and namespace not in list_local_namespaces():
-                create_namespace(namespace)
+            if namespace is not None and namespace not in ns.list_local_namespaces():
+                ns.create_namespace(namespace)
         os.rename(tmp, dest)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -8,8 +8,7 @@ from typing import BinaryIO
 
 import numpy as np
 
-from tether.data.dataset import Dataset
-from tether.data.formats import header_json, parse_header
+from tether.data.formats.header import header_json, parse_header
 from tether.errors import DatasetError
 
 ARRAYS = (
@@ -23,7 +22,7 @@ ARRAYS = (
 )
 
 
-def write(ds: Dataset, file: BinaryIO) -> None:
+def write(ds, file: BinaryIO) -> None:
     arrays = {key: getattr(ds, key) for key in ARRAYS}
     if ds.behavior_probs is not None:
         arrays["behavior_probs"] = ds.behavior_probs
@@ -31,7 +30,8 @@ def write(ds: Dataset, file: BinaryIO) -> None:
     np.savez(file, **arrays, tether_meta=np.array(header_json(ds)))
 
 
-def read(path: Path) -> Dataset:
+def read(path: Path) -> dict:
+    """The Dataset's fields stored in an .npz."""
     origin = path.name
     try:
         z = np.load(path, allow_pickle=False)
@@ -43,7 +43,7 @@ def read(path: Path) -> Dataset:
         raise DatasetError(f"{origin} is not a readable .npz file: {e}") from None
 
 
-def _read(z: np.lib.npyio.NpzFile, origin: str) -> Dataset:
+def _read(z: np.lib.npyio.NpzFile, origin: str) -> dict:
     if "tether_meta" not in z.files:
         raise DatasetError(
             f"{origin} has no 'tether_meta' entry, so its action space is unknown; "
@@ -56,7 +56,7 @@ def _read(z: np.lib.npyio.NpzFile, origin: str) -> Dataset:
     for key in ARRAYS:
         if key not in z.files:
             raise DatasetError(f"{origin} has no array {key!r}")
-    return Dataset(
+    return dict(
         **{key: z[key] for key in ARRAYS},
         action_space=space,
         behavior_probs=z["behavior_probs"] if "behavior_probs" in z.files else None,

@@ -9,8 +9,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from tether.data.dataset import Dataset
-from tether.data.formats import header_json, parse_header
+from tether.data.formats.header import header_json, parse_header
 from tether.data.spaces import Discrete
 from tether.errors import DatasetError
 
@@ -23,7 +22,7 @@ def _vectors(x: np.ndarray, null: np.ndarray | None = None) -> pa.FixedSizeListA
     return pa.FixedSizeListArray.from_arrays(pa.array(x.reshape(-1)), x.shape[1], mask=mask)
 
 
-def write(ds: Dataset, file: BinaryIO) -> None:
+def write(ds, file: BinaryIO) -> None:
     last = ds.episode_ends - 1
     is_last = np.zeros(ds.num_steps, dtype=bool)
     is_last[last] = True
@@ -52,7 +51,8 @@ def write(ds: Dataset, file: BinaryIO) -> None:
     pq.write_table(table, file, use_dictionary=dictionary, write_page_checksum=True)
 
 
-def read(path: Path) -> Dataset:
+def read(path: Path) -> dict:
+    """The Dataset's fields stored in a Parquet file."""
     origin = path.name
     try:
         with pq.ParquetFile(path, page_checksum_verification=True) as pf:
@@ -107,7 +107,7 @@ def _column(
     return out
 
 
-def _read(pf: pq.ParquetFile, origin: str) -> Dataset:
+def _read(pf: pq.ParquetFile, origin: str) -> dict:
     meta = pf.schema_arrow.metadata or {}
     if b"tether" not in meta:
         raise DatasetError(
@@ -145,7 +145,7 @@ def _read(pf: pq.ParquetFile, origin: str) -> Dataset:
     if "behavior_prob" in pf.schema_arrow.names:
         probs = _column(pf, "behavior_prob", pa.float32(), origin)
     discrete = isinstance(space, Discrete)
-    return Dataset(
+    return dict(
         observations=_column(pf, "observation", VECTOR, origin),
         actions=_column(pf, "action", pa.int64() if discrete else VECTOR, origin),
         rewards=_column(pf, "reward", pa.float32(), origin),

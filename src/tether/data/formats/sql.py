@@ -16,6 +16,7 @@ import pyarrow as pa
 from tether.data.dataset import Dataset
 from tether.data.formats.table import dataset_from_table, resolve_mapping
 from tether.errors import DatasetError
+from tether.extras import require
 
 SCHEMES = ("sqlite:///", "postgresql://", "postgres://")
 
@@ -79,7 +80,7 @@ def _sqlite(query: str, db: str):
 
 
 def _postgres(query: str, db: str):
-    import psycopg
+    psycopg = require("psycopg", extra="sql", feature="reading from PostgreSQL (--db postgresql://...)")
 
     where = shown(db)
     try:
