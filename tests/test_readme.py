@@ -97,15 +97,25 @@ def test_cli_reference_is_current(tmp_path, capsys):
     assert docs.main(["--check", str(ROOT / "docs" / "cli.md")]) == 0
 
 
+def anchors(page: Path) -> set[str]:
+    """The heading anchors of a markdown page, as GitHub makes them."""
+    text = re.sub(r"```.*?```", "", page.read_text(encoding="utf-8"), flags=re.S)
+    return {re.sub(r"[^\w\- ]", "", h.strip().lower()).replace(" ", "-")
+            for h in re.findall(r"^#+ (.+)$", text, re.M)}
+
+
 def test_relative_links_resolve():
     pages = [README, ROOT / "CHANGELOG.md", *sorted((ROOT / "docs").rglob("*.md")),
              ROOT / "benchmarks" / "results" / "README.md"]
     missing = []
     for page in pages:
         for target in LINK.findall(page.read_text(encoding="utf-8")):
-            if re.match(r"[a-z]+:", target) or target.startswith("#"):
+            if re.match(r"[a-z]+:", target):
                 continue
-            path = (page.parent / target.split("#", 1)[0]).resolve()
+            file, _, anchor = target.partition("#")
+            path = (page.parent / file).resolve() if file else page
             if not path.exists():
                 missing.append(f"{page.relative_to(ROOT)} -> {target}")
-    assert not missing, "links to files that do not exist:\n" + "\n".join(missing)
+            elif anchor and path.suffix == ".md" and anchor not in anchors(path):
+                missing.append(f"{page.relative_to(ROOT)} -> {target} (no such heading)")
+    assert not missing, "links to files or headings that do not exist:\n" + "\n".join(missing)
