@@ -3,12 +3,18 @@
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
 from tether.data import Box, Dataset, Discrete
 
 sys.path.insert(0, str(Path(__file__).parent))  # tests/helpers.py, for every test folder
+
+# The fast tier's networks are tiny, so XLA's optimisation passes cost more than they save: off,
+# compiles take about half the time. tests/test_golden.py checks that losses and outputs stay
+# within 1e-5 of the values recorded with the passes on (benchmarks always run with them on).
+jax.config.update("jax_disable_most_optimizations", True)
 
 
 @pytest.fixture(autouse=True, scope="session")

@@ -27,6 +27,7 @@ in all, and stands above GAP_RISE of the width.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import NamedTuple
 
 import jax
@@ -124,48 +125,22 @@ def make_monitor(algorithm: Algorithm, cfg, spec: Spec, ds: Dataset, size: int =
                   jnp.asarray(ds.actions[rows].astype(np.int32 if ds.discrete else np.float32)),
                   jnp.asarray(returns[rows].astype(np.float32)),
                   jnp.asarray(known[rows].astype(np.float32)), jnp.asarray(support))
-    lo, hi = bound
     margin = BOUND_MARGIN * bound_scale(bound)
-    has_q = algorithm.q_values is not None and spec.action_space.kind == "discrete"
-    if not ds.discrete:
-        width = jnp.asarray(np.asarray(ds.action_space.high) - np.asarray(ds.action_space.low), jnp.float32)
-        has_q_at = algorithm.q_at is not None
+    limits = (jnp.float32(bound[0] - margin), jnp.float32(bound[1] + margin))  # a Q outside is off the bound
+    if ds.discrete:
+        width = random_acts = jnp.zeros(())
+    else:
         low, high = np.asarray(ds.action_space.low), np.asarray(ds.action_space.high)
+        width = jnp.asarray(high - low, jnp.float32)
         random_acts = jnp.asarray(np.random.default_rng(0).uniform(
             low, high, (RANDOM_ACTIONS, len(rows), ds.action_space.dim)).astype(np.float32))
+    measure = _checker(algorithm, cfg, spec)
 
-    def q_report(q_log, q_other, q_all):  # q_all: every Q measured, for the bound shares
-        n_known = jnp.maximum(probe.has_return.sum(), 1.0)
-        return dict(
-            q_above_bound=jnp.mean(q_all > hi + margin), q_below_bound=jnp.mean(q_all < lo - margin),
-            ood_gap=jnp.mean(q_other - q_log), probe_q_data=q_log.mean(), probe_q_ood=q_other.mean(),
-            q_max=q_all.max(),
-            overestimation=jnp.sum((q_log - probe.returns) * probe.has_return) / n_known,
-        )
+    def check(states):
+        return measure(states, probe, limits, width, random_acts)
 
-    def measure(state):
-        out = {}
-        if has_q:
-            q = algorithm.q_values(state, probe.observations, cfg, spec)
-            out.update(q_report(take(q, probe.actions), ood_q(q, probe.actions), q))
-        a = algorithm.act(state, probe.observations, cfg, spec)
-        if not ds.discrete and has_q_at:
-            def q_of(actions):
-                return algorithm.q_at(state, probe.observations, actions, cfg, spec)
-            q_other = jnp.concatenate([jax.vmap(q_of)(random_acts), q_of(a)[None]])  # [R + 1, P]
-            q_log = q_of(probe.actions)
-            out.update(q_report(q_log, q_other.max(axis=0), jnp.concatenate([q_other, q_log[None]])))
-        if ds.discrete:
-            share = take(probe.support, a.astype(jnp.int32))
-            out["policy_unsupported"] = jnp.mean(share < RARE_SHARE)
-        else:
-            d = jnp.linalg.norm((a[:, None, :] - probe.support) / width, axis=-1) / np.sqrt(width.shape[0])
-            out["policy_distance"] = d.min(axis=1).mean()
-        return out
-
-    check = jax.jit(jax.vmap(measure))
     info = {
-        "bound": [lo, hi],
+        "bound": list(bound),
         "gamma": gamma,
         "probe_states": int(len(rows)),
         "probe_returns_known": int(known[rows].sum()),
@@ -173,6 +148,48 @@ def make_monitor(algorithm: Algorithm, cfg, spec: Spec, ds: Dataset, size: int =
         "rule": ALARM_RULE,
     }
     return Monitor(bound, info, lambda states: {key: np.asarray(v) for key, v in check(states).items()})
+
+
+@lru_cache(maxsize=64)
+def _checker(algorithm: Algorithm, cfg, spec: Spec):
+    """The jitted measurement of every seed's state on a probe; the probe and the bound are
+    arguments, so one compile serves every run of an (algorithm, config, spec)."""
+    discrete = spec.action_space.kind == "discrete"
+    has_q = algorithm.q_values is not None and discrete
+    has_q_at = algorithm.q_at is not None and not discrete
+
+    def measure(state, probe: Probe, limits, width, random_acts):
+        below, above = limits
+
+        def q_report(q_log, q_other, q_all):  # q_all: every Q measured, for the bound shares
+            n_known = jnp.maximum(probe.has_return.sum(), 1.0)
+            return dict(
+                q_above_bound=jnp.mean(q_all > above), q_below_bound=jnp.mean(q_all < below),
+                ood_gap=jnp.mean(q_other - q_log), probe_q_data=q_log.mean(), probe_q_ood=q_other.mean(),
+                q_max=q_all.max(),
+                overestimation=jnp.sum((q_log - probe.returns) * probe.has_return) / n_known,
+            )
+
+        out = {}
+        if has_q:
+            q = algorithm.q_values(state, probe.observations, cfg, spec)
+            out.update(q_report(take(q, probe.actions), ood_q(q, probe.actions), q))
+        a = algorithm.act(state, probe.observations, cfg, spec)
+        if has_q_at:
+            def q_of(actions):
+                return algorithm.q_at(state, probe.observations, actions, cfg, spec)
+            q_other = jnp.concatenate([jax.vmap(q_of)(random_acts), q_of(a)[None]])  # [R + 1, P]
+            q_log = q_of(probe.actions)
+            out.update(q_report(q_log, q_other.max(axis=0), jnp.concatenate([q_other, q_log[None]])))
+        if discrete:
+            share = take(probe.support, a.astype(jnp.int32))
+            out["policy_unsupported"] = jnp.mean(share < RARE_SHARE)
+        else:
+            d = jnp.linalg.norm((a[:, None, :] - probe.support) / width, axis=-1) / np.sqrt(width.shape[0])
+            out["policy_distance"] = d.min(axis=1).mean()
+        return out
+
+    return jax.jit(jax.vmap(measure, in_axes=(0, None, None, None, None)))
 
 
 ALARM_RULE = (

@@ -7,7 +7,7 @@ import dataclasses
 import json
 import time
 from dataclasses import dataclass, field
-from functools import partial
+from functools import lru_cache, partial
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -289,11 +289,14 @@ def train(
     return Run(algorithm, cfg, spec, settings, state, done, metrics, out_dir, record, report)
 
 
+@lru_cache(maxsize=64)
 def chunk_runner(algorithm: Algorithm, cfg, spec: Spec, batch_size: int, data_axis: int | None = None):
     """A jitted function running `length` updates for every seed at once.
 
     `data` is anything with `sample(key, batch_size) -> Batch`: one dataset shared by the seeds
-    (data_axis None), or one per seed stacked on axis 0 (the online replay buffers).
+    (data_axis None), or one per seed stacked on axis 0 (the online replay buffers). One function
+    per (algorithm, config, spec, batch size), so that runs alike (seeds, resumes, candidates)
+    compile once per data shape: a fresh jax.jit compiles again at every call.
     """
 
     def one_seed(carry, data, length: int):
@@ -322,7 +325,12 @@ def chunk_runner(algorithm: Algorithm, cfg, spec: Spec, batch_size: int, data_ax
 
 def init_states(algorithm: Algorithm, spec: Spec, cfg, settings: Settings):
     keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(s), 0) for s in _seed_values(settings)])
-    return jax.jit(jax.vmap(lambda k: algorithm.init(k, spec, cfg)))(keys)
+    return _initializer(algorithm, spec, cfg)(keys)
+
+
+@lru_cache(maxsize=64)
+def _initializer(algorithm: Algorithm, spec: Spec, cfg):
+    return jax.jit(jax.vmap(lambda k: algorithm.init(k, spec, cfg)))
 
 
 def init_keys(settings: Settings) -> jax.Array:
