@@ -1,4 +1,8 @@
-"""`tether lesson --quick` end to end: part 2 on CartPole, its JSON, figures and summary."""
+"""`tether lesson --quick` end to end: part 2 on CartPole, its JSON, figures and summary.
+
+Slow tier: the run trains five methods on three dataset sizes (about 3.5 minutes here), and what
+it asserts is learning quality (naive DQN loses to BC, the fixes do not). The fast tier checks
+part 1 exactly (tests/test_lesson.py)."""
 
 import json
 import os
@@ -7,6 +11,8 @@ import sys
 
 import numpy as np
 import pytest
+
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")

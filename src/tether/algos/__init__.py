@@ -1,4 +1,5 @@
-"""The algorithms, one file each, found by name and action kind.
+"""The algorithms, one file each, found by name and action kind; from Python, chosen with their
+options as `tether.algos.IQL(expectile=0.8)`.
 
 A paper's name (bc, cql, iql, bcq) means the same method for discrete and continuous actions; the
 registry holds one implementation per kind, and the engine picks the one the dataset's actions
@@ -7,7 +8,11 @@ need. Continuous implementations live in tether.algos.continuous.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
+import inspect
+from dataclasses import dataclass
+from typing import Any
 
 from tether.algos.core import Algorithm, Batch, Spec
 from tether.errors import ConfigError
@@ -68,4 +73,107 @@ def get(name: str, kind: str | None = None) -> Algorithm:
     return importlib.import_module(_table(kind)[name]).ALGORITHM
 
 
-__all__ = ["KINDS", "Algorithm", "Batch", "Spec", "get", "kinds", "names"]
+# ---------------------------------------------------------------------- choosing one from Python
+
+
+@dataclass(frozen=True)
+class Choice:
+    """An algorithm by name with its options, before a dataset's action kind picks which
+    implementation runs: what `tether.algos.IQL(expectile=0.8)` returns and `tether.train` takes."""
+
+    name: str
+    options: tuple[tuple[str, Any], ...] = ()
+
+    @property
+    def overrides(self) -> dict:
+        return dict(self.options)
+
+    def config(self, kind: str):
+        """The typed config of the implementation for `kind`, with these options applied."""
+        return get(self.name, kind).make_config(self.overrides)
+
+
+class Chooser:
+    """`tether.algos.IQL(**options)`: the options are checked at once against every action kind
+    the name has (an option either kind takes is accepted; the dataset's kind decides later)."""
+
+    def __init__(self, name: str):
+        self.name = name
+        self.__name__ = self.__qualname__ = CLASS_NAMES[name]
+
+    def __repr__(self) -> str:
+        return f"tether.algos.{self.__name__}"
+
+    def __call__(self, **options) -> Choice:
+        errors = []
+        for kind in kinds(self.name):
+            try:
+                get(self.name, kind).make_config(options)
+                return Choice(self.name, tuple(sorted(options.items())))
+            except ConfigError as e:
+                errors.append(e)
+        raise errors[0]
+
+    @property
+    def __signature__(self) -> inspect.Signature:
+        params = {}
+        for kind in kinds(self.name):
+            for f in dataclasses.fields(get(self.name, kind).config):
+                default = getattr(get(self.name, kind).config(), f.name)
+                params.setdefault(f.name, inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY,
+                                                            default=default, annotation=f.type))
+        return inspect.Signature(list(params.values()), return_annotation=Choice)
+
+
+CLASS_NAMES = {"awac": "AWAC", "bc": "BC", "bcq": "BCQ", "cql": "CQL", "dqn": "DQN", "edac": "EDAC",
+               "iql": "IQL", "rebrac": "ReBRAC", "sac": "SAC", "sacn": "SACN", "td3": "TD3",
+               "td3bc": "TD3BC"}
+AWAC, BC, BCQ, CQL, DQN, EDAC, IQL, ReBRAC, SAC, SACN, TD3, TD3BC = (Chooser(n) for n in CLASS_NAMES)
+
+
+def configure(algo, config, kind: str, origin: str = "the dataset") -> tuple[Algorithm, Any, set[str]]:
+    """(algorithm, typed config, the option names the caller set) for data of action `kind`.
+
+    `algo` is a name with `config` a dict of options (or None), a Choice (tether.algos.IQL(...)),
+    or an algorithm's config dataclass (IQLConfig(...)), with `config` None.
+    """
+    if isinstance(algo, Chooser):
+        algo = algo()
+    if isinstance(algo, Choice) or _is_config(algo):
+        if config is not None:
+            raise ConfigError(f"give the options inside {algo!r} or as a dict with the algorithm's name, "
+                              "not both")
+    if _is_config(algo):
+        found = [a for a in (get(n, k) for k in KINDS for n in names(k)) if type(algo) is a.config]
+        if not found:
+            raise ConfigError(f"{type(algo).__name__} is not the config of any tether algorithm")
+        if found[0].action_kind != kind:
+            raise ConfigError(f"{type(algo).__name__} is the {found[0].name} config for "
+                              f"{found[0].action_kind} actions, but {origin} has {kind} actions")
+        default = found[0].config()
+        chosen = {f.name for f in dataclasses.fields(algo) if getattr(algo, f.name) != getattr(default, f.name)}
+        return found[0], algo, chosen
+    if isinstance(algo, Choice):
+        name, overrides = algo.name, algo.overrides
+    elif isinstance(algo, str):
+        if config is not None and not isinstance(config, dict):
+            raise ConfigError(f"the options of {algo} must be a dict (or pass tether.algos."
+                              f"{CLASS_NAMES.get(algo, algo.upper())}(...) alone), got {type(config).__name__}")
+        name, overrides = algo, dict(config or {})
+    else:
+        raise ConfigError("the algorithm must be a name ('iql'), tether.algos.IQL(...) or a config "
+                          f"dataclass, got {type(algo).__name__}")
+    available = kinds(name)
+    if kind not in available:
+        raise ConfigError(f"algorithm {name} takes {' or '.join(available)} actions but dataset "
+                          f"{origin} has {kind} actions")
+    algorithm = get(name, kind)
+    return algorithm, algorithm.make_config(overrides), set(overrides)
+
+
+def _is_config(obj) -> bool:
+    return dataclasses.is_dataclass(obj) and not isinstance(obj, type) and not isinstance(obj, Choice)
+
+
+__all__ = ["AWAC", "BC", "BCQ", "CQL", "DQN", "EDAC", "IQL", "KINDS", "SAC", "SACN", "TD3", "TD3BC",
+           "Algorithm", "Batch", "Choice", "ReBRAC", "Spec", "configure", "get", "kinds", "names"]
