@@ -24,9 +24,9 @@ import numpy as np
 from tether import algos
 from tether.algos.core import Spec
 from tether.data.spaces import Discrete
+from tether.engine import Run, Settings
 from tether.export import _onnx_runner, export
 from tether.export_loader import Policy
-from tether.train import Run, Settings
 
 
 def median_seconds(fn, obs, calls: int) -> float:

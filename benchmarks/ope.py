@@ -25,11 +25,11 @@ import numpy as np
 import tether
 from scores import machine  # benchmarks/ is the script's folder: one definition of the machine line
 from tether.atomic import atomic_write
+from tether.engine import train
 from tether.envs import suite
 from tether.ope import FunctionPolicy, evaluate, run_policies
 from tether.ope.evaluate import METHODS
 from tether.ope.selection import compare, rollout_values
-from tether.train import train
 
 EVAL_SEED = 1_000_000
 TOLERANCE = 0.10  # the target: FQE within 10 % of the true value

@@ -1,6 +1,6 @@
 """tether against d3rlpy 2.8.1: the same IQL, CQL and TD3+BC on the same dataset, in one run.
 
-For each algorithm, tether (this venv, `tether.train.train`) and then d3rlpy (its own venv,
+For each algorithm, tether (this venv, `tether.engine.train`) and then d3rlpy (its own venv,
 .venv-peers, through benchmarks/peers_d3rlpy.py) each train in a fresh subprocess for --steps
 updates of batch 256 with 256×256 networks, one after the other, never at the same time. Reported
 per side: steps/s as the median of the timed windows of --window updates after the first (the
@@ -11,7 +11,7 @@ both), normalized by `tether.envs.suite.normalized_score` where the suite has re
 
 d3rlpy's settings are derived from tether's effective config (`CONFIGS`), so a tether default that
 changes moves both sides; every difference the two libraries leave is listed in the output.
-tether's windows are timed at train()'s per-chunk progress hook: `tether.train.progress_bar` is
+tether's windows are timed at train()'s per-chunk progress hook: `tether.engine.progress_bar` is
 replaced, in the tether worker only, by a recorder of when each chunk of --window updates ended
 (the chunk's diagnostics probe and metric lines included, as in any train() call).
 
@@ -157,8 +157,8 @@ def tether_worker(a: argparse.Namespace) -> dict:
     import jax
 
     import tether
-    import tether.train as engine
-    from tether.evaluate import evaluate
+    import tether.engine.run as engine
+    from tether.rollouts import evaluate
 
     t0 = time.perf_counter()
     ds = tether.load(a.dataset)
@@ -305,7 +305,7 @@ def main() -> None:
 
     import tether
     from tether.algos.core import reward_scale
-    from tether.train import fingerprint
+    from tether.data.dataset import fingerprint
 
     load_before = os.getloadavg()
     t_start = time.perf_counter()

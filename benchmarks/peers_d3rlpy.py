@@ -54,7 +54,7 @@ def dataset(path: str):
 
 
 def rollouts(act, env_id: str, episodes: int, seed: int, max_steps: int = 100_000) -> list[float]:
-    """As tether.evaluate.evaluate: one sync vector env, env seeds seed, seed + 1, ..., each
+    """As tether.rollouts.evaluate: one sync vector env, env seeds seed, seed + 1, ..., each
     sub-environment's first episode counted."""
     import gymnasium as gym
 

@@ -4,8 +4,8 @@
 `--kind continuous` runs the continuous ones on the locomotion sets (Hopper, HalfCheetah,
 Walker2d; Pendulum's small sets by name).
 
-For each dataset × algorithm: `tether.train.train` in memory (no run folder), the same MLP for
-every algorithm (`hidden`, so only the algorithm differs), then `tether.evaluate.evaluate` of every
+For each dataset × algorithm: `tether.engine.train` in memory (no run folder), the same MLP for
+every algorithm (`hidden`, so only the algorithm differs), then `tether.rollouts.evaluate` of every
 seed's evaluation policy (greedy, or the deterministic mode) from environment seeds 1,000,000 on (states the datasets' episodes did not
 start from). Each seed's return is its mean over the evaluation episodes; the table gives the mean
 ± std of those over seeds, and the normalized score 100·(R − random)/(expert − random) from the
@@ -110,8 +110,8 @@ def label(algo: str, overrides: dict[str, str]) -> str:
 
 
 def run_one(ds, name: str, algo: str, overrides: dict[str, str], args) -> dict:
-    from tether.evaluate import evaluate
-    from tether.train import train
+    from tether.engine import train
+    from tether.rollouts import evaluate
 
     entry = suite.get(name)
     t0 = time.perf_counter()

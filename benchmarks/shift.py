@@ -24,12 +24,12 @@ import numpy as np
 import tether
 from scores import machine  # benchmarks/ is the script's folder: one definition of the machine line
 from tether.atomic import atomic_write
+from tether.engine import train
 from tether.envs import suite
-from tether.evaluate import evaluate as rollout_returns
-from tether.evaluate import make_vector_env
 from tether.ope import run_policies, shift
 from tether.ope.selection import draw_actions
-from tether.train import train
+from tether.rollouts import evaluate as rollout_returns
+from tether.rollouts import make_vector_env
 
 EVAL_SEED = 1_000_000
 

@@ -37,7 +37,7 @@ from tether.algos.nets import MLP
 from tether.atomic import atomic_write
 from tether.data.dataset import Dataset
 from tether.data.spaces import Box, Discrete
-from tether.train import DeviceData, Settings, chunk_runner, init_keys, init_states
+from tether.engine import DeviceData, Settings, chunk_runner, init_keys, init_states
 
 DISCRETE = {"obs_dim": 8, "num_actions": 4, "steps": 100_000}
 CONTINUOUS = {"obs_dim": 17, "act_dim": 6, "steps": 100_000}

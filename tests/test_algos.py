@@ -9,7 +9,7 @@ import pytest
 from tether import algos
 from tether.algos.core import Batch, Spec
 from tether.data import Dataset, Discrete
-from tether.train import train
+from tether.engine import train
 
 SPEC = Spec(obs_dim=3, action_space=Discrete(4))
 

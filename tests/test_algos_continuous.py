@@ -20,8 +20,8 @@ from tether.algos.nets import (
     tanh_log_prob,
 )
 from tether.data import Box
+from tether.engine import Run, train
 from tether.errors import ConfigError
-from tether.train import Run, train
 
 BOX = Box(low=(-1.0, -1.0), high=(1.0, 2.0))  # the tiny_continuous fixture's space
 SPEC = Spec(obs_dim=3, action_space=BOX)
@@ -275,8 +275,9 @@ def test_iql_reward_normalisation_is_a_change_of_units(tiny_continuous, tmp_path
     scaled_spec = dataclasses.replace(SPEC, reward_scale=4.0)
     state = iql.init(jax.random.PRNGKey(0), SPEC, cfg)
     batch = fixed_batch(32)
-    by_spec, m_spec = iql.update(state, batch, cfg, scaled_spec)
-    by_hand, m_hand = iql.update(state, batch._replace(rewards=batch.rewards * 4.0), cfg, SPEC)
+    update = jax.jit(iql.update, static_argnums=(2, 3))  # op by op it takes 20 times as long
+    by_spec, m_spec = update(state, batch, cfg, scaled_spec)
+    by_hand, m_hand = update(state, batch._replace(rewards=batch.rewards * 4.0), cfg, SPEC)
     for a, b in zip(jax.tree.leaves(by_spec.params), jax.tree.leaves(by_hand.params), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
     for key in ("q_data", "q_random", "q_policy", "td_error", "v", "advantage"):
@@ -306,7 +307,7 @@ def test_iql_reward_normalisation_is_a_change_of_units(tiny_continuous, tmp_path
 
 
 def test_next_actions_are_the_next_row_of_the_episode(tiny_continuous):
-    from tether.train import DeviceData
+    from tether.engine import DeviceData
 
     batch = DeviceData.from_dataset(tiny_continuous).sample(jax.random.PRNGKey(0), 400)
     acts = tiny_continuous.actions
@@ -454,7 +455,7 @@ def pendulum_noisy():
 @pytest.mark.slow
 def test_td3bc_and_iql_beat_random_on_pendulum():
     from tether.envs.collect import rollouts
-    from tether.evaluate import evaluate
+    from tether.rollouts import evaluate
 
     data = pendulum_noisy()
     noisy_return = data.episode_returns.mean()
@@ -484,7 +485,7 @@ def test_td3bc_rebrac_and_iql_beat_bc_on_pendulum_medium_expert():
     lag while V is still falling (V −49 at 5 000 updates, −96 at 20 000), so it trains 30 000
     updates, where it beat BC on both seeds (−434 and −776) and the behaviour on one."""
     import tether
-    from tether.evaluate import evaluate
+    from tether.rollouts import evaluate
 
     data = tether.load("pendulum-medium-expert-v0")
     behaviour = data.episode_returns.mean()

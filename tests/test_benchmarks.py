@@ -108,7 +108,7 @@ def test_throughput_counts_an_update_as_its_matmuls():
     throughput = load_script(ROOT / "benchmarks" / "throughput.py")
     from tether import algos
     from tether.algos.core import Spec
-    from tether.train import DeviceData
+    from tether.engine import DeviceData
 
     ds = throughput.synthetic_discrete(8, 4, 1000)
     algo = algos.get("bc", "discrete")

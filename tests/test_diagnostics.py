@@ -8,7 +8,7 @@ import pytest
 from tether import diagnostics as diag
 from tether.data.audit import value_range
 from tether.data.registry import load_any
-from tether.train import Run, train
+from tether.engine import Run, train
 
 
 def test_value_range_is_the_set_of_possible_returns():
@@ -57,7 +57,7 @@ def test_alarm_fires_on_a_sustained_ood_gap_rise_only():
 def test_monitor_measures_every_seed_on_the_probe(tiny_discrete):
     from tether import algos
     from tether.algos.core import Spec
-    from tether.train import Settings, init_states
+    from tether.engine import Settings, init_states
 
     algo = algos.get("dqn")
     cfg = algo.make_config({"hidden": (8,)})

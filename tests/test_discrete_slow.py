@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from tether.data.registry import load_any
-from tether.evaluate import evaluate
+from tether.engine import train
 from tether.lesson import CARTPOLE_CONFIG
-from tether.train import train
+from tether.rollouts import evaluate
 
 pytestmark = pytest.mark.slow
 SEEDS = 5

@@ -21,10 +21,10 @@ from tether.algos import bc
 from tether.algos.core import Algorithm, Spec
 from tether.cli import main
 from tether.data import Dataset, Discrete
+from tether.engine import Run, Settings, train
 from tether.errors import ConfigError
 from tether.export import export, policy_graph
 from tether.export_loader import Policy
-from tether.train import Run, Settings, train
 
 # every discrete algorithm must export; a new one without a policy graph fails here
 ALGOS = [name for name in algos.names() if algos.get(name).action_kind == "discrete"]

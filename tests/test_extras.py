@@ -66,7 +66,7 @@ def _suite_mujoco(tmp: Path):
 
 
 def _evaluate_mujoco(tmp: Path):
-    from tether.evaluate import make_vector_env
+    from tether.rollouts import make_vector_env
 
     return make_vector_env("HalfCheetah-v5", 1)
 

@@ -26,16 +26,18 @@ LAYERS: list[tuple[str, tuple[str, ...], str]] = [
      "files and names → a validated Dataset; knows nothing of learning, environments or suites"),
     ("algos", ("tether.algos.*",),
      "pure update/act on prepared batches: no I/O, no engine, no environment"),
-    ("engine", ("tether.diagnostics", "tether.train", "tether.runconfig"),
+    ("policy files", ("tether.export_loader", "tether.export"),
+     "a policy graph to and from NumPy and ONNX files: arrays in, files out; knows no run folder"),
+    ("engine", ("tether.diagnostics", "tether.engine.*", "tether.runconfig"),
      "runs an algorithm over a Dataset into a run folder (with its monitors); knows no env"),
     ("envs", ("tether.envs.*",),
      "simulators, behaviour policies and the benchmark suites that generate Datasets"),
-    ("rollouts", ("tether.evaluate", "tether.online"),
+    ("rollouts", ("tether.rollouts", "tether.online"),
      "a run's policies acting in gymnasium environments, offline-trained or fine-tuned online"),
     ("ope", ("tether.ope.*",),
      "off-policy estimates of runs on a Dataset; model selection may roll policies out"),
-    ("outputs", ("tether.export_loader", "tether.export", "tether.report.*"),
-     "what leaves tether: exported policy files, figures and the HTML report"),
+    ("outputs", ("tether.report.*",),
+     "what leaves tether for people: figures and the HTML report"),
     ("lesson", ("tether.lesson",),
      "the lesson composes every layer below into one demonstration and its report"),
     ("face", ("tether", "tether.cli", "tether.__main__"),
@@ -125,8 +127,8 @@ def _where(module: str, line: int) -> str:
 
 def test_the_graph_is_seen():
     # a parser that sees nothing passes every rule: these edges exist, one of each kind
-    assert "tether.data.dataset" in GRAPH["tether.train"]  # module level, absolute
-    assert "tether.evaluate" in GRAPH["tether.lesson"]  # function-local
+    assert "tether.data.dataset" in GRAPH["tether.engine.run"]  # module level, absolute
+    assert "tether.rollouts" in GRAPH["tether.lesson"]  # function-local
     assert "tether.report.lesson" in GRAPH["tether.report"]  # relative or absolute in a package
     assert "tether.data.formats.parquet" in GRAPH["tether.data.formats"]  # importlib by name
     assert len(MODULES) > 60

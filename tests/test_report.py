@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from helpers import assert_one_line_error, run_cli
+from tether.engine import train
 from tether.envs.collect import rollouts
 from tether.errors import ConfigError
 from tether.report.runs import Verdict, compare, read_run_folder, report, verdict
-from tether.train import train
 
 
 @pytest.fixture(scope="module")

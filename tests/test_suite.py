@@ -11,10 +11,10 @@ import pytest
 import tether
 from helpers import run_cli as tether_cli
 from tether.data import Dataset, Discrete
+from tether.data.dataset import fingerprint
 from tether.envs import suite
 from tether.envs.behavior import EpsilonGreedy, acrobot_expert, cartpole_expert
 from tether.errors import DatasetError
-from tether.train import fingerprint
 
 ARRAYS = ("observations", "actions", "rewards", "terminals", "timeouts", "episode_starts",
           "final_observations", "behavior_probs")

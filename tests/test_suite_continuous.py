@@ -6,9 +6,9 @@ import pytest
 
 import tether
 from tether.data import Box
+from tether.data.dataset import fingerprint
 from tether.envs import suite
 from tether.envs.continuous import CONTROL, LEVELS, ActorPolicy, load_layers, reference_returns
-from tether.train import fingerprint
 
 PENDULUM = [f"pendulum-{level}-v0" for level in LEVELS]
 MUJOCO = [f"{key}-{level}-v0" for key in ("hopper", "halfcheetah", "walker2d") for level in LEVELS]

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from tether.data import Box, Dataset, Discrete
+from tether.engine import Run, train
 from tether.errors import ConfigError, DatasetError
-from tether.train import Run, train
 
 
 @pytest.fixture(scope="module")
@@ -108,7 +108,7 @@ def test_a_fresh_start_clears_stale_checkpoints(data, tmp_path):
 
 
 def test_sampled_batches_bootstrap_timeouts_and_not_terminals(tiny_discrete):
-    from tether.train import DeviceData
+    from tether.engine import DeviceData
 
     batch = DeviceData.from_dataset(tiny_discrete).sample(jax.random.PRNGKey(0), 500)
     obs, nxt = np.asarray(batch.observations), np.asarray(batch.next_observations)

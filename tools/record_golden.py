@@ -70,7 +70,7 @@ def outputs(run, probe) -> dict:
 
 def record() -> dict:
     from tether import algos
-    from tether.train import train
+    from tether.engine import train
 
     data, probe = datasets()
     runs = {}

@@ -1,4 +1,17 @@
-"""tether: offline reinforcement learning from a fixed dataset, with the evidence to trust it."""
+"""tether: offline reinforcement learning from a fixed dataset, with the evidence to trust it.
+
+    data = tether.load("cartpole-medium-v0")               # a file, or a benchmark set by name
+    run = tether.train(data, tether.algos.IQL(expectile=0.8), steps=2_000, seeds=3)
+    rec = tether.recommend([run, tether.train(data, "bc", steps=2_000)], data)
+    rec.policy.export("policy.onnx")                        # when the gate says deploy
+
+The training and evaluation parts (JAX) are imported on first use: `import tether` and reading a
+dataset file need only NumPy and pyarrow.
+"""
+
+from __future__ import annotations
+
+import importlib
 
 from tether._version import __version__
 from tether.data import Box, Dataset, DatasetError, Discrete, registry
@@ -22,25 +35,32 @@ def load(name_or_path):
     return registry.load_any(name_or_path)
 
 
-def train(dataset, algo, config=None, **kwargs):
-    """Train an algorithm on a dataset; see tether.train.train for the options."""
-    from tether.train import train as _train
+# name → (module, attribute): the face's functions, each imported where it lives on first use
+_LAZY = {
+    "train": ("tether.engine", "train"),
+    "load_run": ("tether.engine", "load_run"),
+    "Run": ("tether.engine", "Run"),
+    "RunConfig": ("tether.engine", "RunConfig"),
+    "Policy": ("tether.engine", "Policy"),
+    "evaluate": ("tether.rollouts", "evaluate"),
+    "recommend": ("tether.ope.commands", "run_recommend"),
+}
+_MODULES = ("algos", "ope")  # subpackages reachable as tether.algos, tether.ope
 
-    return _train(dataset, algo, config, **kwargs)
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        module, attr = _LAZY[name]
+        value = getattr(importlib.import_module(module), attr)
+        globals()[name] = value
+        return value
+    if name in _MODULES:
+        return importlib.import_module(f"tether.{name}")
+    raise AttributeError(f"module 'tether' has no attribute {name!r}")
 
 
-def load_run(path):
-    """Read a run folder written by train(out=...)."""
-    from tether.train import Run
-
-    return Run.load(path)
-
-
-def evaluate(run, env_id, episodes=10, seed=0):
-    """Roll every seed's policy out in a gymnasium environment; see tether.evaluate."""
-    from tether.evaluate import evaluate as _evaluate
-
-    return _evaluate(run, env_id, episodes=episodes, seed=seed)
+def __dir__():
+    return sorted([*globals(), *_LAZY, *_MODULES])
 
 
 __all__ = [
@@ -49,10 +69,16 @@ __all__ = [
     "Dataset",
     "DatasetError",
     "Discrete",
+    "Policy",
+    "Run",
+    "RunConfig",
     "TetherError",
     "__version__",
+    "algos",
     "evaluate",
     "load",
     "load_run",
+    "ope",
+    "recommend",
     "train",
 ]

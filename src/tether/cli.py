@@ -280,7 +280,7 @@ def train(algo, dataset_path, steps, seeds, seed, out, resume, batch_size, chunk
         raise click.UsageError("--stop-on-divergence needs the diagnostics; drop --no-diagnostics")
     from tether import algos as registry
     from tether import load
-    from tether.train import train as run_training
+    from tether.engine import train as run_training
 
     registry.get(algo)  # an unknown name fails before the dataset is read
     options = {**runconfig.algo_options(algo), **_parse_set(overrides)}
@@ -320,8 +320,8 @@ def train(algo, dataset_path, steps, seeds, seed, out, resume, batch_size, chunk
 def evaluate(run_dir, env_id, episodes, seed, json_path) -> None:
     """Roll every seed's policy out and print mean ± std return per seed; the results are saved
     as RUN/evaluation.json, where `tether report` finds them."""
-    from tether.evaluate import evaluate as run_eval
-    from tether.train import Run
+    from tether.engine import Run
+    from tether.rollouts import evaluate as run_eval
 
     result = run_eval(Run.load(run_dir), env_id, episodes=episodes, seed=seed)
     scores = result.normalized
@@ -376,9 +376,11 @@ def export_(run_dir, seed, fmt, out) -> None:
     """Write one seed's greedy policy for use without JAX: action and the logits or Q-values
     it takes the argmax of (observation normalisation included). Checked against the JAX policy
     on random observations before it is written."""
-    from tether.export import export
+    from tether.engine import load_run
+    from tether.export import check_destination, export
 
-    r = export(run_dir, out, fmt, seed=seed)
+    check_destination(out, fmt)  # a missing extra or folder is said before the run is loaded
+    r = export(load_run(run_dir, seed=seed), out, fmt, seed=seed)
     click.echo(f"wrote {out}: {r.algo} seed {r.seed} at step {r.step}, outputs {', '.join(r.outputs)}; "
                f"matches the JAX policy (largest difference {r.max_abs_diff:.1e})")
 

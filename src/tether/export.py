@@ -39,48 +39,21 @@ class Exported:
     max_abs_diff: float  # over every output but the action, on CHECK_ROWS random observations
 
 
-def _missing_seed(where, seeds: list[int], seed: int) -> ConfigError:
-    listed = ", ".join(map(str, seeds))
-    return ConfigError(f"{where} has no seed {seed}; its seeds are {listed}")
+def format_of(path: str | Path) -> str:
+    """The export format a file name asks for: .npz → numpy, .onnx → onnx."""
+    suffix = Path(path).suffix.lower()
+    known = {".npz": "numpy", ".onnx": "onnx"}
+    if suffix not in known:
+        raise ConfigError(f"{path}: say the format (numpy or onnx), or name the file .npz or .onnx")
+    return known[suffix]
 
 
-def _refuse_missing_seed(run_dir: Path, seed: int | None) -> None:
-    """A seed the run does not have is refused from its config.json alone, before the networks
-    are built; anything unreadable there is left for Run.load to name."""
-    from tether.train import CONFIG_FILE
-
-    try:
-        settings = json.loads((run_dir / CONFIG_FILE).read_text())["settings"]
-        seeds = [int(settings["seed"]) + i for i in range(int(settings["seeds"]))]
-    except (OSError, ValueError, KeyError, TypeError):
-        return
-    if seed is not None and seed not in seeds:
-        raise _missing_seed(run_dir, seeds, seed)
-
-
-def policy_graph(run, seed: int | None = None) -> tuple[int, PolicyGraph]:
-    """(seed, graph) of one seed of `run`: by default its first seed."""
-    seeds = run.seeds
-    seed = seeds[0] if seed is None else seed
-    if seed not in seeds:
-        raise _missing_seed(run.path or "the run", seeds, seed)
-    if run.algo.policy is None:
-        raise ConfigError(f"{run.algo.name} cannot be exported yet (it defines no policy graph)")
-    graph = run.algo.policy(run.seed_state(seeds.index(seed)), run.config, run.spec)
-    return seed, graph
-
-
-def export(run, out: str | Path, format: str, seed: int | None = None) -> Exported:
-    """Write one seed's policy of `run` (a Run or a run folder) to `out`, atomically.
-
-    The file is built in memory, run (by the NumPy loader or onnxruntime) on random observations
-    and compared with the JAX policy; only an export that matches is written.
-    """
-    from tether.train import Run
-
+def check_destination(out: str | Path, format: str) -> Path:
+    """`out` as a Path, once the format is known, its extra installed and the folder there: what
+    can be said before a run is loaded."""
     if format not in FORMATS:
         raise ConfigError(f"unknown export format {format!r}; known: {', '.join(FORMATS)}")
-    if format == "onnx":  # before the run is loaded: a missing extra is the first thing to say
+    if format == "onnx":
         for module in ("onnx", "onnxruntime"):
             require(module, extra="onnx", feature=ONNX_FEATURE)
     out = Path(out)
@@ -88,9 +61,28 @@ def export(run, out: str | Path, format: str, seed: int | None = None) -> Export
         raise ConfigError(f"--out {out} is a folder; give a file name")
     if not out.parent.is_dir():
         raise ConfigError(f"--out {out}: folder {out.parent} does not exist")
-    if not isinstance(run, Run):
-        _refuse_missing_seed(Path(run), seed)
-        run = Run.load(run)
+    return out
+
+
+def policy_graph(run, seed: int | None = None) -> tuple[int, PolicyGraph]:
+    """(seed, graph) of one seed of `run`: by default its first seed."""
+    seeds = run.seeds
+    seed = seeds[0] if seed is None else seed
+    index = run.seed_index(seed)
+    if run.algo.policy is None:
+        raise ConfigError(f"{run.algo.name} cannot be exported yet (it defines no policy graph)")
+    graph = run.algo.policy(run.seed_state(index), run.config, run.spec)
+    return seed, graph
+
+
+def export(run, out: str | Path, format: str, seed: int | None = None) -> Exported:
+    """Write one seed's policy of `run` (a tether.engine.Run, or anything with its fields) to
+    `out`, atomically.
+
+    The file is built in memory, run (by the NumPy loader or onnxruntime) on random observations
+    and compared with the JAX policy; only an export that matches is written.
+    """
+    out = check_destination(out, format)
     seed, graph = policy_graph(run, seed)
     meta = {
         "format": NPZ_FORMAT,

@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from tether.atomic import atomic_write
+from tether.engine import train
 from tether.envs import tabular
 from tether.envs import two_state as ts
-from tether.train import train
 
 EXTRAPOLATED_Q = 5.0  # the lesson's "say 5" for Q(s2, a2)
 CARTPOLE_DATASET = "cartpole-narrow-v0"
@@ -235,8 +235,8 @@ def render(result: dict) -> list:
 def cartpole(folder: Path, mode: Mode, *, seeds: int | None, seed: int, progress: bool) -> dict:
     """Naive dqn vs bc, bcq, cql, iql on a low-coverage CartPole dataset; dqn online; sizes."""
     from tether.data import load_any
-    from tether.evaluate import evaluate
     from tether.online import train_online
+    from tether.rollouts import evaluate
 
     n_seeds = seeds or mode.seeds
     data = load_any(CARTPOLE_DATASET)

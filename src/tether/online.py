@@ -19,10 +19,9 @@ import numpy as np
 from tether import algos
 from tether.algos.core import Batch, Spec
 from tether.data.spaces import Discrete, space_from_gymnasium
-from tether.errors import ConfigError
-from tether.evaluate import make_vector_env
-from tether.train import (
+from tether.engine import (
     Run,
+    RunConfig,
     Settings,
     chunk_runner,
     init_keys,
@@ -31,6 +30,8 @@ from tether.train import (
     per_seed,
     progress_bar,
 )
+from tether.errors import ConfigError
+from tether.rollouts import make_vector_env
 
 
 class Replay(NamedTuple):
@@ -202,7 +203,7 @@ def train_online(
     finally:
         env.close()
     return Run(algorithm, cfg, spec, settings, run_state[0], done, metrics, None,
-               {"env_id": env_id, "online": True})
+               RunConfig(algorithm, cfg, settings, spec))
 
 
 def _epsilon(t: int, start: float, end: float, decay: int) -> float:

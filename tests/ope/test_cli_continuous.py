@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from tether.cli import main
+from tether.engine import train
 from tether.envs.collect import rollouts
-from tether.train import train
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from test_algos_continuous import pendulum_controller  # noqa: E402

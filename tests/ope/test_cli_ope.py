@@ -6,9 +6,9 @@ import pytest
 
 from helpers import assert_one_line_error, run_cli
 from tether.cli import main
+from tether.engine import train
 from tether.envs import two_state as ts
 from tether.envs.collect import rollouts
-from tether.train import train
 
 
 @pytest.fixture(scope="module")

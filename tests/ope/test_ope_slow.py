@@ -47,16 +47,16 @@ def test_continuous_fqe_on_pendulum_matches_rollouts(tmp_path, capsys):
     """`tether ope` on BC and TD3+BC runs from noisy-controller Pendulum data: FQE of each run's
     deterministic act within 10 % of its discounted value by rollouts from the same initial states
     as the data's episodes (env seeds 0..19: Pendulum's dynamics and the policies are deterministic,
-    so the truth carries no sampling noise), whose undiscounted returns are tether.evaluate's."""
+    so the truth carries no sampling noise), whose undiscounted returns are tether.rollouts.evaluate's."""
     import json
     import sys
     from pathlib import Path
 
     from tether.cli import main
+    from tether.engine import Run, train
     from tether.envs.collect import rollouts
-    from tether.evaluate import evaluate
-    from tether.ope.commands import load_policies
-    from tether.train import Run, train
+    from tether.ope.core import policies_of
+    from tether.rollouts import evaluate
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from test_algos_continuous import pendulum_controller
@@ -71,7 +71,7 @@ def test_continuous_fqe_on_pendulum_matches_rollouts(tmp_path, capsys):
     main(["ope", *runs, "--dataset", str(tmp_path / "pendulum.parquet"), "--method", "fqe,wdr,wis",
           "--fqe-steps", "5000", "--bootstrap", "50", "--json", "-"])
     out = json.loads(capsys.readouterr().out)
-    policies, names, _ = load_policies(runs, data)
+    policies, names, _, _ = policies_of(runs, data)
     truth = rollout_values(policies, "Pendulum-v1", episodes=20, gamma=0.97, seed=0)
     print({p["policy"]: {m: e["value"] for m, e in p["estimates"].items()} for p in out["policies"]}, truth)
     for p, t, run_dir in zip(out["policies"], truth, runs, strict=True):
@@ -93,9 +93,9 @@ def test_continuous_stochastic_actor_on_pendulum_matches_rollouts(tmp_path, caps
     from pathlib import Path
 
     from tether.cli import main
+    from tether.engine import train
     from tether.envs.collect import rollouts
-    from tether.ope.commands import load_policies
-    from tether.train import train
+    from tether.ope.core import policies_of
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from test_algos_continuous import pendulum_controller
@@ -108,12 +108,12 @@ def test_continuous_stochastic_actor_on_pendulum_matches_rollouts(tmp_path, caps
     main(["ope", run, "--dataset", str(tmp_path / "pendulum.parquet"), "--stochastic", "--method",
           "fqe,wdr,pdis", "--fqe-steps", "15000", "--bootstrap", "50", "--json", "-"])
     (p,) = json.loads(capsys.readouterr().out)["policies"]
-    policies, _, _ = load_policies([run], data, stochastic=True)
+    policies, _, _, _ = policies_of([run], data, stochastic=True)
     runs = [rollout_values(policies, "Pendulum-v1", episodes=20, gamma=0.97, seed=0, action_seed=1 + k)[0]
             for k in range(10)]
     truth = np.mean([r["discounted"] for r in runs])
     se = np.std([r["discounted"] for r in runs], ddof=1) / np.sqrt(len(runs))
-    mode, _, _ = load_policies([run], data)
+    mode, _, _, _ = policies_of([run], data)
     mode_truth = rollout_values(mode, "Pendulum-v1", episodes=20, gamma=0.97, seed=0)[0]["discounted"]
     print({m: e["value"] for m, e in p["estimates"].items()}, truth, se, mode_truth)
     fqe_value = p["estimates"]["fqe"]["value"]

@@ -73,8 +73,9 @@ def true_off_share(check: shift.ShiftCheck, push_of) -> np.ndarray:
 def test_a_drifting_policy_is_flagged_and_a_holding_one_is_not(discrete):
     data = line_data(discrete)
     hold, drift = policies(discrete)
+    check = shift.prepare_check(data, GAMMA)  # fitted once, for the evaluation and the truth below
     ev = evaluate([hold, drift], data, "fqe" if not discrete else "fqe,wis", fqe_steps=500, bootstrap=20,
-                  state_shift=True)
+                  state_shift=check)
     h, d = (p.state_shift for p in ev.policies)
     assert h["checked"] and d["checked"] and h["horizon"] == 20 and h["starts"] == EPISODES
     print(h["off_data"], h["off_data_control"], d["off_data"], d["off_data_control"])
@@ -84,7 +85,6 @@ def test_a_drifting_policy_is_flagged_and_a_holding_one_is_not(discrete):
     assert d["off_data"] > 0.3 and d["flagged"]
     assert d["off_data_by_step"][-1] > d["off_data_by_step"][0]
     # ... as the true system does, step for step
-    check = shift.prepare_check(data, GAMMA)
     truth = true_off_share(check, lambda s: np.ones_like(s) * (1.0 if discrete else PUSH[0]))
     print("max step difference", np.abs(np.asarray(d["off_data_by_step"]) - truth).max())
     assert d["off_data"] == pytest.approx(truth.mean(), abs=0.1), (d["off_data"], truth.mean())

@@ -96,7 +96,7 @@ def counts_model(dataset: Dataset, tab: TabularStates) -> np.ndarray:
 
 def bc_model(dataset: Dataset, steps: int = 3000, seed: int = 0, hidden=(64, 64)) -> np.ndarray:
     """π̂_b(·|s_i) from behavioural cloning trained on the engine (tether's own bc algorithm)."""
-    from tether.train import train
+    from tether.engine import train
 
     run = train(dataset, "bc", {"hidden": tuple(hidden)}, steps=steps, seeds=1, seed=seed,
                 batch_size=256, chunk_size=min(1000, steps), progress=False, diagnostics=False)

@@ -3,31 +3,11 @@ evaluate every seed's policy, roll them out when an environment is given, render
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from tether.data.dataset import Dataset
-from tether.ope.core import OPEError, StochasticRunPolicy, run_policies
+from tether.ope.core import OPEError, StochasticRunPolicy, policies_of
 from tether.ope.evaluate import Evaluation, evaluate, observed, rows, shift_lines
-from tether.ope.gate import Recommendation, decide
+from tether.ope.gate import Recommendation, recommend
 from tether.ope.selection import compare, rollout_values
-
-
-def load_policies(run_dirs: list[str], dataset: Dataset, stochastic: bool = False,
-                  smoothing: float | None = None):
-    """(policies, names, kinds) of every seed of every run, checked against the dataset;
-    smoothing: σ in unit actions of continuous runs' Gaussian smoothing (for the IS family)."""
-    from tether.train import Run
-
-    policies, names, kinds = [], [], []
-    for d in run_dirs:
-        run = Run.load(d)
-        for p in run_policies(run, stochastic, dataset, smoothing):
-            policies.append(p)
-            names.append(f"{Path(d).name}/seed{run.seeds[p.index]}")
-            kinds.append(run.algo.name)
-    if len(set(names)) != len(names):
-        raise OPEError("two runs share a folder name; give them distinct names")
-    return policies, names, kinds
 
 
 def with_truth(ev: Evaluation, policies, env_id: str, episodes: int, seed: int) -> dict:
@@ -47,27 +27,37 @@ def with_truth(ev: Evaluation, policies, env_id: str, episodes: int, seed: int) 
     return sel
 
 
-def run_ope(run_dirs, dataset: Dataset, *, methods="all", env_id=None, episodes=20, env_seed=1_000_000,
+def run_ope(runs, dataset: Dataset, *, methods="all", env_id=None, episodes=20, env_seed=1_000_000,
             stochastic=False, smoothing=None, **options) -> tuple[Evaluation, dict | None]:
-    policies, names, _ = load_policies(list(run_dirs), dataset, stochastic, smoothing)
+    """Every estimator's value of every seed of `runs` (Run objects or run folders) on `dataset`,
+    and, with an environment, each one's error against rollouts."""
+    policies, names, _, _ = policies_of(list(runs), dataset, stochastic, smoothing)
     ev = evaluate(policies, dataset, methods, names=names, **options)
     sel = with_truth(ev, policies, env_id, episodes, env_seed) if env_id else None
     return ev, sel
 
 
-def run_recommend(run_dirs, dataset: Dataset, *, method="wdr", bound="bootstrap", margin=0.0, env_id=None,
-                  episodes=20, env_seed=1_000_000, stochastic=False, smoothing=None, **options) -> Recommendation:
-    policies, names, kinds = load_policies(list(run_dirs), dataset, stochastic, smoothing)
+def run_recommend(runs, dataset: Dataset, *, method="wdr", bound="bootstrap", margin=0.0, env_id=None,
+                  episodes=20, env_seed=1_000_000, stochastic=False, smoothing=None,
+                  **options) -> Recommendation:
+    """The deployment gate over every seed of `runs` (Run objects or run folders) on `dataset`:
+    `.deploy`, `.reason`, and `.policy` — the chosen seed as a tether.engine.Policy (act, probs,
+    export) — or None to keep the behaviour policy. Options as tether.ope.evaluate's; with
+    `env_id`, each estimate is also compared with rollouts there."""
+    policies, names, kinds, sources = policies_of(list(runs), dataset, stochastic, smoothing)
     if bound == "hcope" and method != "is":
         raise OPEError("the hcope bound is trajectory-wise IS's: use it with --method is")
-    ev = evaluate(policies, dataset, [method], names=names, **options)
-    rec = decide(ev, method=method, bound=bound, margin=margin, kinds=kinds)
-    chosen = next((p for p, n in zip(policies, names, strict=True) if n == rec.choice), None)
-    if isinstance(chosen, StochasticRunPolicy):
-        rec.reason += (f" This is the value of {rec.choice}'s stochastic actor: tether's act and export give its "
-                       "mode, a different policy, so deploy by sampling from the actor.")
+    rec = recommend(policies, dataset, method=method, bound=bound, margin=margin, names=names, kinds=kinds,
+                    **options)
+    if rec.choice is not None:
+        index = names.index(rec.choice)
+        run, seed = sources[index]
+        rec.policy = run.policy(seed)
+        if isinstance(policies[index], StochasticRunPolicy):
+            rec.reason += (f" This is the value of {rec.choice}'s stochastic actor: tether's act and export "
+                           "give its mode, a different policy, so deploy by sampling from the actor.")
     if env_id:
-        rec.selection = with_truth(ev, policies, env_id, episodes, env_seed)
+        rec.selection = with_truth(rec.evaluation, policies, env_id, episodes, env_seed)
     return rec
 
 

@@ -283,7 +283,7 @@ GAUSSIAN_BC = Algorithm(name="gaussian-bc", config=GaussianBCConfig, action_kind
 def runner(algorithm: Algorithm, cfg, spec: Spec, batch_size: int, data_axis=None):
     """The engine's chunk runner, kept per (algorithm, config, spec): a new one would compile again
     on every call of `tether ope` in one process, for the same shapes."""
-    from tether.train import chunk_runner
+    from tether.engine import chunk_runner
 
     return chunk_runner(algorithm, cfg, spec, batch_size, data_axis=data_axis)
 
@@ -300,7 +300,7 @@ def behavior_model(dataset: Dataset, steps: int = 3000, seed: int = 0, hidden=(6
     Gaussian option) fitted on the engine by maximum likelihood of the logged actions as a
     *clipped* Gaussian, so actions saturated on a bound count as the mass beyond it rather than
     as ordinary points (which would shrink the fitted std)."""
-    from tether.train import DeviceData
+    from tether.engine import DeviceData
 
     space = dataset.action_space
     spec = Spec(dataset.obs_dim, space)  # observations are normalised here, so runners are shared

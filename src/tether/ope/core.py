@@ -3,6 +3,7 @@ episodes as padded [episode, step] arrays, and the checks that refuse what canno
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -75,7 +76,7 @@ class RunPolicy:
     """One seed of a trained run, as tether deploys it: greedy `act` (one-hot probabilities), or
     with stochastic=True the algorithm's own action_probs (e.g. BC's softmax)."""
 
-    run: object  # tether.train.Run
+    run: object  # tether.engine.Run
     index: int
     stochastic: bool = False
 
@@ -107,7 +108,7 @@ class ContinuousRunPolicy:
     evaluates act itself; the density-based estimators its Gaussian smoothing of σ = `smoothing`
     in unit actions (tether.ope.continuous.DeterministicPolicy explains the rule)."""
 
-    run: object  # tether.train.Run
+    run: object  # tether.engine.Run
     index: int
     smoothing: float
 
@@ -142,7 +143,7 @@ class StochasticRunPolicy:
     the bounds as `run.algo.squash` says. Every estimator evaluates it: IS weighs by its density,
     FQE backs up sampled actions."""
 
-    run: object  # tether.train.Run
+    run: object  # tether.engine.Run
     index: int
 
     smoothing = None  # the policy is itself stochastic: nothing is added for the IS family
@@ -383,3 +384,40 @@ def effective_sample_size(weights: np.ndarray) -> float | None:
     if not np.isfinite(sq):
         return None
     return float(np.sum(w) ** 2 / sq) if sq > 0 else 0.0
+
+
+def is_run(item) -> bool:
+    """A tether.engine.Run, or the path of a run folder (what policies_of expands into policies)."""
+    from tether.engine import Run
+
+    return isinstance(item, (Run, str, os.PathLike))
+
+
+def policies_of(runs, dataset: Dataset, stochastic: bool = False, smoothing: float | None = None):
+    """(policies, names, algorithm names, (run, seed) per policy) of every seed of every run — a
+    tether.engine.Run or a run folder's path — checked against the dataset. A name is the run's
+    folder name (its algorithm's, for a run in memory) and the seed, `iql/seed0`; runs of one name
+    are told apart by a suffix (`iql-2/seed0`), so every name is unique. A policy given as itself
+    is kept, under its `name`."""
+    from tether.engine import Run
+
+    policies, names, kinds, sources, taken = [], [], [], [], {}
+    for item in runs:
+        if not is_run(item):
+            policies.append(item)
+            names.append(getattr(item, "name", f"policy {len(policies) - 1}"))
+            kinds.append(None)
+            sources.append(None)
+            continue
+        run = item if isinstance(item, Run) else Run.load(item)
+        base = run.path.name if run.path is not None else run.algo.name
+        taken[base] = taken.get(base, 0) + 1
+        label = base if taken[base] == 1 else f"{base}-{taken[base]}"
+        for p in run_policies(run, stochastic, dataset, smoothing):
+            seed = run.seeds[p.index]
+            policies.append(p)
+            names.append(f"{label}/seed{seed}")
+            kinds.append(run.algo.name)
+            sources.append((run, seed))
+    return policies, names, kinds, sources
+

@@ -16,6 +16,8 @@ from tether.ope.core import (
     behavior_value,
     check_policy,
     dataset_gamma,
+    is_run,
+    policies_of,
 )
 from tether.ope.inputs import prepare
 
@@ -70,15 +72,20 @@ class Evaluation:
                 "warnings": self.warnings, "policies": [p.to_dict() for p in self.policies]}
 
 
-def evaluate(policies: list[Policy], dataset: Dataset, methods="all", *, names: list[str] | None = None,
+def evaluate(policies: list, dataset: Dataset, methods="all", *, names: list[str] | None = None,
              gamma: float | None = None, behavior: str | Behavior = "auto",
              bootstrap: int = DEFAULT_BOOTSTRAP, confidence: float = DEFAULT_CONFIDENCE, seed: int = 0,
              fqe_steps: int = 20_000, fqe_bootstrap: int = 0, fqe_config: dict | None = None,
-             state_shift: bool = False) -> Evaluation:
-    """Each method's Estimate for each policy; the behaviour model and FQE are fitted once.
+             state_shift: bool | shift.ShiftCheck = False) -> Evaluation:
+    """Each method's Estimate for each policy (an OPE Policy, or a run — tether.engine.Run or a
+    run folder — for every seed of it); the behaviour model and FQE are fitted once.
     state_shift=True also runs tether.ope.shift's check for each policy (a dynamics model fitted
-    once): a flagged policy's fqe, dr, wdr and model estimates carry its warning."""
+    once, or the one given: a ShiftCheck from shift.prepare_check on this dataset): a flagged
+    policy's fqe, dr, wdr and model estimates carry its warning."""
     methods = parse_methods(methods)
+    if any(is_run(p) for p in policies):  # runs and run folders: every seed's policy
+        policies, found, _, _ = policies_of(policies, dataset)
+        names = names or found
     for p in policies:
         check_policy(p, dataset)
     g = dataset_gamma(dataset, gamma)
@@ -93,7 +100,8 @@ def evaluate(policies: list[Policy], dataset: Dataset, methods="all", *, names: 
         fitter = fqe.fit if discrete else fqe_continuous.fit
         fitted = fitter(policies, dataset, gamma=g, steps=fqe_steps, bootstrap=fqe_bootstrap, seed=seed,
                         config=fqe_config)
-    check = shift.prepare_check(dataset, g, seed=seed) if state_shift else None
+    check = state_shift if isinstance(state_shift, shift.ShiftCheck) else (
+        shift.prepare_check(dataset, g, seed=seed) if state_shift else None)
     control = check.control() if check is not None else None
     results = []
     for i, p in enumerate(policies):
@@ -143,7 +151,7 @@ def evaluate(policies: list[Policy], dataset: Dataset, methods="all", *, names: 
         behavior=behavior_value(dataset, g, bootstrap=bootstrap, confidence=confidence, seed=seed),
         behavior_model=b.describe(), policies=results,
         settings={"methods": methods, "bootstrap": bootstrap, "confidence": confidence, "seed": seed,
-                  "fqe_steps": fqe_steps, "fqe_bootstrap": fqe_bootstrap, "state_shift": state_shift,
+                  "fqe_steps": fqe_steps, "fqe_bootstrap": fqe_bootstrap, "state_shift": check is not None,
                   "fqe_config": None if fitted is None else {"hidden": list(fitted.config.hidden),
                                                              "learning_rate": fitted.config.learning_rate,
                                                              "target_update_period": fitted.config.target_update_period}},

@@ -21,6 +21,7 @@ import optax
 from tether.algos.core import Algorithm, Metrics, Spec, ood_q, take
 from tether.algos.nets import MLP
 from tether.data.dataset import Dataset
+from tether.engine import DeviceData, chunk_runner
 from tether.ope.core import (
     DEFAULT_CONFIDENCE,
     OPEError,
@@ -31,7 +32,6 @@ from tether.ope.core import (
     policy_probs,
     resample_counts,
 )
-from tether.train import DeviceData, chunk_runner
 
 
 @dataclass(frozen=True)

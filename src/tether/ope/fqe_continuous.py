@@ -24,10 +24,10 @@ import optax
 from tether.algos.core import Algorithm, Metrics, Spec
 from tether.algos.nets import Critic
 from tether.data.dataset import Dataset
+from tether.engine import DeviceData
 from tether.ope import continuous as c
 from tether.ope.core import OPEError, Policy, check_policy, dataset_gamma
 from tether.ope.fqe import FQEConfig, divergence_of, episode_resamples, train_members
-from tether.train import DeviceData
 
 
 class CFQEState(NamedTuple):

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 from tether.data.dataset import Dataset
 from tether.ope import importance
-from tether.ope.core import DEFAULT_CONFIDENCE, OPEError, Policy
+from tether.ope.core import DEFAULT_CONFIDENCE, OPEError, Policy, policies_of
 from tether.ope.evaluate import DESCRIPTIONS, METHODS, NEEDS_Q, Evaluation, evaluate
 
 BOUNDS = ("bootstrap", "hcope")
@@ -34,6 +34,7 @@ class Recommendation:
     candidates: list[dict] = field(default_factory=list)
     evaluation: Evaluation | None = None
     selection: dict | None = None
+    policy: object | None = None  # the chosen seed as a tether.engine.Policy, set by ope.commands.recommend
 
     @property
     def deploy(self) -> bool:
@@ -130,8 +131,18 @@ def decide(ev: Evaluation, *, method: str = "wdr", bound: str = "bootstrap", mar
 def recommend(policies: list[Policy], dataset: Dataset, *, method: str = "wdr", bound: str = "bootstrap",
               margin: float = 0.0, names: list[str] | None = None, kinds: list[str | None] | None = None,
               confidence: float = DEFAULT_CONFIDENCE, **evaluate_options) -> Recommendation:
-    """Evaluate the candidates with `method` and apply the gate."""
+    """Evaluate the candidates with `method` and apply the gate. Candidates are OPE policies or
+    runs (tether.engine.Run, or run folders: every seed of each); for runs the recommendation's
+    `.policy` is the chosen seed as a tether.engine.Policy (act, probs, export), None when the
+    behaviour policy is kept."""
     if method not in METHODS:
         raise OPEError(f"unknown OPE method {method!r}; known: {', '.join(METHODS)}")
+    policies, found, found_kinds, sources = policies_of(policies, dataset)
+    names = names or found
     ev = evaluate(policies, dataset, [method], names=names, confidence=confidence, **evaluate_options)
-    return decide(ev, method=method, bound=bound, margin=margin, kinds=kinds)
+    rec = decide(ev, method=method, bound=bound, margin=margin,
+                 kinds=kinds or (found_kinds if any(found_kinds) else None))
+    if rec.choice is not None and sources[names.index(rec.choice)] is not None:
+        run, seed = sources[names.index(rec.choice)]
+        rec.policy = run.policy(seed)
+    return rec

@@ -75,7 +75,7 @@ def rollout_values(policies: list[Policy], env_id: str, *, episodes: int = 20, g
     a Gaussian policy by samples. action_seed (default: seed) seeds the actions' draws, so the
     same initial states can be replayed with fresh action noise."""
     from tether.data.spaces import space_from_gymnasium
-    from tether.evaluate import make_vector_env
+    from tether.rollouts import make_vector_env
 
     n_p = len(policies)
     env = make_vector_env(env_id, n_p * episodes)

@@ -153,8 +153,8 @@ def _predict_jit(cfg: DynamicsConfig, spec: Spec):
 
 def fit_dynamics(dataset: Dataset, steps: int = STEPS, seed: int = 0, hidden=(64, 64)) -> DynamicsModel:
     from tether.algos.core import observation_stats
+    from tether.engine import DeviceData
     from tether.ope import continuous as c
-    from tether.train import DeviceData
 
     space = dataset.action_space
     spec = Spec(dataset.obs_dim, space)  # observations are normalised here, so runners are shared

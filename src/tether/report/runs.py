@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tether.errors import ConfigError
-from tether.evaluate import EVALUATION_FILE
+from tether.engine import Settings
+from tether.engine import folder as run_files
 from tether.report.document import Document
 
 COLORS = ["#c0392b", "#7f8c8d", "#2980b9", "#27ae60", "#8e44ad", "#e67e22", "#16a085", "#2c3e50"]
@@ -23,8 +23,8 @@ _T95 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2
 
 
 @dataclass
-class RunFolder:
-    """One run folder as found on disk."""
+class FoundRun:
+    """One run folder as the report finds it: what it holds, and what it lacks."""
 
     path: Path
     config: dict
@@ -46,8 +46,7 @@ class RunFolder:
 
     @property
     def seeds(self) -> list[int]:
-        st = self.config.get("settings", {})
-        return [st.get("seed", 0) + i for i in range(st.get("seeds", 1))]
+        return Settings(**self.config["settings"]).seed_values
 
     @property
     def dataset_key(self) -> str:
@@ -69,54 +68,36 @@ class RunFolder:
         return np.asarray(s), np.asarray(v, dtype=float)
 
 
-def read_run_folder(path: str | Path) -> RunFolder:
+def read_run_folder(path: str | Path) -> FoundRun:
     """Everything a run folder holds, and a list of what it lacks; not a run folder → ConfigError."""
-    from tether.train import (
-        CHECKPOINT_DIR,
-        CONFIG_FILE,
-        DIAGNOSTICS_FILE,
-        METRICS_FILE,
-        PARAMS_FILE,
-        read_json,
-        read_metrics,
-    )
-
-    path = Path(path)
-    if not path.is_dir():
-        raise ConfigError(f"{path} is not a run folder (no such folder)")
-    cfg_file = path / CONFIG_FILE
-    if not cfg_file.is_file():
-        raise ConfigError(f"{path} is not a run folder (no {CONFIG_FILE})")
-    config = read_json(cfg_file)
-    if not isinstance(config, dict) or "algo" not in config or "settings" not in config:
-        raise ConfigError(f"{cfg_file} is not a tether run config (no algo or settings)")
+    folder = run_files.RunFolder(path)
+    config = folder.record_dict()
     missing = []
-    metrics = read_metrics(path)
-    if not (path / METRICS_FILE).is_file():
-        missing.append(f"{METRICS_FILE} (no training curves)")
+    metrics = folder.metrics()
+    if not folder.has_metrics_file():
+        missing.append(f"{run_files.METRICS_FILE} (no training curves)")
     elif not metrics:
-        missing.append(f"training metrics: {METRICS_FILE} is empty")
-    diag = read_json(path / DIAGNOSTICS_FILE, "diagnostics file") if (path / DIAGNOSTICS_FILE).is_file() else None
+        missing.append(f"training metrics: {run_files.METRICS_FILE} is empty")
+    diag = folder.diagnostics()
     if diag is None and config.get("diagnostics", {}).get("enabled", False):
-        missing.append(f"{DIAGNOSTICS_FILE} (the run stopped before its first check)")
-    evaluation = read_json(path / EVALUATION_FILE, "evaluation file") if (path / EVALUATION_FILE).is_file() else None
-    ckpts = sorted((path / CHECKPOINT_DIR).glob("step_*.msgpack"))
-    last_ckpt = int(ckpts[-1].stem.split("_")[1]) if ckpts else None
-    has_params = (path / PARAMS_FILE).is_file()
+        missing.append(f"{run_files.DIAGNOSTICS_FILE} (the run stopped before its first check)")
+    evaluation = folder.evaluation()
+    last_ckpt = folder.latest_checkpoint_step()
+    has_params = folder.has_params()
     steps = config["settings"].get("steps")
     if not has_params:
         where = f"its latest checkpoint is step {last_ckpt}" if last_ckpt else "it has no checkpoint either"
-        missing.append(f"{PARAMS_FILE}: the run did not finish ({where} of {steps})")
+        missing.append(f"{run_files.PARAMS_FILE}: the run did not finish ({where} of {steps})")
     if evaluation is None:
-        missing.append(f"{EVALUATION_FILE} (no evaluation returns)")
-    return RunFolder(path, config, metrics, diag, evaluation, has_params, last_ckpt, missing)
+        missing.append(f"{run_files.EVALUATION_FILE} (no evaluation returns)")
+    return FoundRun(folder.path, config, metrics, diag, evaluation, has_params, last_ckpt, missing)
 
 
-def evaluate_missing(runs: list[RunFolder], episodes: int, seed: int = 0, env_id: str | None = None) -> list[str]:
+def evaluate_missing(runs: list[FoundRun], episodes: int, seed: int = 0, env_id: str | None = None) -> list[str]:
     """Roll out runs that have parameters but no evaluation.json, where the environment is known
     (from --env or the dataset's metadata); saves RUN/evaluation.json. Returns what it did."""
-    from tether.evaluate import evaluate
-    from tether.train import Run
+    from tether.engine import Run
+    from tether.rollouts import evaluate
 
     done = []
     for r in runs:
@@ -126,7 +107,7 @@ def evaluate_missing(runs: list[RunFolder], episodes: int, seed: int = 0, env_id
         result = evaluate(Run.load(r.path), env, episodes=episodes, seed=seed)
         result.save(r.path)
         r.evaluation = result.to_dict()
-        r.missing = [m for m in r.missing if not m.startswith(EVALUATION_FILE)]
+        r.missing = [m for m in r.missing if not m.startswith(run_files.EVALUATION_FILE)]
         done.append(f"evaluated {r.label} in {env}: {episodes} episodes per seed")
     return done
 
@@ -154,7 +135,7 @@ def compare(returns: np.ndarray, reference: np.ndarray) -> tuple[float, float, f
     return diff, diff - t * se, diff + t * se
 
 
-def verdict(run: RunFolder, bc: RunFolder | None) -> Verdict:
+def verdict(run: FoundRun, bc: FoundRun | None) -> Verdict:
     """Does this run beat BC on the same data? From the spread of the seeds' evaluation returns."""
     if bc is run:
         return Verdict("reference", f"{run.label} is the BC reference of this comparison.")
@@ -179,10 +160,10 @@ def verdict(run: RunFolder, bc: RunFolder | None) -> Verdict:
     return Verdict("not distinguishable", f"{run.label} — Beats BC? not distinguishable: {nums}; {span} includes 0.")
 
 
-def build(runs: list[RunFolder], title: str = "tether report") -> Document:
+def build(runs: list[FoundRun], title: str = "tether report") -> Document:
     """The report of several runs: one comparison per dataset."""
     doc = Document(title)
-    groups: dict[str, list[RunFolder]] = {}
+    groups: dict[str, list[FoundRun]] = {}
     for r in runs:
         groups.setdefault(r.dataset_key, []).append(r)
     for group in groups.values():
@@ -190,7 +171,7 @@ def build(runs: list[RunFolder], title: str = "tether report") -> Document:
     return doc
 
 
-def comparison(doc: Document, group: list[RunFolder], prefix: str = "") -> dict[str, Verdict]:
+def comparison(doc: Document, group: list[FoundRun], prefix: str = "") -> dict[str, Verdict]:
     """One dataset's runs: summary table, verdicts, alarms, curves, returns. Returns the verdicts."""
     import matplotlib
 
@@ -263,16 +244,16 @@ def comparison(doc: Document, group: list[RunFolder], prefix: str = "") -> dict[
     return verdicts
 
 
-def _final_step(r: RunFolder) -> int:
+def _final_step(r: FoundRun) -> int:
     steps = [m["step"] for m in r.metrics]
     return max(steps) if steps else (r.last_checkpoint or 0)
 
 
-def _has(r: RunFolder, key: str) -> bool:
+def _has(r: FoundRun, key: str) -> bool:
     return any(isinstance(m.get(key), (int, float)) for m in r.metrics)
 
 
-def _last(r: RunFolder, key: str, seed: int) -> float:
+def _last(r: FoundRun, key: str, seed: int) -> float:
     _, v = r.curve(key, seed)
     return float(v[-1]) if len(v) else float("nan")
 
@@ -292,7 +273,7 @@ def _grid(n: int, width: float = 3.4):
     return fig, axes.ravel()[:n]
 
 
-def _training_figure(group: list[RunFolder]):
+def _training_figure(group: list[FoundRun]):
     fig, axes = _grid(len(group))
     for ax, r in zip(axes, group, strict=True):
         keys = sorted({k for m in r.metrics for k in m if "loss" in k or "penalty" in k})
@@ -308,7 +289,7 @@ def _training_figure(group: list[RunFolder]):
     return fig
 
 
-def _values_figure(group: list[RunFolder], bound):
+def _values_figure(group: list[FoundRun], bound):
     group = [r for r in group if _has(r, "q_data")]
     fig, axes = _grid(len(group))
     for ax, r in zip(axes, group, strict=True):
@@ -331,7 +312,7 @@ def _values_figure(group: list[RunFolder], bound):
     return fig
 
 
-def _support_figure(group: list[RunFolder]):
+def _support_figure(group: list[FoundRun]):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.5, 3.0))
@@ -346,7 +327,7 @@ def _support_figure(group: list[RunFolder]):
     return fig
 
 
-def _returns_figure(group: list[RunFolder], behavior, bc):
+def _returns_figure(group: list[FoundRun], behavior, bc):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(1.3 * len(group) + 3, 3.2))
@@ -367,7 +348,7 @@ def _returns_figure(group: list[RunFolder], behavior, bc):
 
 
 def report(paths: list[str | Path], out: str | Path, *, evaluate_episodes: int | None = 10,
-           env_id: str | None = None) -> tuple[list[Path], list[RunFolder], list[str]]:
+           env_id: str | None = None) -> tuple[list[Path], list[FoundRun], list[str]]:
     """Read the run folders, evaluate where possible and missing, write OUT (.html) and its .md twin."""
     runs = [read_run_folder(p) for p in paths]
     notes = evaluate_missing(runs, evaluate_episodes, env_id=env_id) if evaluate_episodes else []

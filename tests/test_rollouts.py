@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
+from tether.engine import train
 from tether.envs.collect import rollouts
 from tether.errors import ConfigError
-from tether.evaluate import evaluate
-from tether.train import train
+from tether.rollouts import evaluate
 
 
 @pytest.fixture(scope="module")

@@ -11,11 +11,9 @@ import numpy as np
 
 from tether.atomic import atomic_write
 from tether.data.spaces import Discrete, space_from_gymnasium
+from tether.engine import Run, RunFolder
 from tether.errors import ConfigError
 from tether.extras import require_env
-from tether.train import Run
-
-EVALUATION_FILE = "evaluation.json"  # in a run folder: what `tether report` reads
 
 
 @dataclass(frozen=True)
@@ -66,7 +64,10 @@ class Evaluation:
         """Write the results as JSON to `path` (a run folder: its evaluation.json), atomically."""
         path = Path(path)
         data = json.dumps(self.to_dict(), indent=2).encode()
-        atomic_write(path / EVALUATION_FILE if path.is_dir() else path, data)
+        if path.is_dir():
+            RunFolder(path).write_evaluation(data)
+        else:
+            atomic_write(path, data)
         return data
 
 

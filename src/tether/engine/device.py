@@ -1,0 +1,118 @@
+"""The device side of training: the dataset resident once, batches sampled inside jit, chunks of
+updates as one lax.scan, seeds vmapped. Compiled once per (algorithm, config, spec)."""
+
+from __future__ import annotations
+
+from functools import lru_cache, partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tether.algos.core import Algorithm, Batch, Spec
+from tether.data.dataset import Dataset
+from tether.engine.record import Settings
+
+
+class DeviceData(NamedTuple):
+    """The dataset as the device holds it: observations once, next observations by index."""
+
+    observations: jax.Array  # [N + E, obs_dim]: every step's observation, then each final one
+    actions: jax.Array
+    rewards: jax.Array
+    terminals: jax.Array  # float32
+    next_index: jax.Array  # int32 [N] into observations
+
+    @classmethod
+    def from_dataset(cls, ds: Dataset) -> DeviceData:
+        actions = ds.actions.astype(np.int32) if ds.discrete else ds.actions
+        return cls(
+            jnp.asarray(np.concatenate([ds.observations, ds.final_observations])),
+            jnp.asarray(actions),
+            jnp.asarray(ds.rewards),
+            jnp.asarray(ds.terminals.astype(np.float32)),
+            jnp.asarray(ds.next_index.astype(np.int32)),
+        )
+
+    def sample(self, key: jax.Array, batch_size: int) -> Batch:
+        n = self.next_index.shape[0]
+        idx = jax.random.randint(key, (batch_size,), 0, n)
+        nxt = self.next_index[idx]
+        # The next action is the next row's, by the same index as the next observation: within an
+        # episode next_index is i + 1 < N; after an episode's last step it points past the steps
+        # (into the final observations), and no action was logged there. That row's next action
+        # is the row's own (any valid index would do) with has_next_action 0: after a terminal
+        # the backup is masked by (1 − d) anyway, and after a timeout or an unfinished log the
+        # target must not be pulled towards an action nobody took, so a penalty on it is off.
+        has_next = nxt < n
+        return Batch(
+            observations=self.observations[idx],
+            actions=self.actions[idx],
+            rewards=self.rewards[idx],
+            next_observations=self.observations[nxt],
+            terminals=self.terminals[idx],
+            next_actions=self.actions[jnp.where(has_next, nxt, idx)],
+            has_next_action=has_next.astype(jnp.float32),
+        )
+
+
+@lru_cache(maxsize=64)
+def chunk_runner(algorithm: Algorithm, cfg, spec: Spec, batch_size: int, data_axis: int | None = None):
+    """A jitted function running `length` updates for every seed at once.
+
+    `data` is anything with `sample(key, batch_size) -> Batch`: one dataset shared by the seeds
+    (data_axis None), or one per seed stacked on axis 0 (the online replay buffers). One function
+    per (algorithm, config, spec, batch size), so that runs alike (seeds, resumes, candidates)
+    compile once per data shape: a fresh jax.jit compiles again at every call.
+    """
+
+    def one_seed(carry, data, length: int):
+        def body(c, _):
+            state, key = c
+            key, sub = jax.random.split(key)
+            state, m = algorithm.update(state, data.sample(sub, batch_size), cfg, spec)
+            return (state, key), m
+
+        carry, ms = jax.lax.scan(body, carry, None, length=length)
+        return carry, jax.tree.map(jnp.mean, ms)
+
+    def all_seeds(carry, data, length: int):
+        # One seed runs unbatched: vmap over an axis of 1 made IQL's update 15–25 % dearer in CPU
+        # time here (a batch dimension on every matmul), and a lax.cond whose predicate vmap
+        # batches becomes a select that runs both branches. The same math either way.
+        if jax.tree.leaves(carry)[0].shape[0] == 1 and data_axis in (None, 0):
+            one = jax.tree.map(lambda x: x[0], carry)
+            data = data if data_axis is None else jax.tree.map(lambda x: x[0], data)
+            return jax.tree.map(lambda x: x[None], one_seed(one, data, length))
+        return jax.vmap(one_seed, in_axes=(0, data_axis, None))(carry, data, length)
+
+    run = jax.jit(all_seeds, static_argnums=2, donate_argnums=0)
+    return lambda carry, data, length: run(carry, data, length)
+
+
+def init_states(algorithm: Algorithm, spec: Spec, cfg, settings: Settings):
+    """Every seed's initial state, stacked on a leading axis."""
+    keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(s), 0) for s in settings.seed_values])
+    return _initializer(algorithm, spec, cfg)(keys)
+
+
+@lru_cache(maxsize=64)
+def _initializer(algorithm: Algorithm, spec: Spec, cfg):
+    return jax.jit(jax.vmap(lambda k: algorithm.init(k, spec, cfg)))
+
+
+def init_keys(settings: Settings) -> jax.Array:
+    """Every seed's sampling key, stacked."""
+    return jnp.stack([jax.random.fold_in(jax.random.PRNGKey(s), 1) for s in settings.seed_values])
+
+
+@partial(jax.jit, static_argnums=(0, 1, 2))
+def _per_seed_apply(fn, config, spec, state, obs):
+    axis = 0 if obs.ndim == 3 else None
+    return jax.vmap(lambda s, o: fn(s, o, config, spec), in_axes=(0, axis))(state, obs)
+
+
+def per_seed(fn, config, spec):
+    """fn(state, obs, config, spec) for every seed of stacked states: obs [B, d] shared, or [S, B, d]."""
+    return partial(_per_seed_apply, fn, config, spec)

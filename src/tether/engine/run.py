@@ -1,0 +1,309 @@
+"""A run: train an algorithm on a dataset for every seed at once, and the trained result — its
+stacked per-seed state, its metrics, its folder — with the policies it acts by."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tether import algos
+from tether import diagnostics as diag
+from tether.algos.core import Algorithm, Spec, observation_stats, reward_scale
+from tether.data.dataset import Dataset
+from tether.engine.device import DeviceData, chunk_runner, init_keys, init_states, per_seed
+from tether.engine.folder import RunFolder, read_state
+from tether.engine.record import DatasetRef, RunConfig, Settings
+from tether.errors import ConfigError, DatasetError
+
+
+@dataclass
+class Run:
+    """A trained (or partly trained) run: per-seed parameters stacked on a leading axis."""
+
+    algo: Algorithm
+    config: Any
+    spec: Spec
+    settings: Settings
+    state: Any
+    step: int
+    metrics: list[dict] = field(default_factory=list)
+    path: Path | None = None
+    record: RunConfig | None = None  # as config.json holds it; None for a run built in memory
+    diagnostics: dict | None = None  # what diagnostics.json holds: the bound, the probe, the alarm
+
+    @property
+    def seeds(self) -> list[int]:
+        return self.settings.seed_values
+
+    @property
+    def folder(self) -> RunFolder | None:
+        return None if self.path is None else RunFolder(self.path)
+
+    def seed_state(self, i: int) -> Any:
+        return jax.tree.map(lambda x: x[i], self.state)
+
+    def seed_index(self, seed: int) -> int:
+        """The position of `seed` on the state's leading axis; a seed the run lacks is refused."""
+        if seed not in self.seeds:
+            where = self.path or f"the {self.algo.name} run"
+            raise ConfigError(f"{where} has no seed {seed}; its seeds are {', '.join(map(str, self.seeds))}")
+        return self.seeds.index(seed)
+
+    def policy(self, seed: int | None = None) -> Policy:
+        """One seed's greedy policy (the run's first seed by default), to act with or export."""
+        return Policy(self, self.seeds[0] if seed is None else int(seed))
+
+    def _all_seeds(self, fn_name: str, obs) -> np.ndarray:
+        fn = getattr(self.algo, fn_name)
+        if fn is None:
+            raise ConfigError(f"{self.algo.name} has no {fn_name}")
+        return np.asarray(per_seed(fn, self.config, self.spec)(self.state, jnp.asarray(obs)))
+
+    def act(self, obs) -> np.ndarray:
+        """Actions of every seed's policy: obs [B, d] -> [S, B], or obs [S, B, d] -> [S, B]."""
+        return self._all_seeds("act", obs)
+
+    def action_probs(self, obs) -> np.ndarray:
+        return self._all_seeds("action_probs", obs)
+
+    def q_values(self, obs) -> np.ndarray:
+        return self._all_seeds("q_values", obs)
+
+    def action_dist(self, obs) -> tuple[np.ndarray, np.ndarray]:
+        """(loc, scale) [S, B, d] of every seed's stochastic actor in unit actions, before the
+        algorithm's squash (Algorithm.action_dist)."""
+        loc, scale = self._all_seeds("action_dist", obs)  # the pair, stacked: [2, S, B, d]
+        return loc, scale
+
+    @classmethod
+    def load(cls, path: str | Path) -> Run:
+        """Read a run folder; a run cut short loads from its latest checkpoint."""
+        folder = RunFolder(path)
+        if not folder.exists():
+            raise ConfigError(f"{folder.path} is not a run folder (no {folder.config_path.name})")
+        record = folder.record()
+        template = (init_states(record.algorithm, record.spec, record.config, record.settings),
+                    init_keys(record.settings))
+        source = folder.params_source()
+        if source is None:
+            raise ConfigError(f"{folder.path} holds no parameters yet (no params.msgpack, no checkpoint)")
+        step, (state, _) = read_state(source, template)
+        return cls(record.algorithm, record.config, record.spec, record.settings, state, step,
+                   folder.metrics(), folder.path, record, folder.diagnostics())
+
+
+def load_run(path: str | Path, seed: int | None = None) -> Run:
+    """Read a run folder; with `seed`, a seed the run lacks is refused from its record alone,
+    before any network is built."""
+    if seed is not None:
+        record = RunFolder(path).record()
+        if seed not in record.seeds:
+            raise ConfigError(f"{path} has no seed {seed}; its seeds are {', '.join(map(str, record.seeds))}")
+    return Run.load(path)
+
+
+@dataclass(frozen=True)
+class Policy:
+    """One seed of a run, as a policy: `act` (greedy actions), `probs` (discrete: the action
+    distribution) and `export(path)` to a NumPy (.npz) or ONNX (.onnx) file."""
+
+    run: Run
+    seed: int
+
+    def __post_init__(self):
+        self.run.seed_index(self.seed)
+
+    @property
+    def name(self) -> str:
+        where = self.run.path.name if self.run.path is not None else self.run.algo.name
+        return f"{where}/seed{self.seed}"
+
+    def _one(self, fn_name: str, obs) -> np.ndarray:
+        obs = np.asarray(obs, np.float32)
+        single = obs.ndim == 1
+        out = self.run._all_seeds(fn_name, obs[None] if single else obs)[self.run.seed_index(self.seed)]
+        return out[0] if single else out
+
+    def act(self, obs) -> np.ndarray:
+        """The greedy action for one observation [d], or actions for a batch [B, d]."""
+        return self._one("act", obs)
+
+    def probs(self, obs) -> np.ndarray:
+        """Discrete runs: the policy's action probabilities, [n] or [B, n]."""
+        if self.run.algo.action_probs is None:
+            raise ConfigError(f"{self.run.algo.name} ({self.run.algo.action_kind}) has no action probabilities")
+        return self._one("action_probs", obs)
+
+    def export(self, path: str | Path, format: str | None = None):
+        """Write this policy to `path`: format "numpy" (.npz, read by tether.export_loader with
+        NumPy alone) or "onnx" (.onnx); by default from the file's extension."""
+        from tether.export import export, format_of
+
+        return export(self.run, path, format or format_of(path), seed=self.seed)
+
+
+def train(
+    dataset: Dataset,
+    algo,
+    config: dict | None = None,
+    *,
+    steps: int,
+    seeds: int = 1,
+    seed: int = 0,
+    batch_size: int = 256,
+    chunk_size: int = 1000,
+    checkpoint_every: int = 10_000,
+    out: str | Path | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    dataset_path: str | None = None,
+    diagnostics: bool = True,
+    stop_on_divergence: bool = False,
+) -> Run:
+    """Train `seeds` independent runs of `algo` on `dataset` for `steps` updates each.
+
+    `algo` is a name ("iql", with options in `config`, a dict), an algorithm with its options
+    (`tether.algos.IQL(expectile=0.8)`), or an algorithm's config (`IQLConfig(expectile=0.8)`).
+    With `out`, the run folder gets config.json, metrics.jsonl, checkpoints/, diagnostics.json and
+    params.msgpack; `resume=True` continues from the latest checkpoint there, with bit-identical
+    results. `diagnostics` measures every seed on a probe of dataset states after each chunk (see
+    tether.diagnostics); `stop_on_divergence` stops at the first chunk where any seed's divergence
+    alarm fires and keeps every seed's parameters from the end of the chunk before (the last
+    healthy state), as params.msgpack and as the latest checkpoint.
+    """
+    if not isinstance(dataset, Dataset):
+        raise ConfigError(f"train takes a tether Dataset (tether.load(PATH)), got {type(dataset).__name__}")
+    algorithm, cfg, chosen = algos.configure(algo, config, dataset.action_space.kind, dataset.origin)
+    settings = Settings(*(_integer(name, v) for name, v in (
+        ("steps", steps), ("seeds", seeds), ("seed", seed), ("batch_size", batch_size),
+        ("chunk_size", chunk_size), ("checkpoint_every", checkpoint_every))))
+    hint = dataset.metadata.get("gamma")
+    if "gamma" not in chosen and hint is not None and hasattr(cfg, "gamma"):
+        if isinstance(hint, bool) or not isinstance(hint, (int, float)) or not 0.0 < float(hint) <= 1.0:
+            raise DatasetError(f"metadata gamma of {dataset.origin} must be a number in (0, 1], got {hint!r}")
+        cfg = dataclasses.replace(cfg, gamma=float(hint))  # the dataset's own discount
+    spec = Spec(dataset.obs_dim, dataset.action_space)
+    if getattr(cfg, "normalize_observations", False):  # statistics of the data, kept in the run
+        spec = Spec(dataset.obs_dim, dataset.action_space, *observation_stats(dataset.observations))
+    if getattr(cfg, "normalize_rewards", False):  # the factor is kept in the run like the statistics
+        spec = dataclasses.replace(spec, reward_scale=reward_scale(dataset))
+    record = RunConfig(algorithm, cfg, settings, spec, DatasetRef.of(dataset, dataset_path),
+                       bool(diagnostics), bool(stop_on_divergence))
+
+    carry = init_states(algorithm, spec, cfg, settings), init_keys(settings)
+    done, metrics = 0, []
+    folder = RunFolder(out) if out is not None else None
+    if folder is not None:
+        done, carry, metrics = folder.start(record, carry, resume)
+
+    data = DeviceData.from_dataset(dataset)
+    chunk_fn = chunk_runner(algorithm, cfg, spec, settings.batch_size)
+    monitor = diag.make_monitor(algorithm, cfg, spec, dataset) if diagnostics else None
+    alarm = diag.Alarm(monitor.scale) if monitor else None
+    for line in metrics if alarm else ():  # a resumed run's alarm, rebuilt from its metrics
+        alarm.observe(line)
+    stopped = None
+    every = max(1, -(-settings.checkpoint_every // settings.chunk_size)) * settings.chunk_size
+    with progress_bar(progress, algorithm.name, settings, done) as advance:
+        while done < settings.steps:
+            # chunks end on multiples of chunk_size, also after resuming from a run's last step
+            length = min(settings.chunk_size - done % settings.chunk_size, settings.steps - done)
+            healthy = jax.tree.map(np.array, carry) if stop_on_divergence else None  # a host copy
+            carry, chunk_metrics = chunk_fn(carry, data, length)
+            before, done = done, done + length
+            measured = monitor.check(carry[0]) if monitor else {}
+            lines = metric_lines({**chunk_metrics, **measured}, done, settings)
+            metrics.extend(lines)
+            fired = [line["seed"] for line in lines if alarm and alarm.observe(line)]
+            if fired and stop_on_divergence:
+                carry = jax.tree.map(jnp.asarray, healthy)
+                stopped = {"step": done, "kept_step": before, "seeds": fired}
+            if folder is not None:
+                folder.append_metrics(lines)
+                if stopped:
+                    folder.clear_checkpoints_after(before)
+                    folder.write_checkpoint(before, carry)
+                elif done // every > before // every or done == settings.steps:
+                    folder.write_checkpoint(done, carry)
+                if monitor:
+                    folder.write_diagnostics(diag.summary(monitor.info, alarm, settings.seed_values, stopped))
+            advance(length)
+            if stopped:
+                done = before
+                break
+    state = carry[0]
+    if folder is not None:
+        folder.write_params(done, carry)
+    report = diag.summary(monitor.info, alarm, settings.seed_values, stopped) if monitor else None
+    return Run(algorithm, cfg, spec, settings, state, done, metrics, None if folder is None else folder.path,
+               record, report)
+
+
+def _integer(name: str, value) -> int:
+    """An engine setting as an int: 3 and 3.0 are 3; 2.5, "x" and True are refused by name."""
+    if isinstance(value, bool) or isinstance(value, float) and not value.is_integer():
+        raise ConfigError(f"{name} must be an integer, got {value!r}")
+    try:
+        return int(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} must be an integer, got {value!r}") from None
+
+
+def metric_lines(chunk_metrics: dict, step: int, settings: Settings) -> list[dict]:
+    host = {k: np.asarray(v) for k, v in chunk_metrics.items()}
+    return [
+        {"step": step, "seed": s, **{k: float(v[i]) for k, v in host.items()}}
+        for i, s in enumerate(settings.seed_values)
+    ]
+
+
+class progress_bar:
+    """A rich progress bar with steps/s and ETA; silent when disabled."""
+
+    def __init__(self, enabled: bool, name: str, settings: Settings, done: int):
+        self.enabled, self.name, self.settings, self.done = enabled, name, settings, done
+
+    def __enter__(self):
+        if not self.enabled:
+            return lambda n: None
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        self.bar = Progress(
+            TextColumn(f"[bold]{self.name}[/] ×{self.settings.seeds} seeds"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[rate]} steps/s"),
+            TimeElapsedColumn(),
+            TextColumn("eta"),
+            TimeRemainingColumn(),
+            transient=False,
+        )
+        self.bar.start()
+        self.task = self.bar.add_task("train", total=self.settings.steps, completed=self.done, rate="…")
+        self.t0, self.n0 = time.perf_counter(), 0
+
+        def advance(n: int):
+            self.n0 += n
+            rate = self.n0 / max(time.perf_counter() - self.t0, 1e-9)
+            self.bar.update(self.task, advance=n, rate=f"{rate:,.0f}")
+
+        return advance
+
+    def __exit__(self, *exc):
+        if self.enabled:
+            self.bar.stop()
+        return False
