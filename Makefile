@@ -30,9 +30,10 @@ lint: $(STAMP)
 system-deps:
 	@bash .ci/apt-install.sh postgresql chromium
 
-# pytest exits 5 when it collects nothing; that is a failure here, not a pass.
+# pytest exits 5 when it collects nothing; that is a failure here, not a pass. Two workers, one
+# test file each at a time (a file's module fixtures are built once): this machine has 2 cores.
 test: system-deps lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
