@@ -3,7 +3,6 @@ a run from its config.json. Options given on the command line override the file'
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import tomllib
 from pathlib import Path
@@ -85,18 +84,22 @@ def read(path: str | Path) -> tuple[dict, str | None]:
     return data, None
 
 
-def _from_run_record(path: Path, data: dict) -> tuple[dict, str | None]:
-    """The train options that repeat the run whose record (RunConfig) config.json holds."""
-    from tether.engine import RunConfig
-
-    record = RunConfig.from_dict(data, str(path))
-    options = {"algo": record.algo, SET_KEY: dataclasses.asdict(record.config),
-               **dataclasses.asdict(record.settings),
-               "no_diagnostics": not record.diagnostics, "stop_on_divergence": record.stop_on_divergence}
-    ref = record.dataset
-    if ref is not None and ref.path is not None:
-        options["dataset"] = ref.path
-    return options, None if ref is None else ref.sha256
+def _from_run_record(path: Path, record: dict) -> tuple[dict, str | None]:
+    """The train options that repeat the run whose record config.json holds (RunConfig.to_dict's
+    keys). Read key by key, so that a damaged record's error names the key."""
+    settings = record["settings"]
+    if not isinstance(settings, dict) or not isinstance(record["algo_config"], dict):
+        raise ConfigError(f"{path}: settings and algo_config must be tables")
+    options = {"algo": record.get("algo"), SET_KEY: record["algo_config"], **settings}
+    diagnostics = record.get("diagnostics") or {}  # monitors on or off, and the stop rule
+    if "enabled" in diagnostics:
+        options["no_diagnostics"] = not diagnostics["enabled"]
+    if "stop_on_divergence" in diagnostics:
+        options["stop_on_divergence"] = diagnostics["stop_on_divergence"]
+    dataset = record.get("dataset") or {}
+    if dataset.get("path") is not None:
+        options["dataset"] = dataset["path"]
+    return options, dataset.get("sha256")
 
 
 def _apply(ctx: click.Context, param: click.Parameter, value: str | None) -> None:
