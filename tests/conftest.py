@@ -1,5 +1,6 @@
 """Shared fixtures for the test suite."""
 
+import os
 import sys
 from pathlib import Path
 
@@ -15,6 +16,15 @@ sys.path.insert(0, str(Path(__file__).parent))  # tests/helpers.py, for every te
 # compiles take about half the time. tests/test_golden.py checks that losses and outputs stay
 # within 1e-5 of the values recorded with the passes on (benchmarks always run with them on).
 jax.config.update("jax_disable_most_optimizations", True)
+
+# About 60 % of the fast tier's time is XLA compiling; compiled programs are kept on disk between
+# runs (a program compiled before is loaded, a changed one compiles anew). A fresh machine starts
+# with an empty cache. TETHER_TEST_XLA_CACHE=off disables it, or names another folder.
+_cache = os.environ.get("TETHER_TEST_XLA_CACHE", str(Path.home() / ".cache" / "tether" / "xla-tests"))
+if _cache != "off":
+    jax.config.update("jax_compilation_cache_dir", _cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+    jax.config.update("jax_compilation_cache_max_size", 2 * 1024**3)  # least recently used go first
 
 
 @pytest.fixture(autouse=True, scope="session")

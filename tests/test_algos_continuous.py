@@ -289,12 +289,12 @@ def test_iql_reward_normalisation_is_a_change_of_units(tiny_continuous, tmp_path
     # the engine sets the factor from the episodes' returns (0.75 and 2.0 here) and keeps it in the run
     assert reward_scale(tiny_continuous) == pytest.approx(1000.0 / 1.25)
     run = train(tiny_continuous, "iql", {"hidden": (8, 8)}, steps=4, seeds=1, batch_size=4, chunk_size=2,
-                out=tmp_path / "run", progress=False)
+                out=tmp_path / "run", progress=False, diagnostics=False)
     saved = json.loads((tmp_path / "run" / "config.json").read_text())["spec"]
     assert saved["reward_scale"] == pytest.approx(800.0)
     assert Run.load(tmp_path / "run").spec.reward_scale == pytest.approx(800.0)
     off = train(tiny_continuous, "iql", {"hidden": (8, 8), "normalize_rewards": False}, steps=4, seeds=1,
-                batch_size=4, chunk_size=2, progress=False)
+                batch_size=4, chunk_size=2, progress=False, diagnostics=False)
     assert off.spec.reward_scale == 1.0 and run.spec.reward_scale == pytest.approx(800.0)
 
     # one return for every episode: no range to scale by, said in one line

@@ -99,7 +99,7 @@ def test_a_runs_policy_acts_gives_probabilities_and_exports(runs, data, tmp_path
 
 def test_ope_and_the_gate_take_runs_and_name_them_uniquely(runs, data, tmp_path):
     twin = tether.train(data, BC(**SMALL), seeds=1, **FAST)  # in memory: named by its algorithm
-    ev = tether.ope.evaluate([*runs, twin, twin], data, "fqe,wis", fqe_steps=100, bootstrap=10)
+    ev = tether.ope.evaluate([*runs, twin, twin], data, "wis", bootstrap=10)
     assert [p.name for p in ev.policies] == ["bc/seed0", "bc/seed1", "cql/seed0", "cql/seed1",
                                              "bc-2/seed0", "bc-3/seed0"]
     gate = dict(method="fqe", fqe_steps=100, fqe_bootstrap=10)
@@ -107,7 +107,7 @@ def test_ope_and_the_gate_take_runs_and_name_them_uniquely(runs, data, tmp_path)
     assert rec.deploy and rec.policy is not None and rec.policy.name == rec.choice, rec.reason
     out = rec.policy.export(tmp_path / "chosen.onnx")  # three lines: recommend, .policy, .export
     assert out.format == "onnx" and out.seed == rec.policy.seed
-    kept = tether.recommend(runs, data, margin=1e9, **gate)
+    kept = tether.ope.decide(rec.evaluation, method="fqe", margin=1e9)
     assert not kept.deploy and kept.policy is None
 
 

@@ -92,6 +92,7 @@ def narrow():
     return load_any("cartpole-narrow-v0")
 
 
+@pytest.mark.slow  # learning quality: four algorithms, 3 000 updates, two seeds each (about a minute)
 def test_alarm_fires_for_naive_dqn_and_not_for_the_fixes(narrow):
     period = {"target_update_period": 250}
     configs = {"dqn": {**SHORT, **period}, "cql": {**SHORT, **period}, "iql": SHORT, "bc": {"hidden": (64, 64)}}

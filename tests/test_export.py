@@ -7,7 +7,6 @@ import subprocess
 import sys
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import onnx
@@ -21,7 +20,7 @@ from tether.algos import bc
 from tether.algos.core import Algorithm, Spec
 from tether.cli import main
 from tether.data import Dataset, Discrete
-from tether.engine import Run, Settings, train
+from tether.engine import Run, Settings, init_states, train
 from tether.errors import ConfigError
 from tether.export import export, policy_graph
 from tether.export_loader import Policy
@@ -57,9 +56,8 @@ def runs(data, tmp_path_factory) -> dict[str, Run]:
     for name in sorted(set(ALGOS) - {"bcq"}):
         algo = algos.get(name)
         cfg, spec = algo.make_config(SMALL), Spec(data.obs_dim, data.action_space)
-        states = [algo.init(jax.random.PRNGKey(s), spec, cfg) for s in (0, 1)]  # eager: no compile
-        state = jax.tree.map(lambda *x: jnp.stack(x), *states)
-        runs[name] = Run(algo, cfg, spec, Settings(steps=150, seeds=2), state, step=150)
+        settings = Settings(steps=150, seeds=2)
+        runs[name] = Run(algo, cfg, spec, settings, init_states(algo, spec, cfg, settings), step=150)
     return runs
 
 
@@ -289,8 +287,8 @@ def continuous_runs() -> dict[str, Run]:
     for name in CONTINUOUS + ["bcq"]:
         algo = algos.get(name, "continuous")
         cfg = algo.make_config({"hidden": (16, 16)})
-        states = [algo.init(jax.random.PRNGKey(s), spec, cfg) for s in (0, 1)]
-        out[name] = Run(algo, cfg, spec, Settings(steps=1, seeds=2), jax.tree.map(lambda *x: jnp.stack(x), *states), 1)
+        settings = Settings(steps=1, seeds=2)
+        out[name] = Run(algo, cfg, spec, settings, init_states(algo, spec, cfg, settings), 1)
     return out
 
 

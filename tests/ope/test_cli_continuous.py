@@ -121,6 +121,7 @@ def test_misuse_is_one_line(files, capsys, run, extra, words):
     assert len(err) == 1 and err[0].startswith("tether: error: ") and words in err[0]
 
 
+@pytest.mark.slow  # fits the check's 20 000-update dynamics model (about 50 s); tests/ope/test_shift.py checks the check
 def test_state_shift_is_printed_and_in_the_json(files, capsys):
     args = ["ope", str(files / "bc"), "--dataset", str(files / "pendulum.parquet"), *FAST, "--method", "wis",
             "--state-shift"]

@@ -69,7 +69,8 @@ def true_off_share(check: shift.ShiftCheck, push_of) -> np.ndarray:
     return np.mean(off, axis=1)
 
 
-@pytest.mark.parametrize("discrete", [False, True])
+# the discrete case is the slow tier's: each case fits a 20 000-update dynamics model
+@pytest.mark.parametrize("discrete", [False, pytest.param(True, marks=pytest.mark.slow)])
 def test_a_drifting_policy_is_flagged_and_a_holding_one_is_not(discrete):
     data = line_data(discrete)
     hold, drift = policies(discrete)
@@ -135,6 +136,7 @@ def ending_line_data(seed: int = 1) -> Dataset:
 END = 0.45
 
 
+@pytest.mark.slow  # learning quality: the termination head of a 20 000-update model
 def test_the_model_ends_the_episodes_the_system_would_end():
     data = ending_line_data()
     assert 0.2 < data.terminals.sum() / EPISODES < 0.9  # some cross, not all
