@@ -23,7 +23,8 @@ jax.config.update("jax_disable_most_optimizations", True)
 _cache = os.environ.get("TETHER_TEST_XLA_CACHE", str(Path.home() / ".cache" / "tether" / "xla-tests"))
 if _cache != "off":
     jax.config.update("jax_compilation_cache_dir", _cache)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+    # programs that compile in under 50 ms (single eager operations) cost more to write than to redo
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.05)
     jax.config.update("jax_compilation_cache_max_size", 2 * 1024**3)  # least recently used go first
 
 
