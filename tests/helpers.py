@@ -4,8 +4,10 @@
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import io
 import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -59,3 +61,15 @@ def assert_one_line_error(proc, *fragments) -> None:
     assert "Traceback" not in proc.stderr
     for f in fragments:
         assert f in lines[0], lines[0]
+
+
+def load_script(path: str | Path):
+    """A script of tools/ or benchmarks/ (folders that are not packages) as a module, loaded once."""
+    path = Path(path)
+    name = f"{path.parent.name}_{path.stem}"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+    return sys.modules[name]

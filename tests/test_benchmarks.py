@@ -2,7 +2,6 @@
 line with exit code 2, and peers.py --merge turns runs of several seeds into one score table."""
 
 import contextlib
-import importlib.util
 import io
 import json
 import sys
@@ -10,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from helpers import Result
+from helpers import Result, load_script
 
 ROOT = Path(__file__).resolve().parent.parent
 SCORES = ROOT / "benchmarks" / "scores.py"
@@ -33,17 +32,6 @@ def run(script: Path, *args: str) -> Result:
     finally:
         sys.argv, sys.path[:] = argv, path
     return Result([str(script), *args], code, out.getvalue(), err.getvalue())
-
-
-def load_script(script: Path):
-    """A benchmark script as a module (benchmarks/ is not a package), loaded once."""
-    name = f"benchmarks_{script.stem}"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, script)
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
 
 
 @pytest.mark.parametrize("item, says", [

@@ -2,28 +2,22 @@
 (act, probabilities, Q, action distributions) on one small fixed run equal what
 tools/record_golden.py recorded in tests/golden/runs.json, to 1e-5."""
 
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from helpers import load_script
+
 ROOT = Path(__file__).resolve().parent.parent
 GOLDEN = json.loads((ROOT / "tests" / "golden" / "runs.json").read_text())
 TOL = 1e-5
 
 
-def recorder():
-    spec = importlib.util.spec_from_file_location("record_golden", ROOT / "tools" / "record_golden.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 @pytest.fixture(scope="module")
 def now():
-    return recorder().record()
+    return load_script(ROOT / "tools" / "record_golden.py").record()
 
 
 def close(a, b) -> bool:

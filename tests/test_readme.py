@@ -1,7 +1,6 @@
 """The README as a person meets it: its two quickstarts run as written, its links and the docs'
 links resolve, and docs/cli.md is what tools/cli_docs.py generates from the CLI today."""
 
-import importlib.util
 import re
 import shlex
 from pathlib import Path
@@ -9,6 +8,7 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
+from helpers import load_script
 from tether.cli import cli
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -28,10 +28,7 @@ def quickstart(kind: str) -> str:
 
 
 def cli_docs():
-    spec = importlib.util.spec_from_file_location("cli_docs", ROOT / "tools" / "cli_docs.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(ROOT / "tools" / "cli_docs.py")
 
 
 @pytest.fixture(scope="module")
