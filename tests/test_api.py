@@ -12,6 +12,7 @@ import tether
 from tether.algos import BC, CQL, IQL
 from tether.algos.continuous.iql import IQLConfig
 from tether.data import Discrete
+from tether.data.dataset import fingerprint
 from tether.engine import RunConfig, RunFolder
 from tether.envs.collect import rollouts
 from tether.errors import ConfigError
@@ -73,12 +74,13 @@ def test_wrong_choices_are_one_line_config_errors(data):
         tether.train(data, "bc", **{**FAST, "steps": 2.5})
 
 
-def test_the_run_record_round_trips_through_json(runs):
+def test_the_run_record_round_trips_through_json(runs, data):
     for run in runs:
         record = RunFolder(run.path).record()
         assert record == run.record
         assert RunConfig.from_dict(json.loads(json.dumps(record.to_dict()))) == record
-        assert record.seeds == [0, 1] and record.dataset.steps == sum(1 for _ in range(record.dataset.steps))
+        assert record.seeds == [0, 1] and record.dataset.steps == data.num_steps
+        assert record.dataset.sha256 == fingerprint(data) and record.config == run.config
     with pytest.raises(ConfigError, match="x.json is not a tether run config"):
         RunConfig.from_dict({"algo": "bc"}, "x.json")
 
