@@ -34,7 +34,7 @@ class Recommendation:
     candidates: list[dict] = field(default_factory=list)
     evaluation: Evaluation | None = None
     selection: dict | None = None
-    policy: object | None = None  # the chosen seed as a tether.engine.Policy, set by ope.commands.recommend
+    policy: object | None = None  # the chosen seed as a tether.engine.Policy when the candidates were runs
 
     @property
     def deploy(self) -> bool:
