@@ -1,6 +1,7 @@
 """The engine: reproducibility, resume, vmapped seeds, run folders and refusals."""
 
 import json
+import shutil
 
 import jax
 import numpy as np
@@ -85,6 +86,7 @@ def test_damaged_run_files_are_refused_by_name(data, tmp_path):
     kw = dict(seeds=1, chunk_size=10, batch_size=4, progress=False)
     train(data, "bc", SMALL, steps=10, out=tmp_path / "r", **kw)
     (tmp_path / "r" / "params.msgpack").write_bytes(b"not msgpack at all")
+    shutil.rmtree(tmp_path / "r" / "checkpoints")  # nothing to fall back to (see test_run_folders.py)
     with pytest.raises(ConfigError, match="params.msgpack is damaged"):
         Run.load(tmp_path / "r")
     train(data, "bc", {"hidden": (8,)}, steps=10, out=tmp_path / "other", **kw)

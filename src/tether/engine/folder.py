@@ -6,11 +6,15 @@
     RUN/checkpoints/       step_NNNNNNNNNN.msgpack, the newest KEEP_CHECKPOINTS
     RUN/params.msgpack     the final state, written when the run ends
     RUN/evaluation.json    rollout returns (`tether evaluate`), read by the report
+    RUN/.lock              the writer's lock (an OS lock, gone with its process) and its PID
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import flax.serialization
@@ -18,9 +22,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tether.atomic import atomic_write
+from tether.atomic import atomic_write, remove_stale_temporaries
 from tether.engine.record import RunConfig
-from tether.errors import ConfigError
+from tether.errors import ConfigError, notice
+
+try:
+    import fcntl
+except ImportError:  # not POSIX (Windows): run folders are not locked there
+    fcntl = None
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
@@ -28,6 +37,7 @@ PARAMS_FILE = "params.msgpack"
 DIAGNOSTICS_FILE = "diagnostics.json"
 EVALUATION_FILE = "evaluation.json"
 CHECKPOINT_DIR = "checkpoints"
+LOCK_FILE = ".lock"
 KEEP_CHECKPOINTS = 2
 
 
@@ -36,9 +46,62 @@ class RunFolder:
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
+        self._lock_fd: int | None = None  # while this object holds the folder's lock
+        self._existed = True  # whether the folder was there before this object locked it
 
     def __repr__(self) -> str:
         return f"RunFolder({str(self.path)!r})"
+
+    # ------------------------------------------------------------------ the writer's lock
+
+    @contextlib.contextmanager
+    def lock(self) -> Iterator[RunFolder]:
+        """Hold the folder's exclusive writer lock for the block (creating the folder if need be);
+        a folder another process holds is a ConfigError naming that process's PID. The lock is
+        flock(2) on RUN/.lock, so the OS releases it when its holder dies, even by SIGKILL. Every
+        writing method below takes it for its own call unless this object holds it already."""
+        if self._lock_fd is not None or fcntl is None:
+            yield self
+            return
+        try:
+            self._existed = self.path.is_dir()
+            self.path.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.path / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise ConfigError(f"cannot use {self.path} as a run folder: {e.strerror or e}") from None
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise ConfigError(f"{self.path} is being written by another process "
+                                  f"({_holder(fd, self.path / LOCK_FILE)}); wait for it to end, "
+                                  f"or choose another run folder") from None
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            self._lock_fd = fd
+            yield self
+        finally:
+            self._lock_fd = None
+            os.close(fd)  # releases the lock; the file stays, so every writer locks one inode
+
+    def writer(self) -> int | None:
+        """The PID of the process writing this folder now (holding its lock; -1 when its PID is
+        not written yet), else None."""
+        if fcntl is None or self._lock_fd is not None:
+            return None if self._lock_fd is None else os.getpid()
+        try:
+            fd = os.open(self.path / LOCK_FILE, os.O_RDONLY)
+        except OSError:
+            return None
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+            except BlockingIOError:
+                pid = os.pread(fd, 32, 0).decode(errors="replace").strip()
+                return int(pid) if pid.isdigit() else -1
+            return None
+        finally:
+            os.close(fd)
 
     # ------------------------------------------------------------------ the record
 
@@ -68,7 +131,8 @@ class RunFolder:
         return RunConfig.from_dict(self.record_dict(), str(self.config_path))
 
     def write_record(self, record: RunConfig) -> None:
-        atomic_write(self.config_path, json.dumps(record.to_dict(), indent=2).encode())
+        with self.lock():
+            atomic_write(self.config_path, json.dumps(record.to_dict(), indent=2).encode())
 
     # ------------------------------------------------------------------ metrics and reports
 
@@ -89,10 +153,11 @@ class RunFolder:
         return (self.path / METRICS_FILE).is_file()
 
     def write_metrics(self, lines: list[dict]) -> None:
-        atomic_write(self.path / METRICS_FILE, "".join(json.dumps(m) + "\n" for m in lines).encode())
+        with self.lock():
+            atomic_write(self.path / METRICS_FILE, "".join(json.dumps(m) + "\n" for m in lines).encode())
 
     def append_metrics(self, lines: list[dict]) -> None:
-        with open(self.path / METRICS_FILE, "a") as f:
+        with self.lock(), open(self.path / METRICS_FILE, "a") as f:
             f.write("".join(json.dumps(m) + "\n" for m in lines))
 
     def diagnostics(self) -> dict | None:
@@ -100,14 +165,16 @@ class RunFolder:
         return read_json(f, "diagnostics file") if f.is_file() else None
 
     def write_diagnostics(self, report: dict) -> None:
-        atomic_write(self.path / DIAGNOSTICS_FILE, json.dumps(report, indent=2).encode())
+        with self.lock():
+            atomic_write(self.path / DIAGNOSTICS_FILE, json.dumps(report, indent=2).encode())
 
     def evaluation(self) -> dict | None:
         f = self.path / EVALUATION_FILE
         return read_json(f, "evaluation file") if f.is_file() else None
 
     def write_evaluation(self, data: bytes) -> None:
-        atomic_write(self.path / EVALUATION_FILE, data)
+        with self.lock():
+            atomic_write(self.path / EVALUATION_FILE, data)
 
     # ------------------------------------------------------------------ parameters
 
@@ -125,63 +192,103 @@ class RunFolder:
         ckpt = self.latest_checkpoint()
         return None if ckpt is None else int(ckpt.stem.split("_")[1])
 
-    def params_source(self) -> Path | None:
-        """params.msgpack when the run ended, else its latest checkpoint, else None."""
-        return self.path / PARAMS_FILE if self.has_params() else self.latest_checkpoint()
+    def newest_state(self, template, params: bool = True):
+        """(step, carry, file) of the newest state that reads: params.msgpack (with `params`,
+        when the run ended), else the checkpoints, newest first. A damaged file is skipped, with
+        a warning on stderr naming it and the step used instead; None when there is no state at
+        all; when none reads, the newest one's ConfigError."""
+        found = [self.path / PARAMS_FILE] if params and self.has_params() else []
+        found += reversed(self.checkpoints())
+        skipped = []
+        for path in found:
+            try:
+                step, carry = read_state(path, template)
+            except ConfigError as e:
+                skipped.append(e)
+                continue
+            for e in skipped:
+                notice(f"warning: {e}; using {path} (step {step}) instead")
+            return step, carry, path
+        if skipped:
+            raise skipped[0]
+        return None
 
     def write_checkpoint(self, step: int, carry) -> None:
-        folder = self.path / CHECKPOINT_DIR
-        folder.mkdir(exist_ok=True)
-        atomic_write(folder / f"step_{step:010d}.msgpack", serialize(step, carry))
-        for old in self.checkpoints()[:-KEEP_CHECKPOINTS]:
-            old.unlink()
+        with self.lock():
+            folder = self.path / CHECKPOINT_DIR
+            folder.mkdir(exist_ok=True)
+            atomic_write(folder / f"step_{step:010d}.msgpack", serialize(step, carry))
+            for old in self.checkpoints()[:-KEEP_CHECKPOINTS]:
+                old.unlink()
 
     def clear_checkpoints_after(self, step: int) -> None:
-        for ckpt in self.checkpoints():
-            if int(ckpt.stem.split("_")[1]) > step:
-                ckpt.unlink()
+        with self.lock():
+            for ckpt in self.checkpoints():
+                if int(ckpt.stem.split("_")[1]) > step:
+                    ckpt.unlink()
 
     def write_params(self, step: int, carry) -> None:
-        atomic_write(self.path / PARAMS_FILE, serialize(step, carry))
+        with self.lock():
+            atomic_write(self.path / PARAMS_FILE, serialize(step, carry))
 
     # ------------------------------------------------------------------ a run's start
 
     def start(self, record: RunConfig, carry, resume: bool):
         """Open the folder for training: (steps done, carry, metric lines so far). A fresh start
-        owns the folder; a resume must match the record and continues from the latest checkpoint."""
+        owns the folder; a resume must match the record and continues from the newest readable
+        checkpoint, and says so on stderr (or that there is nothing to resume, and starts fresh).
+        The caller holds the folder's lock (`with folder.lock():`) for the whole run."""
         new = record.to_dict()
-        if self.exists() and not resume:
-            raise ConfigError(f"{self.path} already holds a run; pass --resume to continue it, or choose "
-                              "another --out")
-        if resume and self.exists():
-            saved = read_json(self.config_path)
-            for key in ("algo", "algo_config", "spec"):
-                if saved.get(key) != json.loads(json.dumps(new[key])):
-                    raise ConfigError(f"cannot resume {self.path}: its {key} differs from this command's")
-            fixed = {k: v for k, v in new["settings"].items() if k != "steps"}
-            if {k: saved.get("settings", {}).get(k) for k in fixed} != fixed:
-                raise ConfigError(f"cannot resume {self.path}: its engine settings differ from this command's")
-            if (saved.get("dataset") or {}).get("sha256") != new["dataset"]["sha256"]:
-                raise ConfigError(f"cannot resume {self.path}: it was trained on a different dataset")
-            ckpt = self.latest_checkpoint()
-            if ckpt is not None:
-                done, carry = read_state(ckpt, carry)
-                if done > record.settings.steps:
-                    raise ConfigError(f"cannot resume {self.path}: it already ran {done} steps, more than --steps")
-                metrics = [m for m in self.metrics() if m["step"] <= done]
-                self.write_metrics(metrics)
-                (self.path / PARAMS_FILE).unlink(missing_ok=True)
-                self.write_record(record)
-                return done, carry, metrics
-        self.path.mkdir(parents=True, exist_ok=True)
-        (self.path / CHECKPOINT_DIR).mkdir(exist_ok=True)
-        for stale in self.checkpoints():
-            stale.unlink()
-        for stale in (PARAMS_FILE, METRICS_FILE, DIAGNOSTICS_FILE):
-            (self.path / stale).unlink(missing_ok=True)
+        with self.lock():
+            if self.exists() and not resume:
+                raise ConfigError(f"{self.path} already holds a run; pass --resume to continue it, or "
+                                  "choose another --out")
+            for where in (self.path, self.path / CHECKPOINT_DIR):  # what killed writes left
+                remove_stale_temporaries(where)
+            if resume and self.exists():
+                resumed = self._resume(record, new, carry)
+                if resumed is not None:
+                    return resumed
+                notice(f"nothing to resume in {self.path} (no checkpoint yet), starting fresh")
+            elif resume:
+                why = "no run there" if self._existed and self.path.is_dir() else "no such folder"
+                notice(f"nothing to resume in {self.path} ({why}), starting fresh")
+            self.path.mkdir(parents=True, exist_ok=True)
+            (self.path / CHECKPOINT_DIR).mkdir(exist_ok=True)
+            for stale in self.checkpoints():
+                stale.unlink()
+            for stale in (PARAMS_FILE, METRICS_FILE, DIAGNOSTICS_FILE, EVALUATION_FILE):
+                (self.path / stale).unlink(missing_ok=True)
+            self.write_record(record)
+            self.write_metrics([])
+            return 0, carry, []
+
+    def _resume(self, record: RunConfig, new: dict, carry):
+        saved = read_json(self.config_path)
+        for key in ("algo", "algo_config", "spec"):
+            if saved.get(key) != json.loads(json.dumps(new[key])):
+                raise ConfigError(f"cannot resume {self.path}: its {key} differs from this command's")
+        fixed = {k: v for k, v in new["settings"].items() if k != "steps"}
+        if {k: saved.get("settings", {}).get(k) for k in fixed} != fixed:
+            raise ConfigError(f"cannot resume {self.path}: its engine settings differ from this command's")
+        if (saved.get("dataset") or {}).get("sha256") != new["dataset"]["sha256"]:
+            raise ConfigError(f"cannot resume {self.path}: it was trained on a different dataset")
+        found = self.newest_state(carry, params=False)
+        if found is None:
+            return None
+        done, carry, _ = found
+        steps = record.settings.steps
+        if done > steps:
+            raise ConfigError(f"cannot resume {self.path}: it already ran {done} steps, more than --steps")
+        self.clear_checkpoints_after(done)  # damaged ones, skipped above
+        metrics = [m for m in self.metrics() if m["step"] <= done]
+        self.write_metrics(metrics)
+        if done < steps:  # the final state and its returns are about to change
+            for stale in (PARAMS_FILE, EVALUATION_FILE):
+                (self.path / stale).unlink(missing_ok=True)
         self.write_record(record)
-        self.write_metrics([])
-        return 0, carry, []
+        notice(f"resuming {self.path} at step {done} of {steps}")
+        return done, carry, metrics
 
 
 def serialize(step: int, carry) -> bytes:
@@ -200,6 +307,12 @@ def read_state(path: Path, template):
         return int(raw["step"]), jax.tree.map(jnp.asarray, restored)
     except Exception as e:  # msgpack, flax and numpy each raise their own kinds
         raise ConfigError(f"{path} is damaged or belongs to another run ({type(e).__name__}: {e})") from None
+
+
+def _holder(fd: int, lock_file: Path) -> str:
+    """'PID N' of the process holding the lock whose file is open as `fd`, for the refusal."""
+    pid = os.pread(fd, 32, 0).decode(errors="replace").strip()
+    return f"PID {pid}" if pid.isdigit() else f"PID unknown: {lock_file} names none yet"
 
 
 def read_json(path: Path, what: str = "tether run config"):

@@ -3,6 +3,7 @@ stacked per-seed state, its metrics, its folder — with the policies it acts by
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
 from dataclasses import dataclass, field
@@ -18,7 +19,7 @@ from tether import diagnostics as diag
 from tether.algos.core import Algorithm, Spec, observation_stats, reward_scale
 from tether.data.dataset import Dataset
 from tether.engine.device import DeviceData, chunk_runner, init_keys, init_states, per_seed
-from tether.engine.folder import RunFolder, read_state
+from tether.engine.folder import RunFolder
 from tether.engine.record import DatasetRef, RunConfig, Settings
 from tether.errors import ConfigError, DatasetError
 
@@ -84,17 +85,18 @@ class Run:
 
     @classmethod
     def load(cls, path: str | Path) -> Run:
-        """Read a run folder; a run cut short loads from its latest checkpoint."""
+        """Read a run folder; a run cut short loads from its latest checkpoint, and a damaged
+        params.msgpack or checkpoint from the newest one that reads (saying so on stderr)."""
         folder = RunFolder(path)
         if not folder.exists():
             raise ConfigError(f"{folder.path} is not a run folder (no {folder.config_path.name})")
         record = folder.record()
         template = (init_states(record.algorithm, record.spec, record.config, record.settings),
                     init_keys(record.settings))
-        source = folder.params_source()
-        if source is None:
+        found = folder.newest_state(template)  # a damaged file falls back to the one before
+        if found is None:
             raise ConfigError(f"{folder.path} holds no parameters yet (no params.msgpack, no checkpoint)")
-        step, (state, _) = read_state(source, template)
+        step, (state, _), _ = found
         return cls(record.algorithm, record.config, record.spec, record.settings, state, step,
                    folder.metrics(), folder.path, record, folder.diagnostics())
 
@@ -172,8 +174,9 @@ def train(
     `algo` is a name ("iql", with options in `config`, a dict), an algorithm with its options
     (`tether.algos.IQL(expectile=0.8)`), or an algorithm's config (`IQLConfig(expectile=0.8)`).
     With `out`, the run folder gets config.json, metrics.jsonl, checkpoints/, diagnostics.json and
-    params.msgpack; `resume=True` continues from the latest checkpoint there, with bit-identical
-    results. `diagnostics` measures every seed on a probe of dataset states after each chunk (see
+    params.msgpack, and this process holds the folder's lock until it returns (a second writer is
+    refused with its PID); `resume=True` continues from the newest readable checkpoint there, with
+    bit-identical results (a folder with none starts fresh; both are said on stderr). `diagnostics` measures every seed on a probe of dataset states after each chunk (see
     tether.diagnostics); `stop_on_divergence` stops at the first chunk where any seed's divergence
     alarm fires and keeps every seed's parameters from the end of the chunk before (the last
     healthy state), as params.msgpack and as the latest checkpoint.
@@ -200,47 +203,49 @@ def train(
     carry = init_states(algorithm, spec, cfg, settings), init_keys(settings)
     done, metrics = 0, []
     folder = RunFolder(out) if out is not None else None
-    if folder is not None:
-        done, carry, metrics = folder.start(record, carry, resume)
+    # one writer per run folder, for the run's whole life: a second is refused with our PID
+    with folder.lock() if folder is not None else contextlib.nullcontext():
+        if folder is not None:
+            done, carry, metrics = folder.start(record, carry, resume)
 
-    data = DeviceData.from_dataset(dataset)
-    chunk_fn = chunk_runner(algorithm, cfg, spec, settings.batch_size)
-    monitor = diag.make_monitor(algorithm, cfg, spec, dataset) if diagnostics else None
-    alarm = diag.Alarm(monitor.scale) if monitor else None
-    for line in metrics if alarm else ():  # a resumed run's alarm, rebuilt from its metrics
-        alarm.observe(line)
-    stopped = None
-    every = max(1, -(-settings.checkpoint_every // settings.chunk_size)) * settings.chunk_size
-    with progress_bar(progress, algorithm.name, settings, done) as advance:
-        while done < settings.steps:
-            # chunks end on multiples of chunk_size, also after resuming from a run's last step
-            length = min(settings.chunk_size - done % settings.chunk_size, settings.steps - done)
-            healthy = jax.tree.map(np.array, carry) if stop_on_divergence else None  # a host copy
-            carry, chunk_metrics = chunk_fn(carry, data, length)
-            before, done = done, done + length
-            measured = monitor.check(carry[0]) if monitor else {}
-            lines = metric_lines({**chunk_metrics, **measured}, done, settings)
-            metrics.extend(lines)
-            fired = [line["seed"] for line in lines if alarm and alarm.observe(line)]
-            if fired and stop_on_divergence:
-                carry = jax.tree.map(jnp.asarray, healthy)
-                stopped = {"step": done, "kept_step": before, "seeds": fired}
-            if folder is not None:
-                folder.append_metrics(lines)
+        data = DeviceData.from_dataset(dataset)
+        chunk_fn = chunk_runner(algorithm, cfg, spec, settings.batch_size)
+        monitor = diag.make_monitor(algorithm, cfg, spec, dataset) if diagnostics else None
+        alarm = diag.Alarm(monitor.scale) if monitor else None
+        for line in metrics if alarm else ():  # a resumed run's alarm, rebuilt from its metrics
+            alarm.observe(line)
+        stopped = None
+        every = max(1, -(-settings.checkpoint_every // settings.chunk_size)) * settings.chunk_size
+        with progress_bar(progress, algorithm.name, settings, done) as advance:
+            while done < settings.steps:
+                # chunks end on multiples of chunk_size, also after resuming from a run's last step
+                length = min(settings.chunk_size - done % settings.chunk_size, settings.steps - done)
+                healthy = jax.tree.map(np.array, carry) if stop_on_divergence else None  # a host copy
+                carry, chunk_metrics = chunk_fn(carry, data, length)
+                before, done = done, done + length
+                measured = monitor.check(carry[0]) if monitor else {}
+                lines = metric_lines({**chunk_metrics, **measured}, done, settings)
+                metrics.extend(lines)
+                fired = [line["seed"] for line in lines if alarm and alarm.observe(line)]
+                if fired and stop_on_divergence:
+                    carry = jax.tree.map(jnp.asarray, healthy)
+                    stopped = {"step": done, "kept_step": before, "seeds": fired}
+                if folder is not None:
+                    folder.append_metrics(lines)
+                    if stopped:
+                        folder.clear_checkpoints_after(before)
+                        folder.write_checkpoint(before, carry)
+                    elif done // every > before // every or done == settings.steps:
+                        folder.write_checkpoint(done, carry)
+                    if monitor:
+                        folder.write_diagnostics(diag.summary(monitor.info, alarm, settings.seed_values, stopped))
+                advance(length)
                 if stopped:
-                    folder.clear_checkpoints_after(before)
-                    folder.write_checkpoint(before, carry)
-                elif done // every > before // every or done == settings.steps:
-                    folder.write_checkpoint(done, carry)
-                if monitor:
-                    folder.write_diagnostics(diag.summary(monitor.info, alarm, settings.seed_values, stopped))
-            advance(length)
-            if stopped:
-                done = before
-                break
-    state = carry[0]
-    if folder is not None:
-        folder.write_params(done, carry)
+                    done = before
+                    break
+        state = carry[0]
+        if folder is not None:
+            folder.write_params(done, carry)
     report = diag.summary(monitor.info, alarm, settings.seed_values, stopped) if monitor else None
     return Run(algorithm, cfg, spec, settings, state, done, metrics, None if folder is None else folder.path,
                record, report)

@@ -104,6 +104,11 @@ def evaluate_missing(runs: list[FoundRun], episodes: int, seed: int = 0, env_id:
         env = env_id or r.config.get("dataset", {}).get("metadata", {}).get("env_id")
         if r.evaluation is not None or env is None or not (r.has_params or r.last_checkpoint):
             continue
+        writer = run_files.RunFolder(r.path).writer()
+        if writer is not None:  # its parameters are about to change, and it is not ours to write
+            who = f"process {writer}" if writer > 0 else "another process"
+            done.append(f"not evaluated {r.label}: {who} is training it now")
+            continue
         result = evaluate(Run.load(r.path), env, episodes=episodes, seed=seed)
         result.save(r.path)
         r.evaluation = result.to_dict()
