@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from tether.data import formats
+from tether.data.formats.checks import flags
 from tether.data.spaces import ActionSpace, Box, Discrete
 from tether.errors import DatasetError
 
@@ -65,8 +66,9 @@ class Dataset:
         """
         obs = np.asarray(observations)
         nxt = np.asarray(next_observations)
-        term = np.asarray(terminals, dtype=bool)
-        tout = np.asarray(timeouts, dtype=bool)
+        # 0/1 or true/false; a cast would read 0.5 as an episode's end
+        term = flags(np.asarray(terminals).reshape(-1), "terminals", origin)
+        tout = flags(np.asarray(timeouts).reshape(-1), "timeouts", origin)
         n = len(obs)
         if len(nxt) != n or len(term) != n or len(tout) != n:
             raise DatasetError(

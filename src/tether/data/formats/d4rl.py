@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tether.data.formats.checks import flags, numeric
 from tether.data.spaces import Box, Discrete
 from tether.errors import DatasetError
 from tether.extras import require
@@ -43,15 +44,24 @@ def read(path: Path) -> dict:
 
 
 def _array(f, key: str, origin: str, n: int | None) -> np.ndarray:
+    """The numeric array `key`, with `n` rows when given; its dtype is checked before anything
+    reads its values."""
     h5py = _h5py()
 
     item = f.get(key)
     if not isinstance(item, h5py.Dataset):
         raise DatasetError(f"{origin} has no array {key!r} (D4RL keys: {KEYS})")
-    a = item[()]
+    a = numeric(item[()], key, origin)
     if n is not None and (a.ndim == 0 or len(a) != n):
         raise DatasetError(f"{key} has {len(a) if a.ndim else 0} rows but observations has {n} in {origin}")
     return a
+
+
+def _one_per_row(a: np.ndarray, key: str, origin: str) -> np.ndarray:
+    flat = a.reshape(len(a), -1)
+    if flat.shape[1] != 1:
+        raise DatasetError(f"{key} has shape {a.shape}, expected one value per row in {origin}")
+    return flat[:, 0]
 
 
 def _read(f, origin: str) -> dict:
@@ -66,14 +76,12 @@ def _read(f, origin: str) -> dict:
         raise DatasetError(f"the dataset is empty (0 steps) in {origin}")
     obs = obs.reshape(n, -1)
     actions = _array(f, "actions", origin, n)
-    rewards = _array(f, "rewards", origin, n).reshape(n, -1)
-    if rewards.shape[1] != 1:
-        raise DatasetError(f"rewards has shape {rewards.shape}, expected one value per row in {origin}")
-    rewards = rewards[:, 0]
-    terminals = _array(f, "terminals", origin, n).reshape(n).astype(bool)
+    rewards = _one_per_row(_array(f, "rewards", origin, n), "rewards", origin)
+    terminals = flags(_one_per_row(_array(f, "terminals", origin, n), "terminals", origin), "terminals", origin)
     notes = []
     if "timeouts" in f:
-        timeouts = _array(f, "timeouts", origin, n).reshape(n).astype(bool) & ~terminals
+        timeouts = _one_per_row(_array(f, "timeouts", origin, n), "timeouts", origin)
+        timeouts = flags(timeouts, "timeouts", origin) & ~terminals
     else:
         timeouts = np.zeros(n, dtype=bool)
         notes.append("no timeouts array (an early D4RL file): episodes end at terminals only")
@@ -99,8 +107,12 @@ def _read(f, origin: str) -> dict:
                                        f"observations has {n} in {origin}")
                 infos[name] = list(item.shape[1:])
         f["infos"].visititems(visit)
-        if "action_log_probs" in infos:
-            p = np.exp(f["infos/action_log_probs"][()].reshape(n).astype(np.float64)).astype(np.float32)
+        logp = f["infos/action_log_probs"][()] if "action_log_probs" in infos else None
+        if logp is not None and logp.dtype.kind not in "biuf":
+            notes.append(f"infos/action_log_probs not used: it holds {logp.dtype} values, not numbers")
+        elif logp is not None:
+            p = np.exp(_one_per_row(logp, "infos/action_log_probs", origin).astype(np.float64))
+            p = p.astype(np.float32)
             upper = 1.0 if isinstance(space, Discrete) else np.inf
             if np.all(np.isfinite(p) & (p > 0) & (p <= upper)):
                 probs = p

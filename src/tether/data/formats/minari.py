@@ -18,7 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
+from tether.atomic import remove_stale_temporaries, temporary_of
 from tether.data.dataset import Dataset
+from tether.data.formats.checks import flags, numeric
 from tether.data.formats.header import header_json
 from tether.data.spaces import Box, Discrete, space_from_gymnasium
 from tether.errors import DatasetError
@@ -86,36 +88,45 @@ def read_minari(ref: str | os.PathLike) -> Dataset:
                            f"reads Box and Discrete observations only")
     start = int(getattr(act_space, "start", 0))
 
-    def flat(o):
-        o = np.asarray(o)
+    def flat(o, field):
+        o = numeric(o, field, origin)
         if isinstance(obs_space, gym.spaces.Discrete):
-            return np.eye(int(obs_space.n), dtype=np.float32)[o.reshape(-1) - int(obs_space.start)]
+            o = _integers(o.reshape(-1), int(obs_space.start), int(obs_space.n), field, origin)
+            return np.eye(int(obs_space.n), dtype=np.float32)[o]
         return o.reshape(len(o), -1)
 
     obs, final, acts, rews, terms, touts, probs, starts = [], [], [], [], [], [], [], []
     row, notes, cut = 0, [], 0
     for k, ep in enumerate(episodes):
-        o = flat(ep.observations)
-        t = len(ep.rewards)
+        o = flat(ep.observations, f"observations of episode {ep.id}")
+        t = len(numeric(ep.rewards, f"rewards of episode {ep.id}", origin))
         if len(o) != t + 1:
             raise DatasetError(f"episode {ep.id} has {len(o)} observations for {t} steps (Minari "
                                f"stores one more) in {origin}")
+
+        def per_step(a, name, one=True, ep=ep, t=t):
+            return _per_step(a, f"{name} of episode {ep.id}", t, origin, one)
+
         starts.append(row)
         row += t
         obs.append(o[:-1])
         final.append(o[-1:])
-        a = np.asarray(ep.actions)
-        acts.append(a.reshape(t) - start if isinstance(space, Discrete) else a.reshape(t, -1))
-        rews.append(np.asarray(ep.rewards).reshape(t))
-        term = np.asarray(ep.terminations, dtype=bool).reshape(t)
-        trunc = np.asarray(ep.truncations, dtype=bool).reshape(t).copy()
+        if isinstance(space, Discrete):
+            acts.append(_integers(per_step(ep.actions, "actions"), start, space.n,
+                                  f"actions of episode {ep.id}", origin))
+        else:
+            acts.append(per_step(ep.actions, "actions", one=False))
+        rews.append(per_step(ep.rewards, "rewards"))
+        term = flags(per_step(ep.terminations, "terminations"), f"terminations of episode {ep.id}", origin)
+        trunc = flags(per_step(ep.truncations, "truncations"), f"truncations of episode {ep.id}", origin)
+        trunc = trunc.copy()
         if not (term[-1] or trunc[-1]) and k < len(episodes) - 1:
             trunc[-1] = True
             cut += 1
         terms.append(term)
         touts.append(trunc)
         info = ep.infos or {}
-        probs.append(np.asarray(info["behavior_prob"]).reshape(t) if "behavior_prob" in info else None)
+        probs.append(per_step(info["behavior_prob"], "infos/behavior_prob") if "behavior_prob" in info else None)
     if cut:
         notes.append(f"{cut} episodes end with neither termination nor truncation: read as "
                      f"timeouts (recording stopped)")
@@ -142,6 +153,28 @@ def read_minari(ref: str | os.PathLike) -> Dataset:
         origin=origin,
     )
     return ds.validate()
+
+
+def _per_step(a, field: str, t: int, origin: str, one: bool) -> np.ndarray:
+    """An episode's array, checked to hold numbers: one row (with `one`, one value) per step."""
+    a = numeric(a, field, origin)
+    if len(a) != t or one and a.size != t:
+        raise DatasetError(f"{field} has shape {a.shape} for {t} steps in {origin}")
+    return a.reshape(t) if one else a.reshape(t, -1)
+
+
+def _integers(a: np.ndarray, start: int, n: int, field: str, origin: str) -> np.ndarray:
+    """Values start..start+n-1 of a discrete space as indices 0..n-1 (a float 2.0 is 2; 2.5,
+    or 7 of 3 values, is refused by row)."""
+    a = a.astype(np.int64) if a.dtype.kind == "b" else a
+    bad = (a < start) | (a >= start + n)
+    if a.dtype.kind == "f":
+        bad |= a != np.round(a)
+    if bad.any():
+        r = int(np.flatnonzero(bad)[0])
+        raise DatasetError(f"{field} is {a[r].item()!r} at row {r}, not one of the space's values "
+                           f"{start}..{start + n - 1}, in {origin}")
+    return (a - start).astype(np.int64)
 
 
 def _minari_meta(raw: dict) -> dict:
@@ -183,7 +216,8 @@ def write_minari(ds: Dataset, out: str | os.PathLike | None = None, dataset_id: 
     if dest.exists():
         raise DatasetError(f"{dest} already exists; Minari datasets are never overwritten")
     dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dest.with_name(f".{dest.name}.tmp-{os.getpid()}")
+    remove_stale_temporaries(dest.parent, dest.name)  # what killed writes of dest left
+    tmp = temporary_of(dest)
     shutil.rmtree(tmp, ignore_errors=True)
 
     obs_space = gym.spaces.Box(-np.inf, np.inf, shape=(ds.obs_dim,), dtype=np.float32)

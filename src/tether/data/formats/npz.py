@@ -8,6 +8,7 @@ from typing import BinaryIO
 
 import numpy as np
 
+from tether.data.formats.checks import flags, numeric
 from tether.data.formats.header import header_json, parse_header
 from tether.errors import DatasetError
 
@@ -56,10 +57,15 @@ def _read(z: np.lib.npyio.NpzFile, origin: str) -> dict:
     for key in ARRAYS:
         if key not in z.files:
             raise DatasetError(f"{origin} has no array {key!r}")
+    # dtypes and flag values are checked here, where the file is known; the rest in validate()
+    arrays = {key: numeric(z[key], key, origin) for key in ARRAYS}
+    for key in ("terminals", "timeouts"):
+        arrays[key] = flags(arrays[key], key, origin)
     return dict(
-        **{key: z[key] for key in ARRAYS},
+        **arrays,
         action_space=space,
-        behavior_probs=z["behavior_probs"] if "behavior_probs" in z.files else None,
+        behavior_probs=numeric(z["behavior_probs"], "behavior_probs", origin)
+        if "behavior_probs" in z.files else None,
         metadata=metadata,
         origin=origin,
     )
