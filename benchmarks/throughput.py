@@ -89,7 +89,7 @@ def update_flops(algo, cfg, spec: Spec, data: DeviceData, batch_size: int) -> fl
     update (a lax.cond counts as its costlier branch)."""
     state = algo.init(jax.random.PRNGKey(0), spec, cfg)
     batch = data.sample(jax.random.PRNGKey(1), batch_size)
-    compiled = jax.jit(lambda s, b: algo.update(s, b, cfg, spec)).lower(state, batch).compile()
+    compiled = jax.jit(lambda s, b: algo.step(s, b, cfg, spec)).lower(state, batch).compile()
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost  # a list of one dict in older jax
     return float(cost["flops"])

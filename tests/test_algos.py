@@ -31,7 +31,7 @@ def test_update_metrics_finite_and_loss_falls_on_a_fixed_batch(name):
     cfg = algo.make_config({"hidden": (32, 32)})
     state = algo.init(jax.random.PRNGKey(0), SPEC, cfg)
     batch = fixed_batch()
-    update = jax.jit(lambda s: algo.update(s, batch, cfg, SPEC))
+    update = jax.jit(lambda s: algo.step(s, batch, cfg, SPEC))
     losses = []
     for _ in range(200):
         state, m = update(state)
@@ -40,9 +40,9 @@ def test_update_metrics_finite_and_loss_falls_on_a_fixed_batch(name):
     assert losses[-1] < 0.8 * losses[0]
     if name != "bc":
         assert {"q_data", "q_ood", "td_error"} <= set(m)
-    actions = algo.act(state, batch.observations, cfg, SPEC)
+    actions = algo.greedy(state, batch.observations, cfg, SPEC)
     assert actions.shape == (64,) and int(actions.min()) >= 0 and int(actions.max()) < 4
-    probs = algo.action_probs(state, batch.observations, cfg, SPEC)
+    probs = algo.probabilities(state, batch.observations, cfg, SPEC)
     np.testing.assert_allclose(np.asarray(probs).sum(-1), 1.0, rtol=1e-5)
 
 
@@ -116,5 +116,5 @@ def test_iql_reports_its_weights():
     algo = algos.get("iql", "discrete")
     cfg = algo.make_config({"hidden": (16, 16)})
     batch = fixed_batch()
-    _, m = jax.jit(lambda s: algo.update(s, batch, cfg, SPEC))(algo.init(jax.random.PRNGKey(0), SPEC, cfg))
+    _, m = jax.jit(lambda s: algo.step(s, batch, cfg, SPEC))(algo.init(jax.random.PRNGKey(0), SPEC, cfg))
     assert 1.0 / 64 <= float(m["weight_ess"]) <= 1.0 and 0.0 <= float(m["weight_clipped"]) <= 1.0

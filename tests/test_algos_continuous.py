@@ -59,7 +59,7 @@ def test_update_metrics_finite_and_actions_inside_the_bounds(name):
     cfg = algo.make_config(tiny_config(name))
     state = algo.init(jax.random.PRNGKey(0), SPEC, cfg)
     batch = fixed_batch()
-    update = jax.jit(lambda s: algo.update(s, batch, cfg, SPEC))
+    update = jax.jit(lambda s: algo.step(s, batch, cfg, SPEC))
     first = None
     for _ in range(60):
         state, m = update(state)
@@ -69,12 +69,12 @@ def test_update_metrics_finite_and_actions_inside_the_bounds(name):
     if name in VALUE_BASED:
         assert {"q_data", "q_ood", "q_random", "q_policy", "td_error"} <= set(m)
         assert float(m["q_ood"]) == max(float(m["q_random"]), float(m["q_policy"]))
-        q = algo.q_at(state, batch.observations, batch.actions, cfg, SPEC)
+        q = algo.q(state, batch.observations, batch.actions, cfg, SPEC)
         assert q.shape == (32,)
     if name in ("iql", "awac"):  # advantage-weighted actors say how many rows their weights keep
         assert 1.0 / 32 <= float(m["weight_ess"]) <= 1.0 and 0.0 <= float(m["weight_clipped"]) <= 1.0
     far = jnp.concatenate([batch.observations, 1e3 * batch.observations])  # far outside the data
-    a = np.asarray(algo.act(state, far, cfg, SPEC))
+    a = np.asarray(algo.greedy(state, far, cfg, SPEC))
     assert a.shape == (64, 2) and np.all(np.isfinite(a))
     assert np.all(a >= np.asarray(BOX.low)) and np.all(a <= np.asarray(BOX.high))
 
@@ -123,19 +123,19 @@ def test_action_dist_is_the_actor_that_act_takes_the_mode_of(name):
     cfg = algo.make_config(tiny_config(name, **({"policy": "gaussian"} if name == "bc" else {})))
     state = algo.init(jax.random.PRNGKey(1), SPEC, cfg)
     obs = fixed_batch(8).observations
-    loc, scale = algo.action_dist(state, obs, cfg, SPEC)
+    loc, scale = algo.distribution(state, obs, cfg, SPEC)
     assert loc.shape == scale.shape == (8, 2) and np.all(np.asarray(scale) > 0)
     mode = np.tanh(loc) if algo.squash == "tanh" else np.clip(loc, -1.0, 1.0)
-    np.testing.assert_allclose(to_unit(algo.act(state, obs, cfg, SPEC), BOX), mode, atol=1e-5)
-    if algo.explore is not None:  # SAC's online sampler draws from exactly this distribution
+    np.testing.assert_allclose(to_unit(algo.greedy(state, obs, cfg, SPEC), BOX), mode, atol=1e-5)
+    if algo.explores:  # SAC's online sampler draws from exactly this distribution
         keys = jax.random.split(jax.random.PRNGKey(2), 4000)
-        draws = jax.vmap(lambda k: algo.explore(state, obs[:1], k, cfg, SPEC))(keys)[:, 0]
+        draws = jax.vmap(lambda k: algo.sample(state, obs[:1], k, cfg, SPEC))(keys)[:, 0]
         u = np.arctanh(np.clip(np.asarray(to_unit(draws, BOX)), -1 + 1e-6, 1 - 1e-6))
         np.testing.assert_allclose(u.mean(0), loc[0], atol=4 * float(scale[0].max()) / np.sqrt(4000))
         np.testing.assert_allclose(u.std(0), scale[0], rtol=0.06)
     if name == "bc":  # the deterministic choice has scale 0: no density to weigh by
         det = algo.make_config(tiny_config(name))
-        _, zero = algo.action_dist(algo.init(jax.random.PRNGKey(1), SPEC, det), obs, det, SPEC)
+        _, zero = algo.distribution(algo.init(jax.random.PRNGKey(1), SPEC, det), obs, det, SPEC)
         assert np.all(np.asarray(zero) == 0)
 
 
@@ -202,12 +202,13 @@ def test_td3bc_lambda_and_cql_penalty_exact():
     # constant plus log E[1/density], so the gap stays positive; without it, it is exactly 0
     ccfg = algos.get("cql", "continuous").make_config({"hidden": (4,), "num_samples": 4,
                                                        "importance_sample": False})
-    params = jax.jit(lambda k: sac.init(k, SPEC, ccfg))(jax.random.PRNGKey(0)).params
+    params = jax.jit(lambda k: cql.init(k, SPEC, ccfg))(jax.random.PRNGKey(0)).params
+    assert "log_alpha_prime" in params  # CQL's own scalar, beside SAC's parts
     params = {**params, "critic": jax.tree.map(jnp.zeros_like, params["critic"])}
     batch = fixed_batch(8)
-    penalty, pm = jax.jit(lambda p: cql.conservative_penalty(p, jnp.zeros((2, 8)), batch, ccfg, SPEC,
-                                                             jax.random.PRNGKey(1)))(params)
-    np.testing.assert_allclose([float(penalty), float(pm["cql_gap"])], [0.0, 0.0], atol=1e-5)
+    penalty = jax.jit(lambda p: cql.conservative_penalty(p, jnp.zeros((2, 8)), batch, ccfg, SPEC,
+                                                         jax.random.PRNGKey(1)))(params)
+    np.testing.assert_allclose([float(penalty.loss), float(penalty.metrics["cql_gap"])], [0.0, 0.0], atol=1e-5)
 
 
 def test_edac_diversity_of_identical_critics_is_exact():
@@ -222,10 +223,9 @@ def test_edac_diversity_of_identical_critics_is_exact():
         return sacn.diversity_penalty({**params, "critic": critic}, None, batch, cfg, SPEC, None)
 
     # identical critics: every pair's gradients point the same way, cos = 1 for N(N−1) pairs
-    value, m = jax.jit(penalty)(clones)
-    np.testing.assert_allclose([float(m["grad_similarity"]), float(value)], [4.0, 4.0], rtol=1e-5)
-    _, m = jax.jit(penalty)(params["critic"])
-    assert float(m["grad_similarity"]) < 4.0 - 1e-3
+    same = jax.jit(penalty)(clones)
+    np.testing.assert_allclose([float(same.metrics["grad_similarity"]), float(same.loss)], [4.0, 4.0], rtol=1e-5)
+    assert float(jax.jit(penalty)(params["critic"]).metrics["grad_similarity"]) < 4.0 - 1e-3
 
 
 def test_rebrac_penalties_exact():
@@ -261,7 +261,7 @@ def test_rebrac_penalties_exact():
     # a source without next actions (the online replay) is refused by name, not trained on wrongly
     bare = Batch(*batch[:5])
     with pytest.raises(ConfigError, match="rebrac needs the dataset's next actions"):
-        algos.get("rebrac", "continuous").update(state, bare, cfg, SPEC)
+        algos.get("rebrac", "continuous").step(state, bare, cfg, SPEC)
 
 
 def test_iql_reward_normalisation_is_a_change_of_units(tiny_continuous, tmp_path):
@@ -275,7 +275,7 @@ def test_iql_reward_normalisation_is_a_change_of_units(tiny_continuous, tmp_path
     scaled_spec = dataclasses.replace(SPEC, reward_scale=4.0)
     state = iql.init(jax.random.PRNGKey(0), SPEC, cfg)
     batch = fixed_batch(32)
-    update = jax.jit(iql.update, static_argnums=(2, 3))  # op by op it takes 20 times as long
+    update = jax.jit(iql.step, static_argnums=(2, 3))  # op by op it takes 20 times as long
     by_spec, m_spec = update(state, batch, cfg, scaled_spec)
     by_hand, m_hand = update(state, batch._replace(rewards=batch.rewards * 4.0), cfg, SPEC)
     for a, b in zip(jax.tree.leaves(by_spec.params), jax.tree.leaves(by_hand.params), strict=True):
@@ -283,8 +283,8 @@ def test_iql_reward_normalisation_is_a_change_of_units(tiny_continuous, tmp_path
     for key in ("q_data", "q_random", "q_policy", "td_error", "v", "advantage"):
         np.testing.assert_allclose(4.0 * float(m_spec[key]), float(m_hand[key]), rtol=1e-5, atol=1e-6)
     obs, act = batch.observations[:5], batch.actions[:5]
-    np.testing.assert_allclose(4.0 * np.asarray(iql.q_at(by_spec, obs, act, cfg, scaled_spec)),
-                               np.asarray(iql.q_at(by_hand, obs, act, cfg, SPEC)), rtol=1e-5)
+    np.testing.assert_allclose(4.0 * np.asarray(iql.q(by_spec, obs, act, cfg, scaled_spec)),
+                               np.asarray(iql.q(by_hand, obs, act, cfg, SPEC)), rtol=1e-5)
 
     # the engine sets the factor from the episodes' returns (0.75 and 2.0 here) and keeps it in the run
     assert reward_scale(tiny_continuous) == pytest.approx(1000.0 / 1.25)

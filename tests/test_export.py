@@ -145,7 +145,8 @@ def _norm_update(state, batch, cfg, spec):
     return state._replace(inner=inner), metrics
 
 
-# An algorithm that keeps observation statistics in its state, as continuous ones will (issue 4).
+# An algorithm that keeps observation statistics in its own state (not the spec's): the export
+# must carry whatever normaliser the graph declares.
 ALGORITHM = Algorithm(
     name="bc_normalized",
     config=bc.BCConfig,
@@ -154,7 +155,7 @@ ALGORITHM = Algorithm(
     update=_norm_update,
     act=lambda s, obs, cfg, spec: bc.act(s.inner, _normalize(s, obs), cfg, spec),
     action_probs=lambda s, obs, cfg, spec: bc.action_probs(s.inner, _normalize(s, obs), cfg, spec),
-    policy=lambda s, cfg, spec: bc.policy(s.inner, cfg, spec).with_normalizer(s.obs_mean, s.obs_std),
+    export_graph=lambda s, cfg, spec: bc.export_graph(s.inner, cfg, spec).with_normalizer(s.obs_mean, s.obs_std),
 )
 
 

@@ -63,7 +63,7 @@ def outputs(run, probe) -> dict:
         import jax
 
         acts = out["act"][0]
-        q = jax.vmap(lambda s: algo.q_at(s, probe, acts, run.config, run.spec))(run.state)
+        q = jax.vmap(lambda s: algo.q(s, probe, acts, run.config, run.spec))(run.state)
         out["q_at"] = q
     return {k: np.asarray(v, np.float64).round(7).tolist() for k, v in out.items()}
 

@@ -155,8 +155,6 @@ def _checker(algorithm: Algorithm, cfg, spec: Spec):
     """The jitted measurement of every seed's state on a probe; the probe and the bound are
     arguments, so one compile serves every run of an (algorithm, config, spec)."""
     discrete = spec.action_space.kind == "discrete"
-    has_q = algorithm.q_values is not None and discrete
-    has_q_at = algorithm.q_at is not None and not discrete
 
     def measure(state, probe: Probe, limits, width, random_acts):
         below, above = limits
@@ -171,13 +169,13 @@ def _checker(algorithm: Algorithm, cfg, spec: Spec):
             )
 
         out = {}
-        if has_q:
-            q = algorithm.q_values(state, probe.observations, cfg, spec)
+        if algorithm.values and discrete:
+            q = algorithm.q_table(state, probe.observations, cfg, spec)
             out.update(q_report(take(q, probe.actions), ood_q(q, probe.actions), q))
-        a = algorithm.act(state, probe.observations, cfg, spec)
-        if has_q_at:
+        a = algorithm.greedy(state, probe.observations, cfg, spec)
+        if algorithm.values and not discrete:
             def q_of(actions):
-                return algorithm.q_at(state, probe.observations, actions, cfg, spec)
+                return algorithm.q(state, probe.observations, actions, cfg, spec)
             q_other = jnp.concatenate([jax.vmap(q_of)(random_acts), q_of(a)[None]])  # [R + 1, P]
             q_log = q_of(probe.actions)
             out.update(q_report(q_log, q_other.max(axis=0), jnp.concatenate([q_other, q_log[None]])))

@@ -69,9 +69,9 @@ def policy_graph(run, seed: int | None = None) -> tuple[int, PolicyGraph]:
     seeds = run.seeds
     seed = seeds[0] if seed is None else seed
     index = run.seed_index(seed)
-    if run.algo.policy is None:
+    if not run.algo.exportable:
         raise ConfigError(f"{run.algo.name} cannot be exported yet (it defines no policy graph)")
-    graph = run.algo.policy(run.seed_state(index), run.config, run.spec)
+    graph = run.algo.export_graph(run.seed_state(index), run.config, run.spec)
     return seed, graph
 
 
@@ -227,9 +227,9 @@ def check(run, seed: int, graph: PolicyGraph, run_exported, what: str) -> float:
     obs = random_observations(run.spec.obs_dim, graph, CHECK_ROWS)
     got = run_exported(obs)
     expected = {"action": run.act(obs)[idx]}
-    if "q_values" in graph.nets and run.algo.q_values is not None:
+    if "q_values" in graph.nets and run.algo.q_values is not None:  # a discrete Q table
         expected["q_values"] = run.q_values(obs)[idx]
-    if "logits" in graph.nets and run.algo.action_probs is not None:
+    if "logits" in graph.nets and run.algo.stochastic:
         expected["probs"] = run.action_probs(obs)[idx]
         got = {**got, "probs": _softmax(got["logits"])}
     worst = 0.0

@@ -109,11 +109,11 @@ def train_online(
         raise ConfigError(f"online training of {algo} needs a {' or '.join(kinds)} environment; "
                           f"{env_id} has {space.kind} actions") from None
     discrete = isinstance(space, Discrete)
-    if not discrete and algorithm.explore is None:
+    if not discrete and not algorithm.explores:
         env.close()
         raise ConfigError(f"{algo} has no exploring policy for online training; continuous "
                           f"algorithms that have one: "
-                          f"{', '.join(n for n in algos.names('continuous') if algos.get(n, 'continuous').explore)}")
+                          f"{', '.join(n for n in algos.names('continuous') if algos.get(n, 'continuous').explores)}")
     obs_dim = int(np.prod(env.single_observation_space.shape))
     spec = Spec(obs_dim, space)
     cfg = algorithm.make_config(config)
@@ -129,14 +129,14 @@ def train_online(
         jnp.zeros((seeds, capacity), jnp.float32),
     )
     if discrete:
-        policy = per_seed(algorithm.act, cfg, spec)
+        policy = per_seed(algorithm.greedy, cfg, spec)
     else:
         explore_base = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(s), 2)
                                   for s in range(seed, seed + seeds)])
 
         @jax.jit
         def sample(states, obs_rows, t):  # one action per seed, each from its own key stream
-            return jax.vmap(lambda s, o, k: algorithm.explore(
+            return jax.vmap(lambda s, o, k: algorithm.sample(
                 s, o[None], jax.random.fold_in(k, t), cfg, spec)[0])(states, obs_rows, explore_base)
 
         low, high = np.asarray(space.low, np.float32), np.asarray(space.high, np.float32)

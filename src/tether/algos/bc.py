@@ -67,7 +67,7 @@ def act(state: BCState, obs: jax.Array, cfg: BCConfig, spec: Spec) -> jax.Array:
     return jnp.argmax(_net(spec, cfg).apply(state.params, obs), axis=-1)
 
 
-def policy(state: BCState, cfg: BCConfig, spec: Spec) -> PolicyGraph:
+def export_graph(state: BCState, cfg: BCConfig, spec: Spec) -> PolicyGraph:
     return PolicyGraph({"logits": mlp_layers(state.params)}, rule="argmax", score="logits")
 
 
@@ -80,5 +80,5 @@ ALGORITHM = Algorithm(
     act=act,
     action_probs=action_probs,
     summary="behavioural cloning, categorical policy (the safe, bounded baseline)",
-    policy=policy,
+    export_graph=export_graph,
 )

@@ -79,22 +79,22 @@ def update(state: BCQState, batch: Batch, cfg: BCQConfig, spec: Spec) -> tuple[B
         q_loss = optax.huber_loss(td, delta=cfg.huber_delta).mean()
         bc_loss = optax.softmax_cross_entropy_with_integer_labels(logits, batch.actions).mean()
         loss = q_loss + bc_loss + cfg.logit_penalty * jnp.mean(logits**2)
-        return loss, (q, logits, q_data, td, q_loss, bc_loss)
+        return loss, {"q": q, "logits": logits, "q_data": q_data, "td": td, "q_loss": q_loss, "bc_loss": bc_loss}
 
     (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-    q, logits, q_data, td, q_loss, bc_loss = aux
+    q, logits = aux["q"], aux["logits"]
     updates, opt_state = _optimizer(cfg).update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     mask = allowed(logits, cfg.threshold)
     metrics = {
         "loss": loss,
-        "q_loss": q_loss,
-        "bc_loss": bc_loss,
-        "q_data": q_data.mean(),
+        "q_loss": aux["q_loss"],
+        "bc_loss": aux["bc_loss"],
+        "q_data": aux["q_data"].mean(),
         "q_ood": ood_q(q, batch.actions).mean(),
         "q_policy": masked_max(q, mask).mean(),
         "allowed_frac": mask.mean(),
-        "td_error": jnp.abs(td).mean(),
+        "td_error": jnp.abs(aux["td"]).mean(),
     }
     return BCQState(params, polyak(state.target_params, params, cfg.tau), opt_state), metrics
 
@@ -112,7 +112,7 @@ def q_values(state: BCQState, obs: jax.Array, cfg: BCQConfig, spec: Spec) -> jax
     return _net(spec, cfg).apply(state.params, obs)[0]
 
 
-def policy(state: BCQState, cfg: BCQConfig, spec: Spec) -> PolicyGraph:
+def export_graph(state: BCQState, cfg: BCQConfig, spec: Spec) -> PolicyGraph:
     nets = {"q_values": mlp_layers(state.params, member=0),
             "behavior_logits": mlp_layers(state.params, member=1)}
     return PolicyGraph(nets, rule="constrained_argmax", score="q_values", behavior="behavior_logits",
@@ -129,5 +129,5 @@ ALGORITHM = Algorithm(
     action_probs=action_probs,
     q_values=q_values,
     summary="batch-constrained Q-learning (behaviour-model threshold on the max)",
-    policy=policy,
+    export_graph=export_graph,
 )

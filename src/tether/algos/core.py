@@ -161,27 +161,36 @@ class PolicyGraph:
 class Algorithm:
     """One algorithm file's public face.
 
+    The functions an algorithm file gives see what the engine prepared (`prepare`): observations
+    normalised with the spec's statistics, continuous actions in [−1, 1] (`to_unit`), rewards
+    times the spec's reward_scale. They answer in the same terms: unit actions, Q in the learned
+    (scaled) units. Every caller uses the methods below instead (`step`, `greedy`, `q`, ...),
+    which take and give the data's own units, so no algorithm file normalises or maps anything.
+
     init(key, spec, cfg) -> state: a pytree of every parameter, optimiser state and counter.
-    update(state, batch, cfg, spec) -> (state, metrics): one gradient step, pure, jit-able.
-    act(state, obs, cfg, spec) -> actions: the evaluation policy on a batch of observations.
-    action_probs(state, obs, cfg, spec) -> [B, n] (discrete only): the policy's distribution,
+    update(state, batch, cfg, spec) -> (state, metrics): one gradient step on a prepared batch,
+    pure, jit-able; metrics in the data's reward units.
+    act(state, x, cfg, spec) -> actions: the evaluation policy (unit actions when continuous).
+    action_probs(state, x, cfg, spec) -> [B, n] (discrete, optional): the policy's distribution,
     for exact evaluation on tabular problems and for off-policy evaluation.
-    q_values(state, obs, cfg, spec) -> [B, n] (discrete value-based only): the learned Q.
-    q_at(state, obs, actions, cfg, spec) -> [B] (continuous value-based only): the learned Q at
-    the given actions (in the action space's own units), as the algorithm's backup uses it.
-    policy(state, cfg, spec) -> PolicyGraph: one seed's `act` as plain arrays, for export.
-    explore(state, obs, key, cfg, spec) -> actions (continuous, optional): a sample from the
+    q_values(state, x, cfg, spec) -> [B, n] (discrete, optional): the learned Q.
+    q_at(state, x, unit_actions, cfg, spec) -> [B] (continuous, optional): the learned Q at the
+    given actions, as the algorithm's backup uses it.
+    export_graph(state, cfg, spec) -> PolicyGraph (optional): one seed's `act` as plain arrays.
+    explore(state, x, key, cfg, spec) -> unit actions (continuous, optional): a sample from the
     algorithm's own stochastic policy, how it acts while collecting data online (SAC).
-    action_dist(state, obs, cfg, spec) -> (loc, scale) [B, d] (continuous, optional): that
+    action_dist(state, x, cfg, spec) -> (loc, scale) [B, d] (continuous, optional): that
     stochastic policy as a Gaussian N(loc, scale²) in unit actions, mapped into [−1, 1] by
     `squash`: "clip" (IQL, AWAC, Gaussian BC: a = clip(loc + scale·ε)) or "tanh" (SAC, CQL, SAC-N,
     EDAC: a = tanh(loc + scale·ε)); scale 0 where the configured actor is deterministic. What
     off-policy evaluation weighs by its density (`tether ope --stochastic`).
+    An optional function left out (None) is a capability the algorithm does not have; the
+    properties `values`, `stochastic`, `explores` and `exportable` say which it has.
     """
 
     name: str
     config: type
-    action_kind: str  # "discrete" or "continuous"
+    action_kind: str  # "discrete" or "continuous" ("any" for the OPE models the engine trains)
     init: Callable[[jax.Array, Spec, Any], Any]
     update: Callable[[Any, Batch, Any, Spec], tuple[Any, Metrics]]
     act: Callable[[Any, jax.Array, Any, Spec], jax.Array]
@@ -189,13 +198,69 @@ class Algorithm:
     q_values: Callable[[Any, jax.Array, Any, Spec], jax.Array] | None = None
     q_at: Callable[[Any, jax.Array, jax.Array, Any, Spec], jax.Array] | None = None
     summary: str = ""
-    policy: Callable[[Any, Any, Spec], PolicyGraph] | None = None
+    export_graph: Callable[[Any, Any, Spec], PolicyGraph] | None = None
     explore: Callable[[Any, jax.Array, jax.Array, Any, Spec], jax.Array] | None = None
     action_dist: Callable[[Any, jax.Array, Any, Spec], tuple[jax.Array, jax.Array]] | None = None
     squash: str = "clip"  # how action_dist's Gaussian maps into [−1, 1]: SQUASHES
 
     def __post_init__(self):
         assert self.squash in SQUASHES, self.squash
+        if self.action_kind == "discrete":  # each kind's capabilities are its own
+            assert self.q_at is None and self.explore is None and self.action_dist is None, self.name
+        if self.action_kind == "continuous":
+            assert self.action_probs is None and self.q_values is None, self.name
+
+    # -- capabilities -----------------------------------------------------------------------
+
+    @property
+    def values(self) -> bool:
+        """Has a learned Q: q_values (discrete) or q_at (continuous)."""
+        return self.q_values is not None or self.q_at is not None
+
+    @property
+    def stochastic(self) -> bool:
+        """Has a distribution over actions: action_probs (discrete) or action_dist (continuous)."""
+        return self.action_probs is not None or self.action_dist is not None
+
+    @property
+    def explores(self) -> bool:
+        """Has its own sampler for collecting data online (continuous)."""
+        return self.explore is not None
+
+    @property
+    def exportable(self) -> bool:
+        return self.export_graph is not None
+
+    # -- the face in the data's own units ----------------------------------------------------
+
+    def step(self, state, batch: Batch, cfg, spec: Spec):
+        """One update on a batch as the data holds it."""
+        return self.update(state, prepare(batch, spec), cfg, spec)
+
+    def greedy(self, state, obs: jax.Array, cfg, spec: Spec) -> jax.Array:
+        """The evaluation policy's actions, in the action space's own units."""
+        actions = self.act(state, spec.normalize(obs), cfg, spec)
+        return actions if self.action_kind == "discrete" else from_unit(actions, spec.action_space)
+
+    def probabilities(self, state, obs: jax.Array, cfg, spec: Spec) -> jax.Array:
+        return self.action_probs(state, spec.normalize(obs), cfg, spec)
+
+    def q_table(self, state, obs: jax.Array, cfg, spec: Spec) -> jax.Array:
+        """Q of every action [B, n], in the data's reward units."""
+        return self.q_values(state, spec.normalize(obs), cfg, spec) / spec.reward_scale
+
+    def q(self, state, obs: jax.Array, actions: jax.Array, cfg, spec: Spec) -> jax.Array:
+        """Q at the given actions [B] (the space's own units), in the data's reward units."""
+        unit = to_unit(actions, spec.action_space)
+        return self.q_at(state, spec.normalize(obs), unit, cfg, spec) / spec.reward_scale
+
+    def sample(self, state, obs: jax.Array, key: jax.Array, cfg, spec: Spec) -> jax.Array:
+        """A draw from the exploring policy, in the action space's own units."""
+        return from_unit(self.explore(state, spec.normalize(obs), key, cfg, spec), spec.action_space)
+
+    def distribution(self, state, obs: jax.Array, cfg, spec: Spec) -> tuple[jax.Array, jax.Array]:
+        """(loc, scale) of the stochastic actor, in unit actions before `squash`."""
+        return self.action_dist(state, spec.normalize(obs), cfg, spec)
 
     def make_config(self, overrides: dict | None = None):
         """The config with overrides applied; unknown keys are refused by name."""
@@ -284,3 +349,20 @@ def from_unit(unit: jax.Array, space: Box) -> jax.Array:
     """The inverse of to_unit, clipped into the bounds."""
     low, high = jnp.asarray(space.low, jnp.float32), jnp.asarray(space.high, jnp.float32)
     return jnp.clip(low + (unit + 1.0) * 0.5 * (high - low), low, high)
+
+
+def prepare(batch: Batch, spec: Spec) -> Batch:
+    """The batch as an algorithm's update sees it: normalised observations, continuous actions in
+    [−1, 1], rewards times the spec's reward_scale. Without statistics, with discrete actions
+    and at a reward_scale of 1 each of these is the identity (× 1.0 is exact)."""
+    actions, nxt = batch.actions, batch.next_actions
+    if isinstance(spec.action_space, Box):
+        actions = to_unit(actions, spec.action_space)
+        nxt = None if nxt is None else to_unit(nxt, spec.action_space)
+    return batch._replace(
+        rewards=batch.rewards * spec.reward_scale,
+        observations=spec.normalize(batch.observations),
+        next_observations=spec.normalize(batch.next_observations),
+        actions=actions,
+        next_actions=nxt,
+    )

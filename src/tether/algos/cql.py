@@ -36,11 +36,11 @@ def update(state: dqn.DQNState, batch: Batch, cfg: CQLConfig, spec: Spec) -> tup
     def loss_fn(params):
         td_loss, (q, q_data, td) = dqn.td_loss(net, params, batch, target, cfg)
         penalty = conservative_penalty(q, batch.actions)
-        return td_loss + cfg.alpha * penalty, (q, q_data, td, td_loss, penalty)
+        return td_loss + cfg.alpha * penalty, {"td_loss": td_loss, "cql_penalty": penalty,
+                                               **dqn.q_metrics(q, q_data, td, batch.actions)}
 
-    (loss, (q, q_data, td, td_loss, penalty)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-    metrics = {"loss": loss, "td_loss": td_loss, "cql_penalty": penalty,
-               **dqn.q_metrics(q, q_data, td, batch.actions)}
+    (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    metrics = {"loss": loss, **metrics}
     return dqn.apply_gradients(state, grads, cfg), metrics
 
 
@@ -54,5 +54,5 @@ ALGORITHM = Algorithm(
     action_probs=dqn.action_probs,
     q_values=dqn.q_values,
     summary="conservative Q-learning (logsumexp penalty on double DQN)",
-    policy=dqn.policy,
+    export_graph=dqn.export_graph,
 )

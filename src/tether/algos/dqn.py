@@ -101,7 +101,7 @@ def q_values(state: DQNState, obs: jax.Array, cfg: DQNConfig, spec: Spec) -> jax
     return q_net(spec, cfg).apply(state.params, obs)
 
 
-def policy(state: DQNState, cfg: DQNConfig, spec: Spec) -> PolicyGraph:
+def export_graph(state: DQNState, cfg: DQNConfig, spec: Spec) -> PolicyGraph:
     return PolicyGraph({"q_values": mlp_layers(state.params)}, rule="argmax", score="q_values")
 
 
@@ -115,5 +115,5 @@ ALGORITHM = Algorithm(
     action_probs=action_probs,
     q_values=q_values,
     summary="naive offline double DQN (no constraint: the lesson's failure case)",
-    policy=policy,
+    export_graph=export_graph,
 )

@@ -65,44 +65,61 @@ def expectile_loss(diff: jax.Array, expectile: float) -> jax.Array:
     return weight * diff**2
 
 
+def value_loss(params, batch: Batch, q_target: jax.Array, cfg: IQLConfig, spec: Spec) -> tuple[jax.Array, jax.Array]:
+    """E[L₂^τ(min_i Q'_i(s, a) − V(s))] (Eq. 5), and V(s)."""
+    v = _nets(spec, cfg)[1].apply(params["v"], batch.observations)[:, 0]
+    return expectile_loss(q_target - v, cfg.expectile).mean(), v
+
+
+def q_loss(params, batch: Batch, cfg: IQLConfig, spec: Spec) -> tuple[jax.Array, Metrics]:
+    """Σ_i E[(Q_i(s, a) − r − γ (1 − d) V(s'))²], V(s') held constant (Eq. 6)."""
+    q_net, v_net, _ = _nets(spec, cfg)
+    v_next = jax.lax.stop_gradient(v_net.apply(params["v"], batch.next_observations)[:, 0])
+    backup = batch.rewards + cfg.gamma * (1.0 - batch.terminals) * v_next
+    q_all = q_net.apply(params["q"], batch.observations)  # [2, B, n]
+    q_data = jax.vmap(take, in_axes=(0, None))(q_all, batch.actions)
+    loss = ((q_data - backup) ** 2).mean(axis=1).sum()
+    return loss, {"q_min": q_all.min(axis=0), "q_data": q_data, "backup": backup}
+
+
+def actor_loss(params, batch: Batch, adv: jax.Array, cfg: IQLConfig, spec: Spec) -> tuple[jax.Array, Metrics]:
+    """−E[min(exp(β A), max_weight) log π(a|s)] (Eq. 7)."""
+    weight, weight_metrics = advantage_weights(cfg.beta * adv, cfg.max_weight)
+    logp = jax.nn.log_softmax(_nets(spec, cfg)[2].apply(params["pi"], batch.observations))
+    return -(weight * take(logp, batch.actions)).mean(), weight_metrics
+
+
 def update(state: IQLState, batch: Batch, cfg: IQLConfig, spec: Spec) -> tuple[IQLState, Metrics]:
-    q_net, v_net, pi_net = _nets(spec, cfg)
+    q_net = _nets(spec, cfg)[0]
     q_target = take(q_net.apply(state.target_q, batch.observations).min(axis=0), batch.actions)
 
     # The three losses touch disjoint parameters, so one gradient of their sum is the three
     # updates of the paper taken at once (Adam is per-parameter).
     def loss_fn(params):
-        v = v_net.apply(params["v"], batch.observations)[:, 0]
-        v_loss = expectile_loss(q_target - v, cfg.expectile).mean()
-
-        v_next = jax.lax.stop_gradient(v_net.apply(params["v"], batch.next_observations)[:, 0])
-        backup = batch.rewards + cfg.gamma * (1.0 - batch.terminals) * v_next
-        q_all = q_net.apply(params["q"], batch.observations)  # [2, B, n]
-        q_data = jax.vmap(take, in_axes=(0, None))(q_all, batch.actions)
-        q_loss = ((q_data - backup) ** 2).mean(axis=1).sum()
-
+        v_loss, v = value_loss(params, batch, q_target, cfg, spec)
+        critic, backed = q_loss(params, batch, cfg, spec)
         adv = jax.lax.stop_gradient(q_target - v)
-        weight, weight_metrics = advantage_weights(cfg.beta * adv, cfg.max_weight)
-        logp = jax.nn.log_softmax(pi_net.apply(params["pi"], batch.observations))
-        actor_loss = -(weight * take(logp, batch.actions)).mean()
-        aux = (q_all.min(axis=0), q_data, backup, v, adv, q_loss, v_loss, actor_loss, weight_metrics)
-        return q_loss + v_loss + actor_loss, aux
+        a_loss, weight_metrics = actor_loss(params, batch, adv, cfg, spec)
+        aux = {"v": v, "adv": adv, "v_loss": v_loss, "q_loss": critic, "actor_loss": a_loss,
+               **backed, **weight_metrics}
+        return critic + v_loss + a_loss, aux
 
     (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-    q_min, q_data, backup, v, adv, q_loss, v_loss, actor_loss, weight_metrics = aux
     updates, opt_state = _optimizer(cfg).update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
+    q_min = aux["q_min"]
     metrics = {
-        "loss": q_loss + v_loss,
-        "q_loss": q_loss,
-        "v_loss": v_loss,
-        "actor_loss": actor_loss,
+        "loss": aux["q_loss"] + aux["v_loss"],
+        "q_loss": aux["q_loss"],
+        "v_loss": aux["v_loss"],
+        "actor_loss": aux["actor_loss"],
         "q_data": take(q_min, batch.actions).mean(),
         "q_ood": ood_q(q_min, batch.actions).mean(),
-        "v": v.mean(),
-        "advantage": adv.mean(),
-        "td_error": jnp.abs(q_data - backup).mean(),
-        **weight_metrics,
+        "v": aux["v"].mean(),
+        "advantage": aux["adv"].mean(),
+        "td_error": jnp.abs(aux["q_data"] - aux["backup"]).mean(),
+        "weight_ess": aux["weight_ess"],
+        "weight_clipped": aux["weight_clipped"],
     }
     return IQLState(params, polyak(state.target_q, params["q"], cfg.tau), opt_state), metrics
 
@@ -119,7 +136,7 @@ def q_values(state: IQLState, obs: jax.Array, cfg: IQLConfig, spec: Spec) -> jax
     return _nets(spec, cfg)[0].apply(state.params["q"], obs).min(axis=0)
 
 
-def policy(state: IQLState, cfg: IQLConfig, spec: Spec) -> PolicyGraph:
+def export_graph(state: IQLState, cfg: IQLConfig, spec: Spec) -> PolicyGraph:
     return PolicyGraph({"logits": mlp_layers(state.params["pi"])}, rule="argmax", score="logits")
 
 
@@ -133,5 +150,5 @@ ALGORITHM = Algorithm(
     action_probs=action_probs,
     q_values=q_values,
     summary="implicit Q-learning (expectile V, advantage-weighted categorical policy)",
-    policy=policy,
+    export_graph=export_graph,
 )

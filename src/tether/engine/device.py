@@ -58,20 +58,25 @@ class DeviceData(NamedTuple):
 
 
 @lru_cache(maxsize=64)
-def chunk_runner(algorithm: Algorithm, cfg, spec: Spec, batch_size: int, data_axis: int | None = None):
+def chunk_runner(algorithm: Algorithm, cfg, spec: Spec, batch_size: int, data_axis: int | None = None,
+                 prepared: bool = False):
     """A jitted function running `length` updates for every seed at once.
 
     `data` is anything with `sample(key, batch_size) -> Batch`: one dataset shared by the seeds
-    (data_axis None), or one per seed stacked on axis 0 (the online replay buffers). One function
-    per (algorithm, config, spec, batch size), so that runs alike (seeds, resumes, candidates)
-    compile once per data shape: a fresh jax.jit compiles again at every call.
+    (data_axis None), or one per seed stacked on axis 0 (the online replay buffers). Each batch
+    goes through Algorithm.step, which prepares it (tether.algos.core.prepare); with `prepared`
+    the data already hold what the update sees and go to Algorithm.update as they are (the OPE
+    models normalise and map their data once, on the host). One function per (algorithm, config,
+    spec, batch size), so that runs alike (seeds, resumes, candidates) compile once per data
+    shape: a fresh jax.jit compiles again at every call.
     """
+    update = algorithm.update if prepared else algorithm.step
 
     def one_seed(carry, data, length: int):
         def body(c, _):
             state, key = c
             key, sub = jax.random.split(key)
-            state, m = algorithm.update(state, data.sample(sub, batch_size), cfg, spec)
+            state, m = update(state, data.sample(sub, batch_size), cfg, spec)
             return (state, key), m
 
         carry, ms = jax.lax.scan(body, carry, None, length=length)

@@ -61,26 +61,32 @@ class Run:
         """One seed's greedy policy (the run's first seed by default), to act with or export."""
         return Policy(self, self.seeds[0] if seed is None else int(seed))
 
-    def _all_seeds(self, fn_name: str, obs) -> np.ndarray:
-        fn = getattr(self.algo, fn_name)
-        if fn is None:
-            raise ConfigError(f"{self.algo.name} has no {fn_name}")
+    def _all_seeds(self, fn, obs) -> np.ndarray:
         return np.asarray(per_seed(fn, self.config, self.spec)(self.state, jnp.asarray(obs)))
+
+    def _lacks(self, output: str) -> ConfigError:
+        return ConfigError(f"{self.algo.name} ({self.algo.action_kind}) has no {output}")
 
     def act(self, obs) -> np.ndarray:
         """Actions of every seed's policy: obs [B, d] -> [S, B], or obs [S, B, d] -> [S, B]."""
-        return self._all_seeds("act", obs)
+        return self._all_seeds(self.algo.greedy, obs)
 
     def action_probs(self, obs) -> np.ndarray:
-        return self._all_seeds("action_probs", obs)
+        if self.algo.action_probs is None:
+            raise self._lacks("action probabilities")
+        return self._all_seeds(self.algo.probabilities, obs)
 
     def q_values(self, obs) -> np.ndarray:
-        return self._all_seeds("q_values", obs)
+        if self.algo.q_values is None:
+            raise self._lacks("table of Q values")
+        return self._all_seeds(self.algo.q_table, obs)
 
     def action_dist(self, obs) -> tuple[np.ndarray, np.ndarray]:
         """(loc, scale) [S, B, d] of every seed's stochastic actor in unit actions, before the
         algorithm's squash (Algorithm.action_dist)."""
-        loc, scale = self._all_seeds("action_dist", obs)  # the pair, stacked: [2, S, B, d]
+        if self.algo.action_dist is None:
+            raise self._lacks("action distribution")
+        loc, scale = self._all_seeds(self.algo.distribution, obs)  # the pair, stacked: [2, S, B, d]
         return loc, scale
 
     @classmethod
@@ -127,21 +133,19 @@ class Policy:
         where = self.run.path.name if self.run.path is not None else self.run.algo.name
         return f"{where}/seed{self.seed}"
 
-    def _one(self, fn_name: str, obs) -> np.ndarray:
+    def _one(self, outputs, obs) -> np.ndarray:
         obs = np.asarray(obs, np.float32)
         single = obs.ndim == 1
-        out = self.run._all_seeds(fn_name, obs[None] if single else obs)[self.run.seed_index(self.seed)]
+        out = outputs(obs[None] if single else obs)[self.run.seed_index(self.seed)]
         return out[0] if single else out
 
     def act(self, obs) -> np.ndarray:
         """The greedy action for one observation [d], or actions for a batch [B, d]."""
-        return self._one("act", obs)
+        return self._one(self.run.act, obs)
 
     def probs(self, obs) -> np.ndarray:
         """Discrete runs: the policy's action probabilities, [n] or [B, n]."""
-        if self.run.algo.action_probs is None:
-            raise ConfigError(f"{self.run.algo.name} ({self.run.algo.action_kind}) has no action probabilities")
-        return self._one("action_probs", obs)
+        return self._one(self.run.action_probs, obs)
 
     def export(self, path: str | Path, format: str | None = None):
         """Write this policy to `path`: format "numpy" (.npz, read by tether.export_loader with

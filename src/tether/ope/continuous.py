@@ -282,10 +282,11 @@ GAUSSIAN_BC = Algorithm(name="gaussian-bc", config=GaussianBCConfig, action_kind
 @functools.lru_cache(maxsize=16)
 def runner(algorithm: Algorithm, cfg, spec: Spec, batch_size: int, data_axis=None):
     """The engine's chunk runner, kept per (algorithm, config, spec): a new one would compile again
-    on every call of `tether ope` in one process, for the same shapes."""
+    on every call of `tether ope` in one process, for the same shapes. Its data are prepared
+    already: observations normalised and actions in unit terms, once, on the host."""
     from tether.engine import chunk_runner
 
-    return chunk_runner(algorithm, cfg, spec, batch_size, data_axis=data_axis)
+    return chunk_runner(algorithm, cfg, spec, batch_size, data_axis=data_axis, prepared=True)
 
 
 def normalizer(dataset: Dataset):

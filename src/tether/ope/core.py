@@ -191,7 +191,7 @@ def run_policies(run, stochastic: bool = False, dataset: Dataset | None = None,
             deterministic = (f"run {where} ({run.algo.name}) has a deterministic actor, with no density "
                              "at the logged actions: drop --stochastic (the IS family then evaluates the "
                              "Gaussian smoothing of act, --smoothing)")
-            if run.algo.action_dist is None:
+            if not run.algo.stochastic:
                 raise OPEError(deterministic)
             _, scale = run.action_dist(np.zeros((1, run.spec.obs_dim), np.float32))
             if not np.all(scale > 0):  # an algorithm whose config chose a deterministic actor (bc)
@@ -201,7 +201,7 @@ def run_policies(run, stochastic: bool = False, dataset: Dataset | None = None,
         if not 0.0 <= sigma <= 10.0:
             raise OPEError(f"smoothing must be between 0 and 10 (unit actions), got {sigma:g}")
         return [ContinuousRunPolicy(run, i, sigma) for i in range(len(run.seeds))]
-    if dataset is not None and stochastic and run.algo.action_probs is None:
+    if dataset is not None and stochastic and not run.algo.stochastic:
         where = run.path if run.path is not None else run.algo.name
         raise OPEError(f"run {where} ({run.algo.name}) has no action probabilities; drop --stochastic")
     return [RunPolicy(run, i, stochastic) for i in range(len(run.seeds))]

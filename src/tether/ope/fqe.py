@@ -203,7 +203,7 @@ def fit(policies: list[Policy], dataset: Dataset, *, gamma: float | None = None,
     data = FQEData(DeviceData.from_dataset(dataset), jnp.asarray(next_probs),
                    jnp.asarray(np.tile(cum, (len(policies), 1))))
 
-    run = chunk_runner(ALGORITHM, cfg, spec, batch_size, data_axis=MEMBER_AXES)
+    run = chunk_runner(ALGORITHM, cfg, spec, batch_size, data_axis=MEMBER_AXES, prepared=True)
     states, host = train_members(init, cfg, spec, run, data, members, seed, steps, chunk_size)
 
     apply = jax.jit(jax.vmap(lambda s, o: q_values(s, o, cfg, spec), in_axes=(0, None)))

@@ -1,2 +1,2 @@
-"""Continuous-action algorithms, one file each; they learn in actions scaled to [−1, 1]
-(tether.algos.core.to_unit) and act in the dataset's own units."""
+"""Continuous-action algorithms, one file each. They learn and act in actions scaled to [−1, 1]
+(tether.algos.core.prepare maps each batch there; Algorithm.greedy maps actions back)."""

@@ -11,23 +11,15 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from tether.algos.continuous.common import (
-    METRIC_ROWS,
-    pairs,
-    prepare,
-    random_actions,
-    value_metrics,
-)
+from tether.algos.continuous.common import METRIC_ROWS, pairs, random_actions, value_metrics
 from tether.algos.core import (
     Algorithm,
     Batch,
     Metrics,
     Spec,
     advantage_weights,
-    from_unit,
     polyak,
     tanh_actor_graph,
-    to_unit,
 )
 from tether.algos.nets import Critic, GaussianPolicy, gaussian_log_prob
 
@@ -66,53 +58,66 @@ def _sample(key, mean, log_std):
     return jnp.clip(mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape), -1.0, 1.0)
 
 
-def update(state: AWACState, batch: Batch, cfg: AWACConfig, spec: Spec) -> tuple[AWACState, Metrics]:
+def critic_loss(params, b: Batch, target: jax.Array, cfg: AWACConfig, spec: Spec) -> tuple[jax.Array, jax.Array]:
+    """Σ_i E[(Q_i(s, a) − y)²] against the policy-evaluation target (Eq. 9), and Q at the data."""
+    q_data = nets(spec, cfg)[0].apply(params["q"], b.observations, b.actions)  # [2, B]
+    return ((q_data - target) ** 2).mean(axis=1).sum(), q_data
+
+
+def actor_loss(params, b: Batch, q_data: jax.Array, cfg: AWACConfig, spec: Spec, key) -> tuple[jax.Array, Metrics]:
+    """−E[min(exp(A / λ), max_weight) log π(a|s)] with A(s, a) = Q(s, a) − Q(s, a ~ π(s)) (Eq. 10),
+    the critics held constant."""
     q_net, pi_net = nets(spec, cfg)
-    b = prepare(batch, spec)
+    mean, log_std = pi_net.apply(params["pi"], b.observations)
+    a_pi = jax.lax.stop_gradient(_sample(key, mean, log_std))
+    q_pi = q_net.apply(jax.lax.stop_gradient(params["q"]), b.observations, a_pi).min(0)
+    adv = jax.lax.stop_gradient(q_data.min(0) - q_pi)  # A(s, a) with V(s) ≈ Q(s, a ~ π)
+    weight, weight_metrics = advantage_weights(adv / cfg.awac_lambda, cfg.max_weight)
+    loss = -(weight * gaussian_log_prob(mean, log_std, b.actions)).mean()
+    return loss, {"mean": mean, "adv": adv, **weight_metrics}
+
+
+def update(state: AWACState, b: Batch, cfg: AWACConfig, spec: Spec) -> tuple[AWACState, Metrics]:
+    q_net, pi_net = nets(spec, cfg)
     key, k_next, k_pi, k_rand = jax.random.split(state.key, 4)
     a_next = _sample(k_next, *pi_net.apply(state.params["pi"], b.next_observations))
     q_next = q_net.apply(state.target_q, b.next_observations, a_next).min(0)
     target = b.rewards + cfg.gamma * (1.0 - b.terminals) * q_next  # policy evaluation (Eq. 9)
 
     def loss_fn(params):
-        q_data = q_net.apply(params["q"], b.observations, b.actions)  # [2, B]
-        q_loss = ((q_data - target) ** 2).mean(axis=1).sum()
-        mean, log_std = pi_net.apply(params["pi"], b.observations)
-        a_pi = jax.lax.stop_gradient(_sample(k_pi, mean, log_std))
-        q_pi = q_net.apply(jax.lax.stop_gradient(params["q"]), b.observations, a_pi).min(0)
-        adv = jax.lax.stop_gradient(q_data.min(0) - q_pi)  # A(s, a) with V(s) ≈ Q(s, a ~ π)
-        weight, weight_metrics = advantage_weights(adv / cfg.awac_lambda, cfg.max_weight)
-        actor_loss = -(weight * gaussian_log_prob(mean, log_std, b.actions)).mean()  # Eq. 10
-        return q_loss + actor_loss, (q_data, mean, q_loss, actor_loss, adv, weight_metrics)
+        q_loss, q_data = critic_loss(params, b, target, cfg, spec)
+        a_loss, weighted = actor_loss(params, b, q_data, cfg, spec, k_pi)
+        return q_loss + a_loss, {"q_data": q_data, "q_loss": q_loss, "actor_loss": a_loss, **weighted}
 
-    (_, (q_data, mean, q_loss, actor_loss, adv, weight_metrics)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     updates, opt_state = optax.adam(cfg.learning_rate).update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     rows = b.observations[:METRIC_ROWS]
-    off = jnp.stack([random_actions(k_rand, (rows.shape[0], spec.act_dim)), mean[:METRIC_ROWS]])
+    off = jnp.stack([random_actions(k_rand, (rows.shape[0], spec.act_dim)), aux["mean"][:METRIC_ROWS]])
     q_random, q_policy = q_net.apply(state.params["q"], *pairs(rows, jax.lax.stop_gradient(off))).min(0)
-    metrics = {"loss": q_loss, "q_loss": q_loss, "actor_loss": actor_loss, "advantage": adv.mean(),
-               **weight_metrics, **value_metrics(q_data.min(0), q_random, q_policy, q_data - target)}
+    q_data = aux["q_data"]
+    metrics = {"loss": aux["q_loss"], "q_loss": aux["q_loss"], "actor_loss": aux["actor_loss"],
+               "advantage": aux["adv"].mean(), "weight_ess": aux["weight_ess"],
+               "weight_clipped": aux["weight_clipped"],
+               **value_metrics(q_data.min(0), q_random, q_policy, q_data - target)}
     return AWACState(params, polyak(state.target_q, params["q"], cfg.tau), opt_state, key), metrics
 
 
-def act(state: AWACState, obs: jax.Array, cfg: AWACConfig, spec: Spec) -> jax.Array:
-    mean, _ = nets(spec, cfg)[1].apply(state.params["pi"], spec.normalize(obs))
-    return from_unit(mean, spec.action_space)
+def act(state: AWACState, x: jax.Array, cfg: AWACConfig, spec: Spec) -> jax.Array:
+    return nets(spec, cfg)[1].apply(state.params["pi"], x)[0]
 
 
-def action_dist(state: AWACState, obs: jax.Array, cfg: AWACConfig, spec: Spec) -> tuple[jax.Array, jax.Array]:
-    """The actor itself, N(tanh mean, std²) in unit actions, clipped to the bounds when it acts."""
-    mean, log_std = nets(spec, cfg)[1].apply(state.params["pi"], spec.normalize(obs))
+def action_dist(state: AWACState, x: jax.Array, cfg: AWACConfig, spec: Spec) -> tuple[jax.Array, jax.Array]:
+    """The actor itself, N(tanh mean, std²), clipped to the bounds when it acts."""
+    mean, log_std = nets(spec, cfg)[1].apply(state.params["pi"], x)
     return mean, jnp.exp(log_std)
 
 
-def q_at(state: AWACState, obs: jax.Array, actions: jax.Array, cfg: AWACConfig, spec: Spec) -> jax.Array:
-    unit = to_unit(actions, spec.action_space)
-    return nets(spec, cfg)[0].apply(state.params["q"], spec.normalize(obs), unit).min(0)
+def q_at(state: AWACState, x: jax.Array, actions: jax.Array, cfg: AWACConfig, spec: Spec) -> jax.Array:
+    return nets(spec, cfg)[0].apply(state.params["q"], x, actions).min(0)
 
 
-def policy(state: AWACState, cfg: AWACConfig, spec: Spec):
+def export_graph(state: AWACState, cfg: AWACConfig, spec: Spec):
     return tanh_actor_graph(state.params["pi"], spec)
 
 
@@ -123,7 +128,7 @@ ALGORITHM = Algorithm(
     init=init,
     update=update,
     act=act,
-    policy=policy,
+    export_graph=export_graph,
     q_at=q_at,
     action_dist=action_dist,
     summary="advantage-weighted actor-critic (policy-evaluation critic, exp(A/λ)-weighted actor)",

@@ -11,8 +11,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from tether.algos.continuous.common import prepare
-from tether.algos.core import Algorithm, Batch, Metrics, Spec, from_unit, tanh_actor_graph
+from tether.algos.core import Algorithm, Batch, Metrics, Spec, tanh_actor_graph
 from tether.algos.nets import DeterministicPolicy, GaussianPolicy, gaussian_log_prob
 from tether.errors import ConfigError
 
@@ -54,9 +53,8 @@ def _mean(out):
     return out if not isinstance(out, tuple) else out[0]
 
 
-def update(state: BCState, batch: Batch, cfg: BCConfig, spec: Spec) -> tuple[BCState, Metrics]:
+def update(state: BCState, b: Batch, cfg: BCConfig, spec: Spec) -> tuple[BCState, Metrics]:
     net = _net(spec, cfg)
-    b = prepare(batch, spec)
 
     def loss_fn(params):
         out = net.apply(params, b.observations)
@@ -70,20 +68,20 @@ def update(state: BCState, batch: Batch, cfg: BCConfig, spec: Spec) -> tuple[BCS
     return BCState(optax.apply_updates(state.params, updates), opt_state), {"loss": loss, "mse": mse}
 
 
-def act(state: BCState, obs: jax.Array, cfg: BCConfig, spec: Spec) -> jax.Array:
-    return from_unit(_mean(_net(spec, cfg).apply(state.params, spec.normalize(obs))), spec.action_space)
+def act(state: BCState, x: jax.Array, cfg: BCConfig, spec: Spec) -> jax.Array:
+    return _mean(_net(spec, cfg).apply(state.params, x))
 
 
-def action_dist(state: BCState, obs: jax.Array, cfg: BCConfig, spec: Spec) -> tuple[jax.Array, jax.Array]:
-    """The Gaussian policy N(tanh mean, std²) in unit actions (clipped when it acts); scale 0 for
-    the deterministic one, which has no density."""
-    out = _net(spec, cfg).apply(state.params, spec.normalize(obs))
+def action_dist(state: BCState, x: jax.Array, cfg: BCConfig, spec: Spec) -> tuple[jax.Array, jax.Array]:
+    """The Gaussian policy N(tanh mean, std²) (clipped when it acts); scale 0 for the
+    deterministic one, which has no density."""
+    out = _net(spec, cfg).apply(state.params, x)
     if not isinstance(out, tuple):
         return out, jnp.zeros_like(out)
     return out[0], jnp.exp(out[1])
 
 
-def policy(state: BCState, cfg: BCConfig, spec: Spec):
+def export_graph(state: BCState, cfg: BCConfig, spec: Spec):
     return tanh_actor_graph(state.params, spec)
 
 
@@ -94,7 +92,7 @@ ALGORITHM = Algorithm(
     init=init,
     update=update,
     act=act,
-    policy=policy,
+    export_graph=export_graph,
     action_dist=action_dist,
     summary="behavioural cloning, deterministic (MSE) or Gaussian (likelihood) policy",
 )

@@ -12,14 +12,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from tether.algos.continuous.common import (
-    METRIC_ROWS,
-    pairs,
-    prepare,
-    random_actions,
-    value_metrics,
-)
-from tether.algos.core import Algorithm, Batch, Metrics, Spec, from_unit, polyak, to_unit
+from tether.algos.continuous.common import METRIC_ROWS, pairs, random_actions, value_metrics
+from tether.algos.core import Algorithm, Batch, Metrics, Spec, polyak
 from tether.algos.nets import MLP, Critic
 
 
@@ -102,9 +96,33 @@ def candidates(vae_params, actor_params, obs, key, cfg: BCQConfig, spec: Spec) -
     return actor.apply(actor_params, obs_n, sampled)
 
 
-def update(state: BCQState, batch: Batch, cfg: BCQConfig, spec: Spec) -> tuple[BCQState, Metrics]:
+def vae_loss(params, b: Batch, cfg: BCQConfig, spec: Spec, key) -> tuple[jax.Array, jax.Array]:
+    """The generative model of the logged actions: reconstruction plus ½ KL to N(0, I); and the
+    encoder's mean, whose shape is the latent's."""
+    recon, mean, log_std = nets(spec, cfg)[0].apply(params["vae"], b.observations, b.actions, key)
+    kl = -0.5 * (1.0 + 2.0 * log_std - mean**2 - jnp.exp(2.0 * log_std)).mean()
+    return ((recon - b.actions) ** 2).mean() + 0.5 * kl, mean
+
+
+def critic_loss(params, b: Batch, target: jax.Array, cfg: BCQConfig, spec: Spec) -> tuple[jax.Array, jax.Array]:
+    """Σ_j E[(Q_j(s, a) − y)²], and Q at the data [2, B]."""
+    q_data = nets(spec, cfg)[2].apply(params["critic"], b.observations, b.actions)
+    return ((q_data - target) ** 2).mean(axis=1).sum(), q_data
+
+
+def perturbation_loss(params, b: Batch, latent_shape, cfg: BCQConfig, spec: Spec, key) -> tuple[jax.Array, jax.Array]:
+    """max_φ Q_θ1(s, a + ξ_φ(s, a, Φ)) over VAE samples a, the VAE and critics held constant;
+    and min_j Q_j at the perturbed actions."""
     vae, actor, critic = nets(spec, cfg)
-    b = prepare(batch, spec)
+    z = jnp.clip(jax.random.normal(key, latent_shape), -cfg.latent_clip, cfg.latent_clip)
+    sampled = jax.lax.stop_gradient(vae.apply(params["vae"], b.observations, z, method=VAE.decode))
+    a_pi = actor.apply(params["actor"], b.observations, sampled)
+    q_pi = critic.apply(jax.lax.stop_gradient(params["critic"]), b.observations, a_pi)
+    return -q_pi[0].mean(), q_pi.min(0)
+
+
+def update(state: BCQState, b: Batch, cfg: BCQConfig, spec: Spec) -> tuple[BCQState, Metrics]:
+    critic = nets(spec, cfg)[2]
     key, k_next, k_vae, k_pi, k_rand = jax.random.split(state.key, 5)
 
     # y = r + γ max_{a_i} [λ min_j Q'_j(s', a_i) + (1 − λ) max_j Q'_j(s', a_i)] (Eq. 13)
@@ -115,47 +133,37 @@ def update(state: BCQState, batch: Batch, cfg: BCQConfig, spec: Spec) -> tuple[B
 
     # the VAE, the critics and the perturbation touch disjoint parameters: one gradient of the sum
     def loss_fn(params):
-        recon, mean, log_std = vae.apply(params["vae"], b.observations, b.actions, k_vae)
-        kl = -0.5 * (1.0 + 2.0 * log_std - mean**2 - jnp.exp(2.0 * log_std)).mean()
-        vae_loss = ((recon - b.actions) ** 2).mean() + 0.5 * kl
-
-        q_data = critic.apply(params["critic"], b.observations, b.actions)  # [2, B]
-        q_loss = ((q_data - target) ** 2).mean(axis=1).sum()
-
-        z = jnp.clip(jax.random.normal(k_pi, mean.shape), -cfg.latent_clip, cfg.latent_clip)
-        sampled = jax.lax.stop_gradient(vae.apply(params["vae"], b.observations, z, method=VAE.decode))
-        a_pi = actor.apply(params["actor"], b.observations, sampled)
-        q_pi = critic.apply(jax.lax.stop_gradient(params["critic"]), b.observations, a_pi)
-        actor_loss = -q_pi[0].mean()  # max_φ Q_θ1(s, a + ξ_φ(s, a, Φ))
-        return vae_loss + q_loss + actor_loss, (q_data, q_pi.min(0), vae_loss, q_loss, actor_loss)
+        v_loss, latent = vae_loss(params, b, cfg, spec, k_vae)
+        q_loss, q_data = critic_loss(params, b, target, cfg, spec)
+        a_loss, q_policy = perturbation_loss(params, b, latent.shape, cfg, spec, k_pi)
+        aux = {"q_data": q_data, "q_policy": q_policy, "vae_loss": v_loss, "q_loss": q_loss, "actor_loss": a_loss}
+        return v_loss + q_loss + a_loss, aux
 
     (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-    q_data, q_policy, vae_loss, q_loss, actor_loss = aux
     updates, opt_state = optax.adam(cfg.learning_rate).update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     rows = b.observations[:METRIC_ROWS]
     q_random = critic.apply(state.params["critic"],
                             *pairs(rows, random_actions(k_rand, (rows.shape[0], spec.act_dim)))).min(0)
-    metrics = {"loss": q_loss, "q_loss": q_loss, "vae_loss": vae_loss, "actor_loss": actor_loss,
-               **value_metrics(q_data.min(0), q_random, q_policy, q_data - target)}
+    q_data = aux["q_data"]
+    metrics = {"loss": aux["q_loss"], "q_loss": aux["q_loss"], "vae_loss": aux["vae_loss"],
+               "actor_loss": aux["actor_loss"],
+               **value_metrics(q_data.min(0), q_random, aux["q_policy"], q_data - target)}
     new = BCQState(params, polyak(state.target_actor, params["actor"], cfg.tau),
                    polyak(state.target_critic, params["critic"], cfg.tau), opt_state, key)
     return new, metrics
 
 
-def act(state: BCQState, obs: jax.Array, cfg: BCQConfig, spec: Spec) -> jax.Array:
+def act(state: BCQState, x: jax.Array, cfg: BCQConfig, spec: Spec) -> jax.Array:
     """The best of n perturbed VAE candidates by Q_1; the candidates' noise is fixed (key 0), so
     the policy is a deterministic function of the state."""
-    obs = spec.normalize(obs)
-    a = candidates(state.params["vae"], state.params["actor"], obs, jax.random.PRNGKey(0), cfg, spec)
-    q1 = nets(spec, cfg)[2].apply(state.params["critic"], *pairs(obs, a))[0]  # [n, B]
-    best = jnp.take_along_axis(a, jnp.argmax(q1, axis=0)[None, :, None], axis=0)[0]
-    return from_unit(best, spec.action_space)
+    a = candidates(state.params["vae"], state.params["actor"], x, jax.random.PRNGKey(0), cfg, spec)
+    q1 = nets(spec, cfg)[2].apply(state.params["critic"], *pairs(x, a))[0]  # [n, B]
+    return jnp.take_along_axis(a, jnp.argmax(q1, axis=0)[None, :, None], axis=0)[0]
 
 
-def q_at(state: BCQState, obs: jax.Array, actions: jax.Array, cfg: BCQConfig, spec: Spec) -> jax.Array:
-    unit = to_unit(actions, spec.action_space)
-    return nets(spec, cfg)[2].apply(state.params["critic"], spec.normalize(obs), unit).min(0)
+def q_at(state: BCQState, x: jax.Array, actions: jax.Array, cfg: BCQConfig, spec: Spec) -> jax.Array:
+    return nets(spec, cfg)[2].apply(state.params["critic"], x, actions).min(0)
 
 
 ALGORITHM = Algorithm(

@@ -1,30 +1,18 @@
-"""What every continuous algorithm does the same way: learn in unit actions on (optionally)
-normalised observations, and report the same value metrics."""
+"""What every continuous algorithm does the same way: actions off the data, the value metrics,
+and a critic evaluated at several actions per state. The engine hands every update a prepared
+batch (tether.algos.core.prepare): unit actions, normalised observations, scaled rewards."""
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
 
-from tether.algos.core import Batch, Metrics, Spec, to_unit
+from tether.algos.core import Metrics
 
 # Rows of each batch on which Q at random and at policy actions is measured, when it costs an
 # extra forward pass: metrics are chunk means over ~1000 updates, so a random subset per update
 # measures the same mean at a fraction of a batch's cost.
 METRIC_ROWS = 64
-
-
-def prepare(batch: Batch, spec: Spec) -> Batch:
-    """The batch as the networks see it: normalised observations, actions in [−1, 1], rewards
-    times the spec's reward_scale (1 unless the config normalises rewards)."""
-    nxt = batch.next_actions
-    return batch._replace(
-        rewards=batch.rewards * spec.reward_scale,  # × 1.0 is exact: unscaled runs are unchanged
-        observations=spec.normalize(batch.observations),
-        next_observations=spec.normalize(batch.next_observations),
-        actions=to_unit(batch.actions, spec.action_space),
-        next_actions=None if nxt is None else to_unit(nxt, spec.action_space),
-    )
 
 
 def random_actions(key: jax.Array, shape: tuple[int, ...]) -> jax.Array:

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 
 from tether.algos.continuous import sac
 from tether.algos.continuous.common import pairs, random_actions
-from tether.algos.core import Algorithm, Batch, Metrics, Spec
+from tether.algos.core import Algorithm, Batch, Spec
 from tether.algos.nets import sample_tanh_gaussian, tanh_log_prob
 
 
@@ -36,10 +36,13 @@ class CQLConfig:  # Kumar et al. 2020, "Conservative Q-Learning for Offline RL",
     hidden: tuple[int, ...] = (256, 256)
     normalize_observations: bool = False
 
-    extra_parts = ("log_alpha_prime",)  # the Lagrange multiplier, log α′ (a class constant, not an option)
+
+def lagrange_multiplier(cfg: CQLConfig) -> dict[str, float]:
+    """The scalar CQL learns besides SAC's parameters, log α′, at its learning rate."""
+    return {"log_alpha_prime": cfg.log_alpha_prime_learning_rate}
 
 
-def conservative_penalty(params, q_data, b: Batch, cfg: CQLConfig, spec: Spec, key) -> tuple[jax.Array, Metrics]:
+def conservative_penalty(params, q_data, b: Batch, cfg: CQLConfig, spec: Spec, key) -> sac.Penalty:
     """α Σ_i E_s[τ·logsumexp_a(Q_i(s, a)/τ) − Q_i(s, a_data)] over the sampled actions."""
     pi, q = sac.nets(spec, cfg)
     n, (bsz, dim) = cfg.num_samples, b.actions.shape
@@ -64,17 +67,19 @@ def conservative_penalty(params, q_data, b: Batch, cfg: CQLConfig, spec: Spec, k
     gap = (cfg.temperature * lse).mean(axis=1) - q_data.mean(axis=1)  # [critics]
     metrics = {"cql_gap": gap.mean(), "q_sampled": q_sampled.min(0).mean()}
     if not cfg.lagrange:
-        return cfg.cql_alpha * gap.sum(), {**metrics, "cql_penalty": cfg.cql_alpha * gap.sum()}
+        penalty = cfg.cql_alpha * gap.sum()
+        return sac.Penalty(penalty, penalty, {**metrics, "cql_penalty": penalty})
     # dual descent: α′ rises while the gap exceeds τ; the critics see α′ as a constant
     alpha_prime = jnp.clip(jnp.exp(params["log_alpha_prime"]), 0.0, 1e6)
     weighted = cfg.cql_alpha * (gap - cfg.target_action_gap)
     critic_term = jax.lax.stop_gradient(alpha_prime) * weighted.sum()
     dual_term = -alpha_prime * jax.lax.stop_gradient(weighted).sum()
-    # the two terms cancel in value (not in gradient): the metric is the critics' term
-    return critic_term + dual_term, {**metrics, "alpha_prime": alpha_prime, "cql_penalty": critic_term}
+    # the two terms cancel in value (not in gradient): the value reported is the critics' term
+    return sac.Penalty(critic_term + dual_term, critic_term,
+                       {**metrics, "alpha_prime": alpha_prime, "cql_penalty": critic_term})
 
 
-def behaviour_cloning_start(params, b: Batch, state, actor_loss, cfg: CQLConfig, spec: Spec, alpha, logp):
+def behaviour_cloning_start(params, b: Batch, state, actor_loss, cfg: CQLConfig, spec: Spec, logp, alpha):
     """For the first bc_steps updates the actor maximises log π(a_data|s) − α log π (no Q)."""
     if cfg.bc_steps <= 0:
         return actor_loss
@@ -84,16 +89,18 @@ def behaviour_cloning_start(params, b: Batch, state, actor_loss, cfg: CQLConfig,
     return jnp.where(state.step < cfg.bc_steps, bc_loss, actor_loss)
 
 
-update = sac.make_update(conservative_penalty, entropy_backup=False, actor_override=behaviour_cloning_start)
+init = sac.make_init(lagrange_multiplier)
+update = sac.make_update(conservative_penalty, entropy_backup=False, actor=behaviour_cloning_start,
+                         extras=lagrange_multiplier)
 
 ALGORITHM = Algorithm(
     name="cql",
     config=CQLConfig,
     action_kind="continuous",
-    init=sac.init,
+    init=init,
     update=update,
     act=sac.act,
-    policy=sac.policy,
+    export_graph=sac.export_graph,
     q_at=sac.q_at,
     action_dist=sac.action_dist,
     squash="tanh",

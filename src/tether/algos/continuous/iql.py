@@ -11,23 +11,15 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from tether.algos.continuous.common import (
-    METRIC_ROWS,
-    pairs,
-    prepare,
-    random_actions,
-    value_metrics,
-)
+from tether.algos.continuous.common import METRIC_ROWS, pairs, random_actions, value_metrics
 from tether.algos.core import (
     Algorithm,
     Batch,
     Metrics,
     Spec,
     advantage_weights,
-    from_unit,
     polyak,
     tanh_actor_graph,
-    to_unit,
 )
 from tether.algos.iql import expectile_loss
 from tether.algos.nets import INITS, MLP, Critic, GaussianPolicy, gaussian_log_prob
@@ -81,72 +73,85 @@ def init(key: jax.Array, spec: Spec, cfg: IQLConfig) -> IQLState:
     return IQLState(params, params["q"], _optimizer(cfg).init(params), key)
 
 
-def update(state: IQLState, batch: Batch, cfg: IQLConfig, spec: Spec) -> tuple[IQLState, Metrics]:
-    q_net, v_net, pi_net = nets(spec, cfg)
-    b = prepare(batch, spec)
+def value_loss(params, b: Batch, q_target: jax.Array, cfg: IQLConfig, spec: Spec) -> tuple[jax.Array, jax.Array]:
+    """E[L₂^τ(min_i Q'_i(s, a) − V(s))]: V is an upper expectile of Q at the logged actions (Eq. 5)."""
+    v = nets(spec, cfg)[1].apply(params["v"], b.observations)[:, 0]
+    return expectile_loss(q_target - v, cfg.expectile).mean(), v
+
+
+def q_loss(params, b: Batch, cfg: IQLConfig, spec: Spec) -> tuple[jax.Array, Metrics]:
+    """Σ_i E[(Q_i(s, a) − r − γ (1 − d) V(s'))²], V(s') held constant (Eq. 6)."""
+    q_net, v_net, _ = nets(spec, cfg)
+    v_next = jax.lax.stop_gradient(v_net.apply(params["v"], b.next_observations)[:, 0])
+    backup = b.rewards + cfg.gamma * (1.0 - b.terminals) * v_next
+    q_data = q_net.apply(params["q"], b.observations, b.actions)  # [2, B]
+    return ((q_data - backup) ** 2).mean(axis=1).sum(), {"q_data": q_data, "backup": backup}
+
+
+def actor_loss(params, b: Batch, adv: jax.Array, cfg: IQLConfig, spec: Spec) -> tuple[jax.Array, Metrics]:
+    """−E[min(exp(β A), max_weight) log π(a|s)]: advantage-weighted regression (Eq. 7)."""
+    weight, weight_metrics = advantage_weights(cfg.beta * adv, cfg.max_weight)
+    mean, log_std = nets(spec, cfg)[2].apply(params["pi"], b.observations)
+    return -(weight * gaussian_log_prob(mean, log_std, b.actions)).mean(), {"mean": mean, **weight_metrics}
+
+
+def update(state: IQLState, b: Batch, cfg: IQLConfig, spec: Spec) -> tuple[IQLState, Metrics]:
+    q_net = nets(spec, cfg)[0]
     key, k_rand = jax.random.split(state.key)
     q_target = q_net.apply(state.target_q, b.observations, b.actions).min(0)
 
     # The three losses touch disjoint parameters, so one gradient of their sum is the paper's
     # three updates taken at once (Adam is per-parameter); V(s') and A are held constant.
     def loss_fn(params):
-        v = v_net.apply(params["v"], b.observations)[:, 0]
-        v_loss = expectile_loss(q_target - v, cfg.expectile).mean()
-
-        v_next = jax.lax.stop_gradient(v_net.apply(params["v"], b.next_observations)[:, 0])
-        backup = b.rewards + cfg.gamma * (1.0 - b.terminals) * v_next
-        q_data = q_net.apply(params["q"], b.observations, b.actions)  # [2, B]
-        q_loss = ((q_data - backup) ** 2).mean(axis=1).sum()
-
+        v_loss, v = value_loss(params, b, q_target, cfg, spec)
+        critic, backed = q_loss(params, b, cfg, spec)
         adv = jax.lax.stop_gradient(q_target - v)
-        weight, weight_metrics = advantage_weights(cfg.beta * adv, cfg.max_weight)
-        mean, log_std = pi_net.apply(params["pi"], b.observations)
-        actor_loss = -(weight * gaussian_log_prob(mean, log_std, b.actions)).mean()
-        return q_loss + v_loss + actor_loss, (q_data, backup, v, adv, mean, q_loss, v_loss, actor_loss,
-                                              weight_metrics)
+        a_loss, weighted = actor_loss(params, b, adv, cfg, spec)
+        aux = {"v": v, "adv": adv, "v_loss": v_loss, "q_loss": critic, "actor_loss": a_loss, **backed, **weighted}
+        return critic + v_loss + a_loss, aux
 
     (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-    q_data, backup, v, adv, mean, q_loss, v_loss, actor_loss, weight_metrics = aux
     updates, opt_state = _optimizer(cfg).update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
 
     # Q at random and at the policy's actions, on METRIC_ROWS rows in one pass: metrics only
     rows = b.observations[:METRIC_ROWS]
-    off = jnp.stack([random_actions(k_rand, (rows.shape[0], spec.act_dim)), mean[:METRIC_ROWS]])
+    off = jnp.stack([random_actions(k_rand, (rows.shape[0], spec.act_dim)), aux["mean"][:METRIC_ROWS]])
     q_random, q_policy = q_net.apply(state.params["q"], *pairs(rows, jax.lax.stop_gradient(off))).min(0)
     unscale = 1.0 / spec.reward_scale  # values are reported in the data's reward units
+    q_data = aux["q_data"]
     metrics = {
-        "loss": q_loss + v_loss,
-        "q_loss": q_loss,
-        "v_loss": v_loss,
-        "actor_loss": actor_loss,
-        "v": v.mean() * unscale,
-        "advantage": adv.mean() * unscale,
-        **weight_metrics,
+        "loss": aux["q_loss"] + aux["v_loss"],
+        "q_loss": aux["q_loss"],
+        "v_loss": aux["v_loss"],
+        "actor_loss": aux["actor_loss"],
+        "v": aux["v"].mean() * unscale,
+        "advantage": aux["adv"].mean() * unscale,
+        "weight_ess": aux["weight_ess"],
+        "weight_clipped": aux["weight_clipped"],
         **value_metrics(q_data.min(0) * unscale, q_random * unscale, q_policy * unscale,
-                        (q_data - backup) * unscale),
+                        (q_data - aux["backup"]) * unscale),
     }
     return IQLState(params, polyak(state.target_q, params["q"], cfg.tau), opt_state, key), metrics
 
 
-def act(state: IQLState, obs: jax.Array, cfg: IQLConfig, spec: Spec) -> jax.Array:
+def act(state: IQLState, x: jax.Array, cfg: IQLConfig, spec: Spec) -> jax.Array:
     """The actor's mean: the paper's deterministic evaluation policy."""
-    mean, _ = nets(spec, cfg)[2].apply(state.params["pi"], spec.normalize(obs))
-    return from_unit(mean, spec.action_space)
+    return nets(spec, cfg)[2].apply(state.params["pi"], x)[0]
 
 
-def action_dist(state: IQLState, obs: jax.Array, cfg: IQLConfig, spec: Spec) -> tuple[jax.Array, jax.Array]:
-    """The actor itself, N(tanh mean, std²) in unit actions, clipped to the bounds when it acts."""
-    mean, log_std = nets(spec, cfg)[2].apply(state.params["pi"], spec.normalize(obs))
+def action_dist(state: IQLState, x: jax.Array, cfg: IQLConfig, spec: Spec) -> tuple[jax.Array, jax.Array]:
+    """The actor itself, N(tanh mean, std²), clipped to the bounds when it acts."""
+    mean, log_std = nets(spec, cfg)[2].apply(state.params["pi"], x)
     return mean, jnp.exp(log_std)
 
 
-def q_at(state: IQLState, obs: jax.Array, actions: jax.Array, cfg: IQLConfig, spec: Spec) -> jax.Array:
-    unit = to_unit(actions, spec.action_space)
-    return nets(spec, cfg)[0].apply(state.params["q"], spec.normalize(obs), unit).min(0) / spec.reward_scale
+def q_at(state: IQLState, x: jax.Array, actions: jax.Array, cfg: IQLConfig, spec: Spec) -> jax.Array:
+    """min_i Q_i(s, a) in the learned units (the spec's reward_scale times the data's)."""
+    return nets(spec, cfg)[0].apply(state.params["q"], x, actions).min(0)
 
 
-def policy(state: IQLState, cfg: IQLConfig, spec: Spec):
+def export_graph(state: IQLState, cfg: IQLConfig, spec: Spec):
     return tanh_actor_graph(state.params["pi"], spec)
 
 
@@ -157,7 +162,7 @@ ALGORITHM = Algorithm(
     init=init,
     update=update,
     act=act,
-    policy=policy,
+    export_graph=export_graph,
     q_at=q_at,
     action_dist=action_dist,
     summary="implicit Q-learning (expectile V, twin Q, advantage-weighted Gaussian actor)",

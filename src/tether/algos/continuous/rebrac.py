@@ -66,7 +66,7 @@ ALGORITHM = Algorithm(
     init=td3.init,
     update=update,
     act=td3.act,
-    policy=td3.policy,
+    export_graph=td3.export_graph,
     q_at=td3.q_at,
     summary="ReBRAC (TD3+BC with actor and critic penalties, LayerNorm critics, deeper nets)",
 )

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from tether.algos.continuous import sac
-from tether.algos.core import Algorithm, Batch, Metrics, Spec
+from tether.algos.core import Algorithm, Batch, Spec
 from tether.algos.nets import Critic
 
 
@@ -29,10 +29,10 @@ class SACNConfig:  # An et al. 2021, "Uncertainty-Based Offline RL with Diversif
     normalize_observations: bool = False
 
 
-def diversity_penalty(params, q_data, b: Batch, cfg, spec: Spec, key) -> tuple[jax.Array, Metrics]:
+def diversity_penalty(params, q_data, b: Batch, cfg, spec: Spec, key) -> sac.Penalty:
     """η/(N−1) Σ_{i≠j} cos(∇_a Q_i(s, a), ∇_a Q_j(s, a)) at the logged (s, a), averaged over s (Eq. 6)."""
     if cfg.eta == 0.0:
-        return jnp.zeros(()), {}
+        return sac.no_penalty(params, q_data, b, cfg, spec, key)
     n = cfg.num_critics
     split = Critic(cfg.hidden, n, split_inputs=True)  # the same parameters, one input slice per member
     obs = jnp.broadcast_to(b.observations, (n,) + b.observations.shape)
@@ -42,7 +42,8 @@ def diversity_penalty(params, q_data, b: Batch, cfg, spec: Spec, key) -> tuple[j
     cos = jnp.einsum("iba,jba->bij", unit, unit)  # [B, N, N]
     off_diagonal = cos.sum(axis=(1, 2)) - jnp.trace(cos, axis1=1, axis2=2)
     similarity = off_diagonal.mean() / (n - 1)
-    return cfg.eta * similarity, {"grad_similarity": similarity}
+    penalty = cfg.eta * similarity
+    return sac.Penalty(penalty, penalty, {"grad_similarity": similarity})
 
 
 update = sac.make_update(diversity_penalty)
@@ -54,7 +55,7 @@ ALGORITHM = Algorithm(
     init=sac.init,
     update=update,
     act=sac.act,
-    policy=sac.policy,
+    export_graph=sac.export_graph,
     q_at=sac.q_at,
     action_dist=sac.action_dist,
     squash="tanh",

@@ -12,23 +12,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from tether.algos.continuous.common import (
-    METRIC_ROWS,
-    pairs,
-    prepare,
-    random_actions,
-    value_metrics,
-)
-from tether.algos.core import (
-    Algorithm,
-    Batch,
-    Metrics,
-    Spec,
-    from_unit,
-    polyak,
-    tanh_actor_graph,
-    to_unit,
-)
+from tether.algos.continuous.common import METRIC_ROWS, pairs, random_actions, value_metrics
+from tether.algos.core import Algorithm, Batch, Metrics, Spec, polyak, tanh_actor_graph
 from tether.algos.nets import Critic, DeterministicPolicy
 
 
@@ -42,6 +27,7 @@ class TD3Config:  # Fujimoto et al. 2018, "Addressing Function Approximation Err
     actor_learning_rate: float = 3e-4
     critic_learning_rate: float = 3e-4
     hidden: tuple[int, ...] = (256, 256)
+    critic_layer_norm: bool = False  # LayerNorm after each hidden layer of the critics (ReBRAC's); not in the paper
     normalize_observations: bool = False
 
 
@@ -57,8 +43,8 @@ class TD3State(NamedTuple):
 
 
 def nets(spec: Spec, cfg) -> tuple[DeterministicPolicy, Critic]:
-    layer_norm = getattr(cfg, "critic_layer_norm", False)  # ReBRAC's critic; TD3 has none
-    return DeterministicPolicy(cfg.hidden, spec.act_dim), Critic(cfg.hidden, 2, layer_norm=layer_norm)
+    """The actor and the twin critics; every config built on TD3 has TD3's network options."""
+    return DeterministicPolicy(cfg.hidden, spec.act_dim), Critic(cfg.hidden, 2, layer_norm=cfg.critic_layer_norm)
 
 
 def init(key: jax.Array, spec: Spec, cfg) -> TD3State:
@@ -97,9 +83,8 @@ def make_update(actor_objective: ActorObjective, target_fn=smoothed_target):
     ReBRAC. objective(π(s) [B, a], both critics at it [2, B], batch, cfg) -> (loss, metrics);
     target_fn(state, batch, cfg, spec, key) -> (y [B], metrics)."""
 
-    def update(state: TD3State, batch: Batch, cfg, spec: Spec) -> tuple[TD3State, Metrics]:
+    def update(state: TD3State, b: Batch, cfg, spec: Spec) -> tuple[TD3State, Metrics]:
         pi, q = nets(spec, cfg)
-        b = prepare(batch, spec)
         key, k_noise, k_rand = jax.random.split(state.key, 3)
         target, target_metrics = target_fn(state, b, cfg, spec, k_noise)
 
@@ -144,16 +129,15 @@ def make_update(actor_objective: ActorObjective, target_fn=smoothed_target):
 update = make_update(td3_actor_objective)
 
 
-def act(state: TD3State, obs: jax.Array, cfg, spec: Spec) -> jax.Array:
-    return from_unit(nets(spec, cfg)[0].apply(state.actor, spec.normalize(obs)), spec.action_space)
+def act(state: TD3State, x: jax.Array, cfg, spec: Spec) -> jax.Array:
+    return nets(spec, cfg)[0].apply(state.actor, x)
 
 
-def q_at(state: TD3State, obs: jax.Array, actions: jax.Array, cfg, spec: Spec) -> jax.Array:
-    unit = to_unit(actions, spec.action_space)
-    return nets(spec, cfg)[1].apply(state.critic, spec.normalize(obs), unit).min(0)
+def q_at(state: TD3State, x: jax.Array, actions: jax.Array, cfg, spec: Spec) -> jax.Array:
+    return nets(spec, cfg)[1].apply(state.critic, x, actions).min(0)
 
 
-def policy(state: TD3State, cfg, spec: Spec):
+def export_graph(state: TD3State, cfg, spec: Spec):
     return tanh_actor_graph(state.actor, spec)
 
 
@@ -164,7 +148,7 @@ ALGORITHM = Algorithm(
     init=init,
     update=update,
     act=act,
-    policy=policy,
+    export_graph=export_graph,
     q_at=q_at,
     summary="TD3 offline with no constraint (the naive baseline: its actor chases unseen actions)",
 )

@@ -23,6 +23,7 @@ class TD3BCConfig:  # Fujimoto & Gu 2021, "A Minimalist Approach to Offline RL",
     actor_learning_rate: float = 3e-4
     critic_learning_rate: float = 3e-4
     hidden: tuple[int, ...] = (256, 256)
+    critic_layer_norm: bool = False  # TD3's network option (ReBRAC turns it on)
     normalize_observations: bool = True  # s ← (s − μ) / (σ + 10⁻³) with the dataset's μ, σ (Eq. 5)
 
 
@@ -43,7 +44,7 @@ ALGORITHM = Algorithm(
     init=td3.init,
     update=update,
     act=td3.act,
-    policy=td3.policy,
+    export_graph=td3.export_graph,
     q_at=td3.q_at,
     summary="TD3+BC (TD3 plus a behaviour-cloning term, normalised λ and observations)",
 )
