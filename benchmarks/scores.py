@@ -289,7 +289,7 @@ def main() -> None:
           flush=True)
     for name in datasets:
         t0 = time.perf_counter()
-        ds = suite.load(name)
+        ds = suite.load_named(name)
         if isinstance(ds.action_space, Discrete) != (args.kind == "discrete"):
             print(f"{name}: skipped, its actions are not {args.kind}", flush=True)
             continue

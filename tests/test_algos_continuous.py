@@ -187,7 +187,7 @@ def test_critic_is_one_stacked_network():
 
 
 def test_td3bc_lambda_and_cql_penalty_exact():
-    from tether.algos.continuous import cql, sac, td3bc
+    from tether.algos.continuous import cql, td3bc
 
     cfg = algos.get("td3bc", "continuous").make_config({})
     q = jnp.asarray([[2.0, -4.0], [9.0, 9.0]])  # critics × batch; λ uses the first critic
@@ -415,7 +415,7 @@ def test_every_default_config_survives_the_run_folders_json(kind):
         assert algo.make_config(saved) == cfg, name
     sac = algos.get("sac", "continuous")
     assert sac.make_config({"target_entropy": "-2.5"}).target_entropy == -2.5
-    with pytest.raises(ConfigError, match=re.escape("sac option target_entropy must be float | None, got 'high'")):
+    with pytest.raises(ConfigError, match=re.escape("sac option target_entropy must be a finite number, or none, got 'high'")):
         sac.make_config({"target_entropy": "high"})
 
 

@@ -38,6 +38,8 @@ LAYERS: list[tuple[str, tuple[str, ...], str]] = [
      "off-policy estimates of runs on a Dataset; model selection may roll policies out"),
     ("outputs", ("tether.report.*",),
      "what leaves tether for people: figures and the HTML report"),
+    ("pipeline", ("tether.pipeline",),
+     "tether fit: a log to a decision, composing the engine, OPE and the report"),
     ("lesson", ("tether.lesson",),
      "the lesson composes every layer below into one demonstration and its report"),
     ("face", ("tether", "tether.cli", "tether.__main__"),

@@ -122,11 +122,24 @@ def test_bad_config_is_one_line_naming_file_and_key(text, fragments, tmp_path, c
 
 def test_bad_run_record_and_changed_dataset(data_file, tmp_path, capsys):
     record = {"algo": "bc", "algo_config": {"hidden": [8]}, "settings": {"steps": 5, "warmup": 3},
+              "spec": {"obs_dim": 3, "action_space": {"kind": "discrete", "n": 2}},
               "dataset": {"path": str(data_file), "sha256": "0" * 64}}
     path = tmp_path / "config.json"
     path.write_text(json.dumps(record))
     line = one_line_error(capsys, ["train", "--config", path, "--out", tmp_path / "r"])
-    assert str(path) in line and "unknown key 'warmup'" in line
+    assert str(path) in line and "key settings: unknown key 'warmup'" in line
+    # every part of the record is read through the typed run record, and its errors name the key
+    for damage, fragment in (({"spec": None}, "not a tether run config (no 'spec')"),
+                             ({"algo_config": {"hidden": "wide"}}, "bc option hidden must be"),
+                             ({"algo": "nope"}, "unknown algorithm 'nope'"),
+                             ({"settings": {"steps": 0}}, "steps must be at least 1")):
+        broken = {k: v for k, v in {**record, "settings": {"steps": 5}, **damage}.items() if v is not None}
+        path.write_text(json.dumps(broken))
+        line = one_line_error(capsys, ["train", "--config", path, "--out", tmp_path / "r"])
+        assert str(path) in line and fragment in line, line
+    path.write_text("{}")
+    assert "is not a tether run config (no 'algo', 'algo_config', 'settings', 'spec')" in one_line_error(
+        capsys, ["train", "--config", path])
     # a repeat reads the dataset it names and refuses it when it is no longer the same data
     del record["settings"]["warmup"]
     path.write_text(json.dumps(record))

@@ -26,7 +26,7 @@ def _suite():
 
 
 registry.register("tether.envs.suite", names=lambda: _suite().names(),
-                  load=lambda name: _suite().load(name))
+                  load=lambda name: _suite().load_named(name))
 
 
 def load(name_or_path):
@@ -44,6 +44,7 @@ _LAZY = {
     "Policy": ("tether.engine", "Policy"),
     "evaluate": ("tether.rollouts", "evaluate"),
     "recommend": ("tether.ope.commands", "run_recommend"),
+    "fit": ("tether.pipeline", "fit"),
 }
 _MODULES = ("algos", "ope")  # subpackages reachable as tether.algos, tether.ope
 
@@ -76,6 +77,7 @@ __all__ = [
     "__version__",
     "algos",
     "evaluate",
+    "fit",
     "load",
     "load_run",
     "ope",

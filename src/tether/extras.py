@@ -36,6 +36,13 @@ def require(module: str, *, extra: str, feature: str) -> ModuleType:
                           f"({detail}): {install}") from None
 
 
+def installed(extra: str) -> bool:
+    """Whether every module of `extra` can be imported (found, not imported)."""
+    import importlib.util
+
+    return all(importlib.util.find_spec(m) is not None for m in EXTRAS[extra])
+
+
 def require_env(env_id: str) -> None:
     """Before making a gymnasium environment: the MuJoCo ones need the mujoco extra."""
     import gymnasium as gym

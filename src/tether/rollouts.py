@@ -17,7 +17,10 @@ from tether.extras import require_env
 
 
 @dataclass(frozen=True)
-class Evaluation:
+class Returns:
+    """What tether.evaluate measures: each seed's undiscounted episode returns in an environment
+    (the off-policy estimates without one are tether.ope.Evaluation)."""
+
     env_id: str
     seeds: list[int]  # the run's training seeds, one row of `returns` each
     returns: np.ndarray  # [num_seeds, episodes], undiscounted
@@ -100,7 +103,7 @@ def check_compatible(run: Run, env) -> None:
         )
 
 
-def evaluate(run: Run, env_id: str, episodes: int = 10, seed: int = 0, max_steps: int = 100_000) -> Evaluation:
+def evaluate(run: Run, env_id: str, episodes: int = 10, seed: int = 0, max_steps: int = 100_000) -> Returns:
     """Mean and spread of the return of every seed's greedy policy over `episodes` episodes.
 
     Environment seeds are seed, seed + 1, ... per episode, the same for every policy seed, so seeds
@@ -131,4 +134,4 @@ def evaluate(run: Run, env_id: str, episodes: int = 10, seed: int = 0, max_steps
             raise ConfigError(f"{env_id}: episodes did not end within {max_steps} steps")
     finally:
         env.close()
-    return Evaluation(env_id, run.seeds, returns.reshape(n_seeds, episodes))
+    return Returns(env_id, run.seeds, returns.reshape(n_seeds, episodes))

@@ -79,27 +79,24 @@ def read(path: str | Path) -> tuple[dict, str | None]:
             raise ConfigError(f"{path} is not valid TOML ({e})") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path} must hold a table of options")
-    if "algo_config" in data and "settings" in data:  # a run folder's config.json
+    if path.suffix == ".json":  # a run folder's config.json
         return _from_run_record(path, data)
     return data, None
 
 
 def _from_run_record(path: Path, record: dict) -> tuple[dict, str | None]:
-    """The train options that repeat the run whose record config.json holds (RunConfig.to_dict's
-    keys). Read key by key, so that a damaged record's error names the key."""
-    settings = record["settings"]
-    if not isinstance(settings, dict) or not isinstance(record["algo_config"], dict):
-        raise ConfigError(f"{path}: settings and algo_config must be tables")
-    options = {"algo": record.get("algo"), SET_KEY: record["algo_config"], **settings}
-    diagnostics = record.get("diagnostics") or {}  # monitors on or off, and the stop rule
-    if "enabled" in diagnostics:
-        options["no_diagnostics"] = not diagnostics["enabled"]
-    if "stop_on_divergence" in diagnostics:
-        options["stop_on_divergence"] = diagnostics["stop_on_divergence"]
-    dataset = record.get("dataset") or {}
-    if dataset.get("path") is not None:
-        options["dataset"] = dataset["path"]
-    return options, dataset.get("sha256")
+    """The train options that repeat the run whose record config.json holds, read through the
+    typed run record (tether.engine.RunConfig), and the digest of the data it was trained on."""
+    import dataclasses
+
+    from tether.engine import RunConfig
+
+    run = RunConfig.from_dict(record, str(path))
+    options = {"algo": run.algo, SET_KEY: dataclasses.asdict(run.config), **dataclasses.asdict(run.settings),
+               "no_diagnostics": not run.diagnostics, "stop_on_divergence": run.stop_on_divergence}
+    if run.dataset is not None and run.dataset.path is not None:
+        options["dataset"] = run.dataset.path
+    return options, None if run.dataset is None else run.dataset.sha256 or None
 
 
 def _apply(ctx: click.Context, param: click.Parameter, value: str | None) -> None:

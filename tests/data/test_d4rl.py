@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from helpers import run_cli
-from tether.data import Box, DatasetError, Discrete, load
+from tether.data import Box, DatasetError, Discrete, load_file
 from tether.data.formats import save
 
 # 12 rows: episode A rows 0-3 ends terminal, B rows 4-8 ends by timeout, C rows 9-11 is cut by
@@ -68,7 +68,7 @@ def qlearning_dataset(path):
 
 def test_without_next_observations_matches_d4rls_transitions(tmp_path):
     path = write_d4rl(tmp_path / "hopper.hdf5")
-    ds = load(path)
+    ds = load_file(path)
     obs = observations()
     # A: rows 0-3 (terminal); B: rows 4-7 with a timeout on 7 bootstrapping from row 8's
     # observation; C: rows 9-10, unfinished, its final observation row 11
@@ -93,7 +93,7 @@ def test_without_next_observations_matches_d4rls_transitions(tmp_path):
 
 def test_with_next_observations_every_row_is_a_step(tmp_path):
     path = write_d4rl(tmp_path / "walker.h5", next_obs=True, infos=False)
-    ds = load(path)
+    ds = load_file(path)
     obs = observations()
     assert ds.num_steps == N and ds.episode_starts.tolist() == [0, 4, 9]
     assert np.flatnonzero(ds.terminals).tolist() == [3]
@@ -111,7 +111,7 @@ def test_single_row_timeout_episode_and_discrete_actions(tmp_path):
     tout = np.array([0, 0, 0, 1, 0, 1], bool)  # row 3 is a one-row episode cut by its limit
     path = write_d4rl(tmp_path / "d.hdf5", n=n, terminals=term, timeouts=tout, infos=False,
                       actions=np.array([0, 1, 2, 1, 0, 1]))
-    ds = load(path)
+    ds = load_file(path)
     assert ds.action_space == Discrete(3)
     assert ds.episode_starts.tolist() == [0, 3]  # rows 0-2, then row 4 (row 3 had no step)
     assert ds.actions.tolist() == [0, 1, 2, 0]
@@ -125,14 +125,14 @@ def test_convert_and_info_through_the_cli(tmp_path):
     out = tmp_path / "hopper.parquet"
     proc = run_cli("dataset", "convert", src, out)
     assert proc.returncode == 0, proc.stderr
-    assert np.array_equal(load(out).observations, load(src).observations)
+    assert np.array_equal(load_file(out).observations, load_file(src).observations)
     with pytest.raises(DatasetError, match=r"reads \.hdf5 files \(D4RL HDF5\) but does not write"):
-        save(load(out), tmp_path / "back.hdf5")
+        save(load_file(out), tmp_path / "back.hdf5")
 
 
 def test_bad_files_are_refused_by_name(tmp_path):
     with pytest.raises(DatasetError, match=r"^m\.hdf5 has no array 'rewards' \(D4RL keys"):
-        load(write_d4rl(tmp_path / "m.hdf5", drop=("rewards",)))
+        load_file(write_d4rl(tmp_path / "m.hdf5", drop=("rewards",)))
     p = tmp_path / "short.hdf5"
     with h5py.File(p, "w") as f:
         f["observations"] = observations()
@@ -140,13 +140,13 @@ def test_bad_files_are_refused_by_name(tmp_path):
         f["rewards"] = np.zeros(N)
         f["terminals"] = TERMINALS
     with pytest.raises(DatasetError, match=r"^actions has 11 rows but observations has 12 in short\.hdf5"):
-        load(p)
+        load_file(p)
     whole = write_d4rl(tmp_path / "whole.hdf5").read_bytes()
     (tmp_path / "cut.hdf5").write_bytes(whole[: len(whole) // 3])
     with pytest.raises(DatasetError, match=r"^cut\.hdf5 is not a readable HDF5 file"):
-        load(tmp_path / "cut.hdf5")
+        load_file(tmp_path / "cut.hdf5")
     minari_like = tmp_path / "main_data.hdf5"
     with h5py.File(minari_like, "w") as f:
         f["episode_0/observations"] = observations()
     with pytest.raises(DatasetError, match="it is a Minari data file"):
-        load(minari_like)
+        load_file(minari_like)

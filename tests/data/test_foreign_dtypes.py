@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from helpers import assert_one_line_error, run_cli
-from tether.data import Dataset, DatasetError, Discrete, load
+from tether.data import Dataset, DatasetError, Discrete, load_file
 from tether.data.formats.minari import read_minari, write_minari
 
 N = 8
@@ -40,7 +40,7 @@ def write_hdf5(path, **changes):
 def test_hdf5_fields_of_the_wrong_kind_are_refused_by_name(tmp_path, field, values, message):
     path = write_hdf5(tmp_path / "bad.hdf5", **{field: values})
     with pytest.raises(DatasetError, match=message) as e:
-        load(path)
+        load_file(path)
     assert str(e.value).endswith("in bad.hdf5")
     assert_one_line_error(run_cli("dataset", "validate", path), field, "bad.hdf5")
 
@@ -48,7 +48,7 @@ def test_hdf5_fields_of_the_wrong_kind_are_refused_by_name(tmp_path, field, valu
 def test_hdf5_flags_stored_as_0_and_1_numbers_are_read(tmp_path):
     terminals, timeouts = np.zeros(N), np.zeros(N, np.int8)
     terminals[3], timeouts[7] = 1.0, 1
-    ds = load(write_hdf5(tmp_path / "numbers.hdf5", terminals=terminals, timeouts=timeouts))
+    ds = load_file(write_hdf5(tmp_path / "numbers.hdf5", terminals=terminals, timeouts=timeouts))
     assert ds.episode_starts.tolist() == [0, 4]
     assert np.flatnonzero(ds.terminals).tolist() == [3]
 
@@ -66,10 +66,10 @@ def test_npz_fields_of_the_wrong_kind_are_refused_by_name(tmp_path, tiny_discret
         path = tmp_path / f"bad-{field}.npz"
         np.savez(path, **{**good, field: values})
         with pytest.raises(DatasetError, match=f"^{message}.* in bad-{field}.npz$"):
-            load(path)
+            load_file(path)
     # flags written as 0/1 numbers read as the booleans they are
     np.savez(tmp_path / "ints.npz", **{**good, "terminals": good["terminals"].astype(np.int64)})
-    assert load(tmp_path / "ints.npz").terminals.tolist() == tiny_discrete.terminals.tolist()
+    assert load_file(tmp_path / "ints.npz").terminals.tolist() == tiny_discrete.terminals.tolist()
 
 
 def test_from_transitions_refuses_a_flag_that_is_not_0_or_1():

@@ -9,7 +9,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from tether.data import Dataset, DatasetError, Discrete, load
+from tether.data import Dataset, DatasetError, Discrete, load_file
 from tether.data.formats import npz, parquet, save
 
 ARRAYS = (*npz.ARRAYS, "behavior_probs")
@@ -44,7 +44,7 @@ def dataset(request, tiny_discrete, tiny_continuous) -> Dataset:
 def test_round_trip_is_exact(tmp_path, dataset, ext):
     path = dataset.save(tmp_path / f"d.{ext}")
     assert path == tmp_path / f"d.{ext}"
-    back = load(path)
+    back = load_file(path)
     assert_identical(back, dataset)
     assert back.origin == f"d.{ext}"
     assert back.observations.flags.writeable and back.actions.flags.writeable
@@ -54,14 +54,14 @@ def test_round_trip_is_exact(tmp_path, dataset, ext):
 def test_nested_metadata_survives(tmp_path, tiny_discrete):
     meta = {"source": "log", "gamma": 0.99, "nested": {"a": [1, 2.5, {"b": None, "c": True}]}}
     for ext in ("parquet", "npz"):
-        back = load(tiny_discrete.with_metadata(**meta).save(tmp_path / f"m.{ext}"))
+        back = load_file(tiny_discrete.with_metadata(**meta).save(tmp_path / f"m.{ext}"))
         assert back.metadata == meta
 
 
 def test_parquet_to_npz_to_parquet_is_exact(tmp_path, dataset):
-    first = load(dataset.save(tmp_path / "a.parquet"))
-    second = load(first.save(tmp_path / "b.npz"))
-    third = load(second.save(tmp_path / "c.parquet"))
+    first = load_file(dataset.save(tmp_path / "a.parquet"))
+    second = load_file(first.save(tmp_path / "b.npz"))
+    third = load_file(second.save(tmp_path / "c.parquet"))
     assert_identical(third, dataset)
     assert pq.read_table(tmp_path / "a.parquet").equals(pq.read_table(tmp_path / "c.parquet"))
 
@@ -116,21 +116,21 @@ def test_parquet_with_many_row_groups_reads_back_exactly(tmp_path, tiny_discrete
     table = pq.read_table(tiny_discrete.save(tmp_path / "one.parquet"))
     pq.write_table(table, tmp_path / "many.parquet", row_group_size=2)
     assert pq.ParquetFile(tmp_path / "many.parquet").num_row_groups == 4
-    assert_identical(load(tmp_path / "many.parquet"), tiny_discrete)
+    assert_identical(load_file(tmp_path / "many.parquet"), tiny_discrete)
 
 
 def test_parquet_episode_numbers_need_not_be_contiguous(tmp_path, tiny_discrete):
     table = pq.read_table(tiny_discrete.save(tmp_path / "d.parquet"))
     table = table.set_column(0, "episode", pa.array([4, 4, 4, 9, 9, 12, 12], pa.int64()))
     pq.write_table(table, tmp_path / "gaps.parquet")
-    assert load(tmp_path / "gaps.parquet").episode_starts.tolist() == [0, 3, 5]
+    assert load_file(tmp_path / "gaps.parquet").episode_starts.tolist() == [0, 3, 5]
 
 
 def test_npz_lands_at_exactly_the_requested_name(tmp_path, tiny_discrete):
     # np.savez would append ".npz" to a bare file name; the atomic rename must not end up there.
     save(tiny_discrete, tmp_path / "d.NPZ")
     assert os.listdir(tmp_path) == ["d.NPZ"]
-    assert_identical(load(tmp_path / "d.NPZ"), tiny_discrete)
+    assert_identical(load_file(tmp_path / "d.NPZ"), tiny_discrete)
 
 
 # ---------------------------------------------------------------- atomic save
@@ -161,7 +161,7 @@ def test_failed_save_keeps_the_old_file(tmp_path, monkeypatch, tiny_discrete, ti
     with pytest.raises(RuntimeError, match="disk on fire"):
         tiny_continuous.save(path)
     assert os.listdir(tmp_path) == ["d.parquet"]
-    assert_identical(load(path), tiny_discrete)
+    assert_identical(load_file(path), tiny_discrete)
 
 
 @pytest.mark.parametrize("ext", ["parquet", "npz"])
@@ -177,7 +177,7 @@ def test_save_over_an_existing_file_replaces_it_fully(
     tiny_continuous.save(path)
     assert path.stat().st_size < big_size / 10
     assert path.stat().st_size == tiny_continuous.save(tmp_path / f"fresh.{ext}").stat().st_size
-    assert_identical(load(path), tiny_continuous)
+    assert_identical(load_file(path), tiny_continuous)
     assert sorted(os.listdir(tmp_path)) == [f"d.{ext}", f"fresh.{ext}"]
 
 
@@ -212,7 +212,7 @@ def test_unknown_extension(tmp_path, tiny_discrete):
         DatasetError,
         match=r"^unknown dataset format '\.csv' for d\.csv; supported: \.parquet, \.npz, \.hdf5, \.h5$",
     ):
-        load(tmp_path / "d.csv")
+        load_file(tmp_path / "d.csv")
     with pytest.raises(DatasetError, match=r"^unknown dataset format '\(no extension\)' for d;"):
         tiny_discrete.save(tmp_path / "d")
 
@@ -220,7 +220,7 @@ def test_unknown_extension(tmp_path, tiny_discrete):
 def test_missing_file(tmp_path):
     path = tmp_path / "absent.parquet"
     with pytest.raises(DatasetError, match=rf"^no such file: {path}$"):
-        load(path)
+        load_file(path)
 
 
 def test_truncated_parquet_names_the_file(tmp_path, tiny_discrete):
@@ -230,7 +230,7 @@ def test_truncated_parquet_names_the_file(tmp_path, tiny_discrete):
     with pytest.raises(
         DatasetError, match=r"^cut\.parquet is not a readable Parquet file: [^\n]+$"
     ):
-        load(path)
+        load_file(path)
 
 
 def test_truncated_npz_names_the_file(tmp_path, tiny_discrete):
@@ -238,7 +238,7 @@ def test_truncated_npz_names_the_file(tmp_path, tiny_discrete):
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
     with pytest.raises(DatasetError, match=r"^cut\.npz is not a readable \.npz file"):
-        load(path)
+        load_file(path)
 
 
 def test_flipped_byte_in_parquet_data_fails_its_checksum(tmp_path):
@@ -260,7 +260,7 @@ def test_flipped_byte_in_parquet_data_fails_its_checksum(tmp_path):
     data[start + chunk.total_compressed_size - 1] ^= 0xFF  # the last byte of a data page body
     path.write_bytes(bytes(data))
     with pytest.raises(DatasetError, match=r"^flip\.parquet is not a readable Parquet file: .*CRC"):
-        load(path)
+        load_file(path)
 
 
 def test_parquet_without_tether_metadata(tmp_path):
@@ -268,7 +268,7 @@ def test_parquet_without_tether_metadata(tmp_path):
     with pytest.raises(
         DatasetError, match=r"^plain\.parquet is a Parquet file without tether metadata"
     ):
-        load(tmp_path / "plain.parquet")
+        load_file(tmp_path / "plain.parquet")
 
 
 def _rewrite(tmp_path, ds: Dataset, name: str, column: str, values: pa.Array | None):
@@ -288,7 +288,7 @@ def test_parquet_observations_stored_as_strings(tmp_path, tiny_discrete):
         DatasetError,
         match=r"^column observation must be fixed_size_list<float32>, got string in str\.parquet$",
     ):
-        load(path)
+        load_file(path)
 
 
 def test_parquet_rewards_stored_as_float64(tmp_path, tiny_discrete):
@@ -296,13 +296,13 @@ def test_parquet_rewards_stored_as_float64(tmp_path, tiny_discrete):
     with pytest.raises(
         DatasetError, match=r"^column reward must be float, got double in f64\.parquet$"
     ):
-        load(path)
+        load_file(path)
 
 
 def test_parquet_missing_column(tmp_path, tiny_discrete):
     path = _rewrite(tmp_path, tiny_discrete, "gone.parquet", "timeout", None)
     with pytest.raises(DatasetError, match=r"^gone\.parquet has no column 'timeout'$"):
-        load(path)
+        load_file(path)
 
 
 def test_parquet_null_rewards(tmp_path, tiny_discrete):
@@ -312,14 +312,14 @@ def test_parquet_null_rewards(tmp_path, tiny_discrete):
         DatasetError,
         match=r"^column reward is null at row 4, where it must be set, in null\.parquet$",
     ):
-        load(path)
+        load_file(path)
 
 
 def test_parquet_episode_column_must_not_decrease(tmp_path, tiny_discrete):
     episode = pa.array([0, 0, 0, 2, 2, 1, 1], pa.int64())
     path = _rewrite(tmp_path, tiny_discrete, "order.parquet", "episode", episode)
     with pytest.raises(DatasetError, match=r"^column episode decreases at row 5 \(2 then 1\)"):
-        load(path)
+        load_file(path)
 
 
 def test_parquet_rows_out_of_step_order(tmp_path, tiny_discrete):
@@ -329,7 +329,7 @@ def test_parquet_rows_out_of_step_order(tmp_path, tiny_discrete):
         DatasetError,
         match=r"^column step is 2 at row 1, expected 1; rows must be stored in step order",
     ):
-        load(path)
+        load_file(path)
 
 
 @pytest.mark.parametrize(
@@ -347,19 +347,19 @@ def test_parquet_final_observation_only_on_last_rows(tmp_path, tiny_discrete, ma
     with pytest.raises(
         DatasetError, match=rf"^column final_observation {message}, in final\.parquet$"
     ):
-        load(path)
+        load_file(path)
 
 
 def test_parquet_read_in_small_batches(tmp_path, monkeypatch, tiny_discrete, tiny_continuous):
     monkeypatch.setattr(parquet, "BATCH_ROWS", 2)
     for ds in (tiny_discrete, tiny_continuous):
-        assert_identical(load(ds.save(tmp_path / "d.parquet")), ds)
+        assert_identical(load_file(ds.save(tmp_path / "d.parquet")), ds)
     rewards = pa.array([1.0, 0.0, 2.0, -1.0, 0.5, None, 3.0], pa.float32())
     path = _rewrite(tmp_path, tiny_discrete, "null.parquet", "reward", rewards)
     with pytest.raises(
         DatasetError, match=r"^column reward is null at row 5, where it must be set"
     ):
-        load(path)
+        load_file(path)
 
 
 def test_parquet_of_a_newer_format_version(tmp_path, tiny_discrete):
@@ -372,7 +372,7 @@ def test_parquet_of_a_newer_format_version(tmp_path, tiny_discrete):
     with pytest.raises(
         DatasetError, match=r"^new\.parquet has tether format_version 2; this tether reads up to 1$"
     ):
-        load(tmp_path / "new.parquet")
+        load_file(tmp_path / "new.parquet")
 
 
 def test_load_validates(tmp_path, tiny_discrete):
@@ -382,7 +382,7 @@ def test_load_validates(tmp_path, tiny_discrete):
         DatasetError,
         match=r"^rewards has 1 rows with NaN values \(first at row 2\) in nan\.parquet$",
     ):
-        load(path)
+        load_file(path)
 
 
 def test_npz_missing_array(tmp_path, tiny_discrete):
@@ -403,23 +403,23 @@ def test_npz_missing_array(tmp_path, tiny_discrete):
             ),
         )
     with pytest.raises(DatasetError, match=r"^gone\.npz has no array 'rewards'$"):
-        load(tmp_path / "gone.npz")
+        load_file(tmp_path / "gone.npz")
 
 
 def test_npz_without_tether_meta(tmp_path, tiny_discrete):
     np.savez(tmp_path / "plain.npz", **{name: getattr(tiny_discrete, name) for name in ARRAYS[:-1]})
     with pytest.raises(DatasetError, match=r"^plain\.npz has no 'tether_meta' entry"):
-        load(tmp_path / "plain.npz")
+        load_file(tmp_path / "plain.npz")
 
 
 def test_npz_refuses_pickled_arrays(tmp_path):
     np.savez(tmp_path / "pickled.npz", tether_meta=np.array([{"a": 1}], dtype=object))
     with pytest.raises(DatasetError, match=r"^pickled\.npz is not a readable \.npz file"):
-        load(tmp_path / "pickled.npz")
+        load_file(tmp_path / "pickled.npz")
 
 
 def test_npy_file_named_npz(tmp_path):
     with open(tmp_path / "single.npz", "wb") as f:
         np.save(f, np.zeros(3))
     with pytest.raises(DatasetError, match=r"^single\.npz holds a single \.npy array"):
-        load(tmp_path / "single.npz")
+        load_file(tmp_path / "single.npz")

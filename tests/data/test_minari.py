@@ -10,7 +10,7 @@ import pytest
 from minari import DataCollector
 
 from helpers import assert_one_line_error, run_cli
-from tether.data import Discrete, load
+from tether.data import Discrete, load_file
 from tether.data.formats.minari import read_minari, write_minari
 from tether.errors import DatasetError
 
@@ -78,7 +78,7 @@ def test_import_minari_cli(collected, minari_root, tmp_path):
                    env={"MINARI_DATASETS_PATH": minari_root})
     assert proc.returncode == 0, proc.stderr
     assert "12 episodes" in proc.stdout
-    ds = load(out)
+    ds = load_file(out)
     assert ds.timeouts.tolist() == [bool(t) for s in collected for t in s["trunc"]]
     proc = run_cli("dataset", "import-minari", "cartpole/nothing-v0", "--out", out,
                    env={"MINARI_DATASETS_PATH": minari_root})

@@ -12,7 +12,7 @@ import pytest
 
 import helpers
 from helpers import run_cli as tether
-from tether.data import Discrete, load
+from tether.data import Discrete, load_file
 from tether.data.formats.table import TableMapping, import_table
 from tether.errors import ConfigError, DatasetError
 
@@ -197,7 +197,7 @@ def test_cli_import_then_info_shows_the_mappings(tmp_path, log_csv):
     assert proc.returncode == 0, proc.stderr
     assert "no terminal column: the last row of each episode is taken as terminal" in proc.stdout
     assert "wrote" in proc.stdout and "6 steps, 3 episodes" in proc.stdout
-    ds = load(out)
+    ds = load_file(out)
     assert ds.metadata["gamma"] == 0.9 and ds.metadata["action_labels"] == ["drug", "placebo", "surgery"]
     info = tether("dataset", "info", out)
     assert info.returncode == 0, info.stderr
@@ -211,7 +211,7 @@ def test_cli_import_then_info_shows_the_mappings(tmp_path, log_csv):
     out2 = tmp_path / "out2.npz"
     proc = tether("dataset", "import-table", log_csv, "--mapping", toml, "--out", out2)
     assert proc.returncode == 0, proc.stderr
-    assert np.array_equal(load(out2).observations, ds.observations)
+    assert np.array_equal(load_file(out2).observations, ds.observations)
 
 
 def _bad(tmp_path, table_or_path, *fragments, flags=FLAGS):
@@ -315,7 +315,7 @@ def test_sqlite_query_equals_the_csv(tmp_path, log_csv):
     proc = tether("dataset", "import-table", "--sql", QUERY + " WHERE site = 'x'", "--db",
                   f"sqlite:///{db}", *FLAGS, "--out", out)
     assert proc.returncode == 0, proc.stderr
-    _same_steps(load(out), import_table(log_csv, **MAPPING))
+    _same_steps(load_file(out), import_table(log_csv, **MAPPING))
 
 
 def test_sqlite_errors_name_the_row(tmp_path):
@@ -351,7 +351,7 @@ def test_postgresql_query_equals_the_csv(tmp_path, log_csv, postgres_url):
                   "SELECT patient, day, age, hr, ward, drug, outcome, p, ended FROM steps",
                   "--db", postgres_url, *FLAGS, "--terminal", "ended", "--out", out)
     assert proc.returncode == 0, proc.stderr
-    ds = load(out)
+    ds = load_file(out)
     _same_steps(ds, import_table(log_csv, **MAPPING))
     assert ds.metadata["import"]["terminals_inferred"] is False
 

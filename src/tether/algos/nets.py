@@ -120,7 +120,7 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 TANH_CLIP = 1.0 - 1e-6  # where a logged action sits on a bound, its atanh is taken just inside
 
 
-class DeterministicPolicy(nn.Module):
+class DeterministicActor(nn.Module):
     """a = tanh(MLP(s)): TD3's actor (Fujimoto et al. 2018)."""
 
     hidden: Sequence[int]
@@ -131,7 +131,7 @@ class DeterministicPolicy(nn.Module):
         return jnp.tanh(MLP(self.hidden, self.act_dim)(obs))
 
 
-class TanhGaussianPolicy(nn.Module):
+class TanhGaussianActor(nn.Module):
     """A Gaussian of state-dependent mean and log std, squashed by tanh: SAC's actor
     (Haarnoja et al. 2018, Appendix C). Returns (mean, log_std) before the squash."""
 
@@ -145,7 +145,7 @@ class TanhGaussianPolicy(nn.Module):
         return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
 
-class GaussianPolicy(nn.Module):
+class GaussianActor(nn.Module):
     """A Gaussian with a tanh mean and a state-independent log std, not squashed: the actor of
     IQL and AWAC's reference code. Returns (mean, log_std broadcast to the mean's shape)."""
 

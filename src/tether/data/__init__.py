@@ -1,7 +1,7 @@
 """Datasets: the columnar Dataset, its validation, the file formats it is read from and written
 to, and the registry of dataset names that suites plug into."""
 
-from tether.data.dataset import Dataset, fingerprint, load
+from tether.data.dataset import Dataset, fingerprint, load_file
 from tether.data.formats import save
 from tether.data.registry import load_any
 from tether.data.spaces import ActionSpace, Box, Discrete, space_from_gymnasium
@@ -49,5 +49,5 @@ def __getattr__(name):
 
 
 __all__ = ["ActionSpace", "Box", "Dataset", "DatasetError", "Discrete", "TableMapping",
-           "fingerprint", "import_sql", "import_table", "load", "load_any", "read_minari", "save",
+           "fingerprint", "import_sql", "import_table", "load_file", "load_any", "read_minari", "save",
            "space_from_gymnasium", "write_minari"]

@@ -225,6 +225,27 @@ class Dataset:
             origin=f"{self.origin} (first {n} episodes)",
         )
 
+    def select_episodes(self, indices, origin: str | None = None) -> Dataset:
+        """The episodes at `indices` (in that order) as a dataset of their own."""
+        idx = np.asarray(indices, np.int64)
+        if idx.size and (idx.min() < 0 or idx.max() >= self.num_episodes):
+            raise DatasetError(f"{self.origin} has {self.num_episodes} episodes; no episode {int(idx.max())}")
+        starts, lengths = self.episode_starts[idx], self.episode_lengths[idx]
+        new_starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64) if idx.size else idx
+        rows = np.repeat(starts - new_starts, lengths) + np.arange(int(lengths.sum()))
+        return replace(
+            self,
+            observations=self.observations[rows],
+            actions=self.actions[rows],
+            rewards=self.rewards[rows],
+            terminals=self.terminals[rows],
+            timeouts=self.timeouts[rows],
+            episode_starts=new_starts,
+            final_observations=self.final_observations[idx],
+            behavior_probs=None if self.behavior_probs is None else self.behavior_probs[rows],
+            origin=origin or f"{self.origin} ({idx.size} episodes)",
+        )
+
     def with_metadata(self, **updates) -> Dataset:
         return replace(self, metadata={**self.metadata, **updates})
 
@@ -341,7 +362,7 @@ class Dataset:
         return self
 
 
-def load(path: str | os.PathLike) -> Dataset:
+def load_file(path: str | os.PathLike) -> Dataset:
     """Read a dataset file (.parquet, .npz, D4RL .hdf5) and validate it; errors name the file."""
     return Dataset(**formats.read(path)).validate()
 

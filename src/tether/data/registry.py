@@ -11,7 +11,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
-from tether.data.dataset import Dataset, load
+from tether.data.dataset import Dataset, load_file
 from tether.errors import DatasetError
 
 
@@ -38,7 +38,7 @@ def names() -> list[str]:
 def load_any(name_or_path: str | os.PathLike) -> Dataset:
     """An existing file (.parquet, .npz, .hdf5) by path, else a registered dataset by name."""
     if Path(name_or_path).is_file():
-        return load(name_or_path)
+        return load_file(name_or_path)
     name = str(name_or_path)
     for source in _SOURCES.values():
         if name in source.names():

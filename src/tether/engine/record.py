@@ -112,15 +112,36 @@ class RunConfig:
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "run config") -> RunConfig:
-        """The record of a config.json; anything that is not one is a ConfigError naming `source`."""
+        """The record of a config.json. Anything that is not one is a ConfigError that names
+        `source` and the key at fault."""
+        if not isinstance(d, dict):
+            raise ConfigError(f"{source} is not a tether run config (not a table of keys)")
+        missing = [k for k in ("algo", "algo_config", "settings", "spec") if k not in d]
+        if missing:
+            raise ConfigError(f"{source} is not a tether run config (no {', '.join(repr(k) for k in missing)})")
+        for key in ("algo_config", "settings", "spec"):
+            if not isinstance(d[key], dict):
+                raise ConfigError(f"{source}: key {key} must be a table, got {d[key]!r}")
+        known = [f.name for f in dataclasses.fields(Settings)]
+        unknown = sorted(set(d["settings"]) - set(known))
+        if unknown:
+            raise ConfigError(f"{source}: key settings: unknown key {unknown[0]!r}; the keys are {', '.join(known)}")
         try:
             spec = Spec.from_dict(d["spec"])
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            raise ConfigError(f"{source}: key spec is not a data spec ({type(e).__name__}: {e})") from None
+        try:
             algorithm = algos.get(d["algo"], d.get("action_kind", spec.action_space.kind))
             config = algorithm.make_config(d["algo_config"])
             settings = Settings(**d["settings"])
+        except ConfigError as e:
+            raise ConfigError(f"{source}: {e}") from None
+        try:
             dataset = None if d.get("dataset") is None else DatasetRef.from_dict(d["dataset"])
-            diag = d.get("diagnostics") or {}
-        except (KeyError, TypeError, ValueError, AttributeError) as e:
-            raise ConfigError(f"{source} is not a tether run config ({type(e).__name__}: {e})") from None
+        except (TypeError, ValueError, AttributeError) as e:
+            raise ConfigError(f"{source}: key dataset is not a dataset reference ({e})") from None
+        diag = d.get("diagnostics") or {}
+        if not isinstance(diag, dict):
+            raise ConfigError(f"{source}: key diagnostics must be a table, got {diag!r}")
         return cls(algorithm, config, settings, spec, dataset, bool(diag.get("enabled", True)),
                    bool(diag.get("stop_on_divergence", False)), d.get("tether_version", "?"))

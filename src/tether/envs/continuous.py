@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tether.data.dataset import Dataset, load
+from tether.data.dataset import Dataset, load_file
 from tether.envs.collect import rollouts, seed_of
 from tether.extras import require_env
 
@@ -80,7 +80,7 @@ class ControlEnv:
         if level in ("medium", "expert"):
             return rollouts(self.env_id, self.policy(level), steps=target, seed=seed_of(name))
         if level == "medium-replay":
-            ds = load(self.replay_file)
+            ds = load_file(self.replay_file)
             if steps is not None:
                 ends = np.asarray(ds.episode_ends)
                 ds = ds.first_episodes(int(np.searchsorted(ends, steps)) + 1)

@@ -21,7 +21,7 @@ from tether.algos.core import (
     polyak,
     tanh_actor_graph,
 )
-from tether.algos.nets import Critic, GaussianPolicy, gaussian_log_prob
+from tether.algos.nets import Critic, GaussianActor, gaussian_log_prob
 
 
 @dataclass(frozen=True)
@@ -43,7 +43,7 @@ class AWACState(NamedTuple):
 
 
 def nets(spec: Spec, cfg: AWACConfig):
-    return Critic(cfg.hidden, 2), GaussianPolicy(cfg.hidden, spec.act_dim)
+    return Critic(cfg.hidden, 2), GaussianActor(cfg.hidden, spec.act_dim)
 
 
 def init(key: jax.Array, spec: Spec, cfg: AWACConfig) -> AWACState:

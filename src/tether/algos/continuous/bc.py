@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import optax
 
 from tether.algos.core import Algorithm, Batch, Metrics, Spec, tanh_actor_graph
-from tether.algos.nets import DeterministicPolicy, GaussianPolicy, gaussian_log_prob
+from tether.algos.nets import DeterministicActor, GaussianActor, gaussian_log_prob
 from tether.errors import ConfigError
 
 POLICIES = ("deterministic", "gaussian")
@@ -36,7 +36,7 @@ class BCState(NamedTuple):
 
 
 def _net(spec: Spec, cfg: BCConfig):
-    cls = DeterministicPolicy if cfg.policy == "deterministic" else GaussianPolicy
+    cls = DeterministicActor if cfg.policy == "deterministic" else GaussianActor
     return cls(cfg.hidden, spec.act_dim)
 
 

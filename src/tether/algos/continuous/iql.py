@@ -22,7 +22,7 @@ from tether.algos.core import (
     tanh_actor_graph,
 )
 from tether.algos.iql import expectile_loss
-from tether.algos.nets import INITS, MLP, Critic, GaussianPolicy, gaussian_log_prob
+from tether.algos.nets import INITS, MLP, Critic, GaussianActor, gaussian_log_prob
 from tether.errors import ConfigError
 
 
@@ -58,7 +58,7 @@ class IQLState(NamedTuple):
 
 def nets(spec: Spec, cfg: IQLConfig):
     return (Critic(cfg.hidden, 2, weight_init=cfg.weight_init), MLP(cfg.hidden, 1, weight_init=cfg.weight_init),
-            GaussianPolicy(cfg.hidden, spec.act_dim, cfg.actor_log_std_init, cfg.weight_init))
+            GaussianActor(cfg.hidden, spec.act_dim, cfg.actor_log_std_init, cfg.weight_init))
 
 
 def _optimizer(cfg: IQLConfig) -> optax.GradientTransformation:

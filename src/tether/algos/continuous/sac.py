@@ -13,7 +13,7 @@ import optax
 
 from tether.algos.continuous.common import METRIC_ROWS, pairs, random_actions, value_metrics
 from tether.algos.core import Algorithm, Batch, Metrics, Spec, polyak, tanh_actor_graph
-from tether.algos.nets import Critic, TanhGaussianPolicy, sample_tanh_gaussian
+from tether.algos.nets import Critic, TanhGaussianActor, sample_tanh_gaussian
 
 
 @dataclass(frozen=True)
@@ -38,8 +38,8 @@ class SACState(NamedTuple):
     key: jax.Array
 
 
-def nets(spec: Spec, cfg) -> tuple[TanhGaussianPolicy, Critic]:
-    return TanhGaussianPolicy(cfg.hidden, spec.act_dim), Critic(cfg.hidden, cfg.num_critics)
+def nets(spec: Spec, cfg) -> tuple[TanhGaussianActor, Critic]:
+    return TanhGaussianActor(cfg.hidden, spec.act_dim), Critic(cfg.hidden, cfg.num_critics)
 
 
 Extras = Callable[[object], dict[str, float]]  # cfg -> {name: learning rate}: scalars a variant adds

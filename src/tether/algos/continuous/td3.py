@@ -14,7 +14,7 @@ import optax
 
 from tether.algos.continuous.common import METRIC_ROWS, pairs, random_actions, value_metrics
 from tether.algos.core import Algorithm, Batch, Metrics, Spec, polyak, tanh_actor_graph
-from tether.algos.nets import Critic, DeterministicPolicy
+from tether.algos.nets import Critic, DeterministicActor
 
 
 @dataclass(frozen=True)
@@ -42,9 +42,9 @@ class TD3State(NamedTuple):
     key: jax.Array
 
 
-def nets(spec: Spec, cfg) -> tuple[DeterministicPolicy, Critic]:
+def nets(spec: Spec, cfg) -> tuple[DeterministicActor, Critic]:
     """The actor and the twin critics; every config built on TD3 has TD3's network options."""
-    return DeterministicPolicy(cfg.hidden, spec.act_dim), Critic(cfg.hidden, 2, layer_norm=cfg.critic_layer_norm)
+    return DeterministicActor(cfg.hidden, spec.act_dim), Critic(cfg.hidden, 2, layer_norm=cfg.critic_layer_norm)
 
 
 def init(key: jax.Array, spec: Spec, cfg) -> TD3State:

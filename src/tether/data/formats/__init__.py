@@ -33,7 +33,7 @@ def _format(path: Path):
 
 def read(path: str | os.PathLike) -> dict:
     """The fields of the Dataset stored in a file (Dataset(**fields)), unvalidated; errors name
-    the file. tether.data.load is the validated Dataset."""
+    the file. tether.data.load_file is the validated Dataset."""
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"no such file: {path}")

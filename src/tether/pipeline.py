@@ -1,0 +1,447 @@
+"""`tether fit`: from a log to a decision. Audit the data, split its episodes, train behavioural
+cloning and the offline-RL candidates on one part, choose among them by off-policy estimates on
+a second, and decide on a third that nothing was trained or chosen on:
+
+- **deploy** the chosen offline-RL candidate when the lower end of its interval exceeds both the
+  behaviour's observed value and BC's estimate;
+- **use BC** when no offline-RL candidate does that but BC's lower end exceeds the behaviour's;
+- **keep the behaviour** policy otherwise.
+
+The folder it writes holds decision.json, report.html (and its markdown twin), the candidates'
+run folders, split.json, and the chosen policy as policy.npz (and policy.onnx where the onnx
+extra is installed). `resume=True` reuses every candidate that finished and continues the rest.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tether.atomic import atomic_write
+from tether.data.dataset import Dataset, fingerprint
+from tether.errors import ConfigError, DatasetError
+
+DECISIONS = ("deploy", "bc", "behavior")
+SPLIT = (0.6, 0.2, 0.2)  # train, select, test: shares of the episodes
+MIN_EPISODES = 30  # below this the evaluation parts are too small to decide anything
+DECISION_FILE, SPLIT_FILE, REPORT_FILE = "decision.json", "split.json", "report.html"
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How much a fit spends: updates and seeds per candidate, the grid of each algorithm's
+    conservative knob, and the OPE's effort."""
+
+    steps: int
+    seeds: int
+    grid: dict  # kind -> list of (algorithm, options)
+    fqe_steps: int
+    bootstrap: int
+    batch_size: int = 256
+    hidden: tuple[int, ...] = (128, 128)
+
+
+def _grid(cql_alpha, iql_expectile, td3bc_alpha) -> dict:
+    return {
+        "discrete": [("bc", {})] + [("cql", {"alpha": a}) for a in cql_alpha]
+                    + [("iql", {"expectile": t}) for t in iql_expectile],
+        "continuous": [("bc", {})] + [("td3bc", {"alpha": a}) for a in td3bc_alpha]
+                      + [("iql", {"expectile": t}) for t in iql_expectile],
+    }
+
+
+BUDGETS = {
+    "quick": Budget(steps=2_000, seeds=2, grid=_grid((1.0,), (0.7,), (2.5,)), fqe_steps=2_000, bootstrap=200,
+                    hidden=(64, 64)),
+    "standard": Budget(steps=8_000, seeds=3, grid=_grid((0.3, 1.0, 3.0), (0.7, 0.9), (1.0, 2.5, 5.0)),
+                       fqe_steps=6_000, bootstrap=400),
+    "thorough": Budget(steps=30_000, seeds=5, grid=_grid((0.1, 0.3, 1.0, 3.0), (0.7, 0.8, 0.9), (1.0, 2.5, 5.0, 10.0)),
+                       fqe_steps=20_000, bootstrap=1000, hidden=(256, 256)),
+}
+
+
+@dataclass
+class Fit:
+    """What `tether.fit` returns: the decision and everything that justifies it."""
+
+    decision: str  # one of DECISIONS
+    reason: str  # one sentence
+    policy: object | None  # the chosen seed as a tether.engine.Policy; None to keep the behaviour
+    chosen: dict | None  # the chosen candidate's name, algorithm, options, seed and test estimate
+    behavior: dict  # the behaviour's observed value on the test part, with its interval
+    bc: dict | None  # BC's finalist on the test part
+    candidates: list[dict] = field(default_factory=list)  # every candidate's selection-part row
+    out: Path | None = None
+    report: Path | None = None
+    exported: list[Path] = field(default_factory=list)
+    split: dict = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return {"decision": self.decision, "reason": self.reason, "chosen": self.chosen,
+                "behavior": self.behavior, "bc": self.bc, "candidates": self.candidates,
+                "split": self.split, "warnings": self.warnings,
+                "report": None if self.report is None else self.report.name,
+                "exported": [p.name for p in self.exported]}
+
+
+# ---------------------------------------------------------------------- stages
+
+
+def check_data(ds: Dataset) -> list[str]:
+    """Refuse what cannot support any conclusion; return the warnings about what weakens one."""
+    if ds.num_episodes < MIN_EPISODES:
+        raise DatasetError(f"{ds.origin} has {ds.num_episodes} episodes; tether fit needs at least "
+                           f"{MIN_EPISODES} to train on one part and evaluate on two others")
+    from tether.ope.core import dataset_gamma
+
+    returns = ds.discounted_returns(dataset_gamma(ds, None))
+    if float(returns.max() - returns.min()) == 0.0:
+        raise DatasetError(f"every episode of {ds.origin} has the same return ({float(returns[0]):g}): "
+                           "no policy can be shown to do better or worse than another")
+    from tether.data.audit import audit
+
+    found = audit(ds)
+    warnings = list(found["warnings"])
+    if ds.behavior_probs is None:
+        warnings.append("the log has no behaviour probabilities: importance weights use a fitted "
+                        "model of the behaviour, whose errors bias them")
+    return warnings
+
+
+def split_episodes(ds: Dataset, seed: int) -> dict[str, np.ndarray]:
+    """The episodes shuffled by `seed` and cut into train, select and test parts (SPLIT)."""
+    order = np.random.default_rng(seed).permutation(ds.num_episodes)
+    n_train = int(round(SPLIT[0] * len(order)))
+    n_select = int(round(SPLIT[1] * len(order)))
+    return {"train": np.sort(order[:n_train]), "select": np.sort(order[n_train:n_train + n_select]),
+            "test": np.sort(order[n_train + n_select:])}
+
+
+def candidate_name(algo: str, options: dict) -> str:
+    return algo + "".join(f"-{k}{v:g}" for k, v in options.items())
+
+
+def train_candidates(train: Dataset, budget: Budget, folder: Path, seed: int, resume: bool,
+                     say, progress: bool) -> list[tuple[str, str, dict, object]]:
+    """(name, algorithm, options, Run) of every candidate of the grid for the data's kind, each
+    in folder/NAME; with resume, a candidate that finished is loaded instead of trained."""
+    from tether.engine import Run, train as train_run
+    from tether.engine.folder import RunFolder
+
+    grid = budget.grid["discrete" if train.discrete else "continuous"]
+    out = []
+    for i, (algo, options) in enumerate(grid, 1):
+        name = candidate_name(algo, options)
+        path = folder / name
+        config = {"hidden": budget.hidden, **options}
+        done = resume and RunFolder(path).exists() and RunFolder(path).has_params()
+        if done:
+            run = Run.load(path)
+            if run.step >= budget.steps:
+                say(f"candidate {i}/{len(grid)} {name}: finished before, reused")
+                out.append((name, algo, options, run))
+                continue
+        say(f"candidate {i}/{len(grid)} {name}: {budget.steps:,} updates × {budget.seeds} seeds")
+        run = train_run(train, algo, config, steps=budget.steps, seeds=budget.seeds, seed=seed,
+                        batch_size=budget.batch_size, chunk_size=min(1000, budget.steps),
+                        checkpoint_every=max(1000, budget.steps // 4), out=path,
+                        resume=resume and RunFolder(path).exists(), progress=progress)
+        out.append((name, algo, options, run))
+    return out
+
+
+def _fired(run) -> list[int]:
+    alarm = (run.diagnostics or {}).get("alarm") or {}
+    return sorted(int(s) for s, hit in alarm.items() if hit)
+
+
+def _row(policy_result, method: str, gate_row: dict | None) -> dict:
+    e = policy_result.estimates[method]
+    out = {"policy": policy_result.name, "method": method, "value": e.value, "lower": e.lower,
+           "upper": e.upper}
+    fqe = policy_result.estimates.get("fqe")
+    if fqe is not None and method != "fqe":
+        out["fqe"] = fqe.value
+    if gate_row is not None:
+        out["usable"] = "cannot support" not in gate_row["why"] and e.lower is not None
+        out["why"] = gate_row["why"]
+    return out
+
+
+def estimate(policies, names, kinds, part: Dataset, method: str, budget: Budget, seed: int):
+    """Every policy's estimate on one part of the data, with the gate's checks per candidate."""
+    from tether.ope.evaluate import evaluate
+    from tether.ope.gate import decide
+
+    methods = [method] if method == "fqe" else [method, "fqe"]
+    ev = evaluate(policies, part, methods, names=names, bootstrap=budget.bootstrap, seed=seed,
+                  fqe_steps=budget.fqe_steps)
+    gate = decide(ev, method=method, kinds=kinds)
+    rows = [_row(p, method, g) for p, g in zip(ev.policies, gate.candidates, strict=True)]
+    return ev, rows
+
+
+def decision_of(rl: dict | None, bc: dict | None, behavior: dict, confidence: float) -> tuple[str, str]:
+    """The decision and its one-sentence reason, from the finalists' test-part rows."""
+    pct = f"{100 * confidence:g}%"
+    base = behavior["value"]
+    bc_value = None if bc is None else bc["value"]
+    if rl is not None and rl.get("usable") and rl["lower"] > base and (bc_value is None or rl["lower"] > bc_value):
+        return "deploy", (f"Deploy {rl['policy']}: on the held-out test episodes the {pct} lower bound of "
+                          f"its estimate is {rl['lower']:.4g}, above the behaviour's observed {base:.4g} "
+                          f"and BC's estimate {bc_value if bc_value is None else f'{bc_value:.4g}'}.")
+    if bc is not None and bc.get("usable") and bc["lower"] > base:
+        why = ("no offline-RL candidate's estimate was usable" if rl is None or not rl.get("usable") else
+               f"the best offline-RL candidate, {rl['policy']}, has lower bound {rl['lower']:.4g}, "
+               f"not above both the behaviour's {base:.4g} and BC's {bc_value:.4g}")
+        return "bc", (f"Use BC ({bc['policy']}): its {pct} lower bound {bc['lower']:.4g} on the held-out "
+                      f"test episodes is above the behaviour's observed {base:.4g}, and {why}.")
+    best = max((r for r in (rl, bc) if r is not None and r.get("usable")), key=lambda r: r["lower"], default=None)
+    detail = ("no candidate's estimate was usable" if best is None else
+              f"the best lower bound, {best['policy']}'s, is {best['lower']:.4g}")
+    return "behavior", (f"Keep the behaviour policy: nothing beats its observed {base:.4g} on the held-out "
+                        f"test episodes with {pct} confidence ({detail}).")
+
+
+# ---------------------------------------------------------------------- the whole job
+
+
+def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = None, resume: bool = False,
+        seed: int = 0, method: str | None = None, progress: bool = True, quiet: bool = False) -> Fit:
+    """Take `data` (a Dataset, a dataset file or a benchmark name) to a decision; see the module's
+    docstring. `out` (default: fit-<dataset>) is the folder it writes; `method` the OPE estimator
+    that decides (default: wdr, the gate's); `budget` one of BUDGETS (or a Budget of your own)."""
+    from tether.data.registry import load_any
+    from tether.ope.core import DEFAULT_CONFIDENCE, policies_of
+    from tether.ope.evaluate import METHODS
+
+    if not isinstance(budget, Budget) and budget not in BUDGETS:
+        raise ConfigError(f"budget must be one of {', '.join(BUDGETS)}, got {budget!r}")
+    method = method or "wdr"
+    if method not in METHODS or method == "model":
+        choices = [m for m in METHODS if m != "model"]
+        raise ConfigError(f"method must be one of {', '.join(choices)}, got {method!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ConfigError(f"seed must be an integer of at least 0, got {seed!r}")
+    spend = budget if isinstance(budget, Budget) else BUDGETS[budget]
+    budget = budget if isinstance(budget, str) else "custom"
+    ds = data if isinstance(data, Dataset) else load_any(data)
+    folder = Path(out) if out is not None else Path(f"fit-{Path(str(ds.origin)).stem}")
+    if folder.exists() and not folder.is_dir():
+        raise ConfigError(f"--out {folder} is a file, not a folder")
+    if folder.exists() and any(folder.iterdir()) and not resume:
+        raise ConfigError(f"{folder} already holds files; pass --resume to continue that fit, or choose "
+                          "another --out")
+    t0 = time.perf_counter()
+
+    def say(text: str) -> None:
+        if not quiet:
+            print(f"tether fit [{time.perf_counter() - t0:6.1f} s] {text}", file=sys.stderr, flush=True)
+
+    warnings = check_data(ds)  # before anything is printed or written: a refusal is one line
+    say(f"1/5 checked {ds.origin}: {ds.num_episodes:,} episodes, {ds.num_steps:,} steps, "
+        f"{ds.action_space.kind} actions, {len(warnings)} warning(s)")
+    digest = fingerprint(ds)
+    parts = split_episodes(ds, seed)
+    split = {"seed": seed, "shares": list(SPLIT), "dataset_sha256": digest,
+             **{k: int(len(v)) for k, v in parts.items()}}
+    split_path = folder / SPLIT_FILE
+    if resume and split_path.exists():
+        before = json.loads(split_path.read_text())
+        if before.get("dataset_sha256") != digest or before.get("seed") != seed:
+            raise ConfigError(f"{folder} was fitted on other data or another seed ({split_path}); "
+                              "choose another --out")
+    folder.mkdir(parents=True, exist_ok=True)
+    atomic_write(split_path, json.dumps({**split, **{k: v.tolist() for k, v in parts.items()}}).encode())
+    train, select, test = (ds.select_episodes(parts[k], origin=f"{ds.origin} ({k} part)") for k in
+                           ("train", "select", "test"))
+    say(f"2/5 split by seed {seed}: {split['train']} episodes to train on, {split['select']} to choose "
+        f"on, {split['test']} to decide on")
+
+    say(f"3/5 training candidates ({budget} budget)")
+    trained = train_candidates(train, spend, folder / "candidates", seed, resume, say, progress)
+    survivors, out_rows = [], []
+    for name, algo, options, run in trained:
+        fired = _fired(run)
+        if fired:
+            out_rows.append({"candidate": name, "algo": algo, "options": options, "diverged": fired,
+                             "why": f"out: the divergence alarm fired for seed(s) {', '.join(map(str, fired))}"})
+            say(f"  {name}: out (divergence alarm, seeds {fired})")
+            if len(fired) < len(run.seeds):
+                survivors.append((name, algo, options, run, [s for s in run.seeds if s not in fired]))
+        else:
+            survivors.append((name, algo, options, run, list(run.seeds)))
+
+    say(f"4/5 estimating {sum(len(s[4]) for s in survivors)} policies on the selection part ({method})")
+    policies, names, kinds, sources = [], [], [], []
+    for name, algo, options, run, seeds in survivors:
+        found, _, _, src = policies_of([run], select)
+        for p, (r, s) in zip(found, src, strict=True):
+            if s in seeds:
+                policies.append(p)
+                names.append(f"{name}/seed{s}")
+                kinds.append("bc" if algo == "bc" else "rl")
+                sources.append((name, algo, options, r, s))
+    if not policies:
+        raise ConfigError("every candidate diverged; nothing is left to evaluate")
+    _, rows = estimate(policies, names, kinds, select, method, spend, seed)
+    for row, kind, (name, algo, options, _, s) in zip(rows, kinds, sources, strict=True):
+        row.update(candidate=name, algo=algo, options=options, seed=s, kind=kind)
+
+    def best(kind):
+        usable = [i for i, r in enumerate(rows) if r["kind"] == kind and r.get("usable")]
+        return max(usable, key=lambda i: rows[i]["lower"], default=None)
+
+    finalists = [i for i in (best("rl"), best("bc")) if i is not None]
+    say(f"5/5 deciding on the test part: {', '.join(names[i] for i in finalists) or 'no usable candidate'}")
+    test_rows = {}
+    behavior_ev = None
+    if finalists:
+        final_policies = []
+        for i in finalists:
+            _, _, _, r, s = sources[i]
+            found, _, _, src = policies_of([r], test)
+            final_policies.append(found[[q for _, q in src].index(s)])
+        ev, trows = estimate(final_policies, [names[i] for i in finalists], [kinds[i] for i in finalists],
+                             test, method, spend, seed)
+        behavior_ev = ev.behavior
+        for i, tr in zip(finalists, trows, strict=True):
+            test_rows[kinds[i]] = {**tr, "candidate": rows[i]["candidate"], "algo": rows[i]["algo"],
+                                   "options": rows[i]["options"], "seed": rows[i]["seed"]}
+    else:
+        from tether.ope.core import behavior_value, dataset_gamma
+
+        behavior_ev = behavior_value(test, dataset_gamma(test, None), bootstrap=spend.bootstrap, seed=seed)
+    behavior = {"value": behavior_ev.value, "lower": behavior_ev.lower, "upper": behavior_ev.upper,
+                "episodes": split["test"]}
+    decision, reason = decision_of(test_rows.get("rl"), test_rows.get("bc"), behavior, DEFAULT_CONFIDENCE)
+    chosen = {"deploy": test_rows.get("rl"), "bc": test_rows.get("bc"), "behavior": None}[decision]
+    policy = None
+    if chosen is not None:
+        run = next(r for n, _, _, r, _ in survivors if n == chosen["candidate"])
+        policy = run.policy(chosen["seed"])
+        chosen = {**chosen, "run": str(Path("candidates") / chosen["candidate"])}
+
+    truth = _truth(ds)
+    if truth is not None:  # simulator data: the true value beside every estimate, marked as such
+        for r in rows + list(test_rows.values()):
+            _, _, _, run, s = next(src for src, n in zip(sources, names, strict=True) if n == r["policy"])
+            r["true_value"] = truth(run)[run.seed_index(s)]
+        behavior["true_value"] = truth(None)
+
+    result = Fit(decision, reason, policy, chosen, behavior, test_rows.get("bc"), rows + out_rows,
+                 folder, split=split, warnings=warnings)
+    if policy is not None:
+        result.exported = _export(policy, folder, say)
+    result.report = _write_report(result, ds, budget, method, truth is not None)
+    atomic_write(folder / DECISION_FILE, json.dumps(_jsonable(result.to_dict()), indent=1).encode())
+    say(f"done: {decision}")
+    return result
+
+
+def _truth(ds: Dataset):
+    """For simulator data whose true values tether can compute exactly, a function run -> each
+    seed's true value (run None: the behaviour's); None for everything else."""
+    if ds.metadata.get("simulator") != "icu-sepsis":
+        return None
+    from tether.envs import sepsis
+
+    cache = {}
+
+    def value(run):
+        if run is None:
+            return sepsis.clinicians_value()
+        key = id(run)
+        if key not in cache:
+            cache[key] = sepsis.true_value_of_run(run)
+        return cache[key]
+
+    return value
+
+
+def _export(policy, folder: Path, say) -> list[Path]:
+    from tether.extras import installed
+
+    written = []
+    formats = ["npz"] + (["onnx"] if installed("onnx") else [])
+    for ext in formats:
+        path = folder / f"policy.{ext}"
+        policy.export(path)
+        written.append(path)
+    if "onnx" not in formats:
+        say("the onnx extra is not installed: exported policy.npz only (pip install 'tether[onnx]')")
+    return written
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if dataclasses.is_dataclass(x):
+        return _jsonable(dataclasses.asdict(x))
+    return x
+
+
+def _fmt(x) -> str:
+    return "—" if x is None else f"{x:.4g}"
+
+
+def _write_report(result: Fit, ds: Dataset, budget: str, method: str, simulator: bool) -> Path:
+    from tether.report.document import Document
+
+    doc = Document(f"tether fit: {ds.origin}")
+    kind = {"deploy": "yes", "bc": "unclear", "behavior": "no"}[result.decision]
+    doc.verdict(result.reason, kind)
+    b = result.behavior
+    lines = [f"Behaviour's observed value on the test part: {_fmt(b['value'])} "
+             f"[{_fmt(b['lower'])}, {_fmt(b['upper'])}] over {b['episodes']} episodes."]
+    if result.chosen is not None:
+        c = result.chosen
+        lines.append(f"Chosen: {c['policy']} ({method}): {_fmt(c['value'])} [{_fmt(c['lower'])}, {_fmt(c['upper'])}]"
+                     + (f"; true value {_fmt(c.get('true_value'))} (simulator)" if simulator else "") + ".")
+    if simulator:
+        lines.append(f"Simulator data: the true values below are exact ({ds.metadata.get('simulator')}'s "
+                     f"model), shown so the estimates can be checked; the behaviour's is {_fmt(b.get('true_value'))}.")
+    doc.bullets(lines)
+    s = result.split
+    doc.para(f"Episodes split by seed {s['seed']}: {s['train']} to train on, {s['select']} to choose the "
+             f"finalists on, {s['test']} to decide on (no candidate was trained or chosen on them). "
+             f"Budget {budget}; estimator {method} with a bootstrap interval.")
+    if result.warnings:
+        doc.heading("What weakens the evidence")
+        doc.bullets(result.warnings)
+    doc.heading("Candidates on the selection part")
+    header = ["policy", method, "interval", "fqe", "usable"] + (["true value (simulator)"] if simulator else [])
+    table = []
+    for r in result.candidates:
+        if "policy" not in r:
+            table.append([r["candidate"], "—", "—", "—", r["why"]] + (["—"] if simulator else []))
+            continue
+        table.append([r["policy"], _fmt(r["value"]), f"[{_fmt(r['lower'])}, {_fmt(r['upper'])}]",
+                      _fmt(r.get("fqe")), "yes" if r.get("usable") else r.get("why", "no")]
+                     + ([_fmt(r.get("true_value"))] if simulator else []))
+    doc.table(header, table)
+    doc.heading("Training curves and divergence monitors")
+    try:
+        from tether.report.runs import _training_figure, _values_figure, read_run_folder
+
+        found = [read_run_folder(p) for p in sorted((result.out / "candidates").iterdir()) if p.is_dir()]
+        doc.figure("training.png", _training_figure(found), "losses per candidate and seed")
+        valued = [r for r in found if any("q_data" in m for m in r.metrics)]
+        if valued:
+            doc.figure("values.png", _values_figure(valued, None), "Q at the data (solid) and off it (dashed)")
+    except Exception as e:  # a figure is evidence, not the decision: say why it is missing
+        doc.para(f"(figures not drawn: {type(e).__name__}: {e})", "note")
+    path = result.out / REPORT_FILE
+    doc.write(path)
+    return path

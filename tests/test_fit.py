@@ -1,0 +1,126 @@
+"""tether fit's contracts on tiny data: the split is disjoint and seeded, bad data is refused in
+one line, the three decisions follow their rule, a fit writes its decision, report and policy,
+and a resumed fit reuses what finished."""
+
+import json
+
+import numpy as np
+import pytest
+
+from helpers import assert_one_line_error, run_cli
+from tether import pipeline as fitting
+from tether.data import Dataset, DatasetError, Discrete
+from tether.errors import ConfigError
+
+TINY = fitting.Budget(steps=400, seeds=1, grid={"discrete": [("bc", {}), ("cql", {"alpha": 0.1})]},
+                      fqe_steps=200, bootstrap=100, batch_size=32, hidden=(16, 16))
+
+
+def bandit(episodes: int = 90, seed: int = 0) -> Dataset:
+    """One-step episodes from one state: the behaviour takes action 0 (reward 0) 4 times in 5 and
+    action 1 (reward 1) once, with its probabilities logged. Cloning it picks 0; valuing the data
+    picks 1."""
+    rng = np.random.default_rng(seed)
+    obs = np.tile(np.asarray([[1.0, 0.0]], np.float32), (episodes, 1))  # one state: a counts model of π_b
+    actions = (rng.random(episodes) < 0.2).astype(np.int64)
+    rewards = actions.astype(np.float32)
+    probs = np.where(actions == 1, 0.2, 0.8).astype(np.float32)
+    ends = np.ones(episodes, bool)
+    return Dataset.from_transitions(obs, actions, rewards, np.zeros_like(obs), ends, np.zeros(episodes, bool),
+                                    Discrete(2), behavior_probs=probs, metadata={"gamma": 0.99},
+                                    origin="bandit")
+
+
+def test_split_is_a_seeded_partition_of_the_episodes():
+    ds = bandit(101)
+    parts = fitting.split_episodes(ds, seed=3)
+    every = np.concatenate(list(parts.values()))
+    assert sorted(every.tolist()) == list(range(101))  # disjoint and complete
+    assert [len(parts[k]) for k in ("train", "select", "test")] == [61, 20, 20]
+    again = fitting.split_episodes(ds, seed=3)
+    assert all(np.array_equal(parts[k], again[k]) for k in parts)
+    assert not np.array_equal(parts["test"], fitting.split_episodes(ds, seed=4)["test"])
+    sub = ds.select_episodes(parts["test"])
+    assert sub.num_episodes == 20 and np.array_equal(sub.actions, ds.actions[parts["test"]])
+    assert np.array_equal(sub.behavior_probs, ds.behavior_probs[parts["test"]])
+
+
+def test_select_episodes_keeps_each_episode_whole(tiny_discrete):
+    picked = [tiny_discrete.num_episodes - 1, 0]
+    sub = tiny_discrete.select_episodes(picked)
+    assert sub.num_episodes == 2
+    lengths = tiny_discrete.episode_lengths
+    assert sub.episode_lengths.tolist() == [lengths[-1], lengths[0]]
+    last = slice(int(tiny_discrete.episode_starts[-1]), None)
+    assert np.array_equal(sub.observations[: lengths[-1]], tiny_discrete.observations[last])
+    assert np.array_equal(sub.final_observations, tiny_discrete.final_observations[picked])
+    with pytest.raises(DatasetError, match="no episode"):
+        tiny_discrete.select_episodes([tiny_discrete.num_episodes])
+
+
+def test_data_that_cannot_support_a_conclusion_is_refused(tmp_path):
+    with pytest.raises(DatasetError, match="needs at least 30"):
+        fitting.check_data(bandit(20))
+    flat = bandit(60)
+    flat = Dataset.from_transitions(flat.observations, flat.actions, np.zeros(60, np.float32),
+                                    np.zeros_like(flat.observations), np.ones(60, bool), np.zeros(60, bool),
+                                    Discrete(2), metadata={"gamma": 0.99}, origin="flat")
+    with pytest.raises(DatasetError, match="same return"):
+        fitting.check_data(flat)
+    path = flat.save(tmp_path / "flat.parquet")
+    assert_one_line_error(run_cli("fit", path, "--out", tmp_path / "f"), "same return", "flat.parquet")
+    assert not (tmp_path / "f").exists()
+    assert_one_line_error(run_cli("fit", path, "--budget", "huge"), "--budget")
+
+
+def row(name, value, lower, usable=True):
+    return {"policy": name, "value": value, "lower": lower, "upper": value + (value - lower), "usable": usable}
+
+
+def test_the_three_decisions_follow_their_rule():
+    behavior = {"value": 0.5}
+    decision, reason = fitting.decision_of(row("cql/seed0", 0.8, 0.7), row("bc/seed0", 0.6, 0.55), behavior, 0.95)
+    assert decision == "deploy" and "cql/seed0" in reason and "0.7" in reason
+    # RL's lower bound above the behaviour but not above BC's estimate: BC, which beats the behaviour
+    decision, reason = fitting.decision_of(row("cql/seed0", 0.8, 0.58), row("bc/seed0", 0.6, 0.55), behavior, 0.95)
+    assert decision == "bc" and "bc/seed0" in reason
+    # an RL estimate the data cannot support never deploys, whatever its value
+    decision, _ = fitting.decision_of(row("cql/seed0", 9.0, 8.0, usable=False), row("bc/seed0", 0.6, 0.55),
+                                      behavior, 0.95)
+    assert decision == "bc"
+    decision, reason = fitting.decision_of(row("cql/seed0", 0.55, 0.45), row("bc/seed0", 0.52, 0.4), behavior, 0.95)
+    assert decision == "behavior" and "0.45" in reason
+    assert fitting.decision_of(None, None, behavior, 0.95)[0] == "behavior"
+
+
+def test_fit_decides_writes_its_evidence_and_resumes(tmp_path, capsys):
+    ds = bandit(150)
+    out = tmp_path / "fit"
+    result = fitting.fit(ds, budget=TINY, out=out, progress=False, quiet=True)
+    assert result.decision in fitting.DECISIONS
+    saved = json.loads((out / "decision.json").read_text())
+    assert saved["decision"] == result.decision and saved["reason"] == result.reason
+    assert saved["split"]["train"] + saved["split"]["select"] + saved["split"]["test"] == 150
+    names = {r.get("candidate") for r in saved["candidates"]}
+    assert names == {"bc", "cql-alpha0.1"}
+    assert (out / "report.html").read_text().count(result.reason.split(":")[0]) >= 1
+    assert sorted(p.name for p in (out / "candidates").iterdir()) == ["bc", "cql-alpha0.1"]
+    # on this bandit, valuing the data (CQL) finds the action cloning never picks
+    assert result.decision == "deploy", result.reason
+    assert saved["chosen"]["candidate"] == "cql-alpha0.1" and result.policy is not None
+    obs = ds.observations[:10]
+    assert np.all(result.policy.act(obs) == 1)
+    from tether.export_loader import Policy
+
+    exported = Policy(out / "policy.npz")
+    assert np.array_equal(exported.act(obs), result.policy.act(obs))
+
+    # a second fit into the same folder is refused; --resume reuses both candidates
+    with pytest.raises(ConfigError, match="already holds files"):
+        fitting.fit(ds, budget=TINY, out=out, progress=False, quiet=True)
+    again = fitting.fit(ds, budget=TINY, out=out, resume=True, progress=False)
+    assert capsys.readouterr().err.count("finished before, reused") == 2
+    assert again.decision == result.decision and again.chosen == result.chosen
+    # another seed's split is other data as far as this folder is concerned
+    with pytest.raises(ConfigError, match="another seed"):
+        fitting.fit(ds, budget=TINY, out=out, resume=True, seed=1, progress=False, quiet=True)
