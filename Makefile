@@ -10,12 +10,17 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
+# icu-sepsis ships the ICU-Sepsis MDP (its dynamics.npz, read by tether.envs.sepsis). It is installed
+# without its declared dependencies (the old gym, pandas, scikit-learn, ...): tether reads only
+# that file and never imports the package, and old gym would sit beside gymnasium for nothing.
 $(VENV)/.installed: $(BIN)/python pyproject.toml
 	$(BIN)/pip install --quiet -e .
+	$(BIN)/pip install --quiet --no-deps icu-sepsis==2.0.1
 	touch $@
 
 $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/pip install --quiet -e '.[dev]'
+	$(BIN)/pip install --quiet --no-deps icu-sepsis==2.0.1
 	touch $@ $(VENV)/.installed
 
 demo: $(VENV)/.installed

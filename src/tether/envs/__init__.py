@@ -1,1 +1,2 @@
-"""Environments: the lesson's two-state MDP, exact tabular solvers, and data collection."""
+"""Environments: the lesson's two-state MDP, exact tabular solvers, ICU-Sepsis, the benchmark
+suites, and data collection."""

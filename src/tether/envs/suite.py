@@ -4,7 +4,7 @@ bit-identical on every run, and cached as Parquet so each is generated once.
 Every seed (environment resets and the policy's Generator) is derived from the dataset's name, and
 the registry records what a generation produces (steps, episodes, behaviour return, SHA-256), so
 `tether dataset list` needs no generation and a cached file can be checked against its name.
-tether.load(NAME) reaches `load` through tether.data.registry, where the package face plugs it in.
+tether.load(NAME) reaches `load_named` through tether.data.registry, where the package face plugs it in.
 """
 
 from __future__ import annotations
@@ -19,8 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tether.data.dataset import Dataset, fingerprint
-from tether.data.dataset import load as load_file
+from tether.data.dataset import Dataset, fingerprint, load_file
 from tether.envs.behavior import EpsilonGreedy, Expert, acrobot_expert, cartpole_expert
 from tether.envs.collect import rollouts, seed_of
 from tether.errors import DatasetError
@@ -230,19 +229,28 @@ _RECORDED: dict[str, tuple[int, int, float, float, str, str]] = {
     "hopper-medium-expert-v0": (2000510, 12164, 421.6448023229489, 285.0928074660687,
         "dc90d4b91a2a61464bc3111a62b0931e7ee78d6cac438ae2f045c2a381981c1b",
         "none"),
+    # ICU-Sepsis (tether.envs.sepsis): returns are survival (1) or death (0)
+    "icu-sepsis-v0": (186366, 20000, 0.7763, 0.4167233014843303,
+        "fe1f83a5fe0f7208d982df3857bb2901b71a73995488677272f3a65c2cef533e",
+        "74ad587aefdb692ac8b9238007d148081873dcfe7bd65b5875c8a3262ce1708e"),
+    "icu-sepsis-small-v0": (17807, 2000, 0.778, 0.4155911452377204,
+        "ee4052f0f6adab660d222494f995877119358016e777e4f05808d64e6faf971b",
+        "d165b416f9c59eb4f431a425ce9883ff193791f33ca59e75b4fcbc4f5c0eb7fd"),
+    "icu-sepsis-sharp-v0": (183417, 20000, 0.78055, 0.41387401162672677,
+        "67bcc66a739c53b331a57d7e70093e55774274b6f494ae60b32f942999e664b7",
+        "def97bc2af6bb43275b973402e76addb4c948744928e3ec07b4ec414b3e9fa51"),
 }
 
 
 def _entries() -> dict[str, Entry]:
     from tether.envs.continuous import CONTROL
+    from tether.envs.sepsis import NAMES, SETS
 
-    out = {}
-    for key, env in {**ENVS, **CONTROL}.items():
-        for level in env.levels:
-            name = f"{key}-{level}-v0"
-            rec = _RECORDED.get(name, (0, 0, math.nan, math.nan, "", ""))
-            out[name] = Entry(name, env, level, *rec)
-    return out
+    named = [(f"{key}-{level}-v0", env, level) for key, env in {**ENVS, **CONTROL}.items()
+             for level in env.levels]
+    named += [(name, SETS, level) for name, level in NAMES.items()]  # icu-sepsis-v0, ...
+    return {name: Entry(name, env, level, *_RECORDED.get(name, (0, 0, math.nan, math.nan, "", "")))
+            for name, env, level in named}
 
 
 REGISTRY: dict[str, Entry] = _entries()
@@ -286,8 +294,9 @@ def reference_returns(key: str) -> tuple[float, float]:
 def reference(env_id: str) -> tuple[float, float] | None:
     """(random, expert) reference returns of a suite environment, or None if it has none."""
     from tether.envs.continuous import CONTROL
+    from tether.envs.sepsis import SETS
 
-    for env in (*ENVS.values(), *CONTROL.values()):
+    for env in (*ENVS.values(), *CONTROL.values(), SETS):
         if env.env_id == env_id and np.isfinite(env.random_return) and np.isfinite(env.expert_return):
             return env.random_return, env.expert_return
     return None
@@ -320,7 +329,7 @@ def _metadata(name: str, mean: float, std: float, episodes: int, steps: int) -> 
         "env_id": env.env_id,
         "gamma": GAMMA,
         "level": entry.level,
-        **env.extra_metadata(entry.level),
+        **env.extra_metadata(entry.level),  # ICU-Sepsis's replaces gamma (1: the paper's)
         "behavior_return": {"mean": mean, "std": std, "episodes": episodes},
         "reference_returns": {"random": env.random_return, "expert": env.expert_return},
         "description": describe(name, steps, episodes, mean, std),
@@ -354,7 +363,7 @@ def cache_path(name: str) -> Path:
     return cache_dir() / f"{get(name).name}.parquet"
 
 
-def load(name: str) -> Dataset:
+def load_named(name: str) -> Dataset:
     """The named dataset: from the cache when its digests match the registry, else generated
     and cached (atomically)."""
     entry = get(name)

@@ -1,5 +1,6 @@
-"""Exact solvers for small finite MDPs: policy evaluation by a linear solve, value iteration, and
-the naive offline Q-iteration of the lesson (pairs the data never shows keep their initial value)."""
+"""Exact solvers for small finite MDPs: policy evaluation by a linear solve, value iteration,
+policy iteration, and the naive offline Q-iteration of the lesson (pairs the data never shows keep
+their initial value)."""
 
 from __future__ import annotations
 
@@ -52,6 +53,27 @@ def value_iteration(mdp: TabularMDP, tol: float = 1e-12, max_iter: int = 100_000
             return v_new, q_from_v(mdp, v_new)
         v = v_new
     raise RuntimeError("value iteration did not converge")
+
+
+def policy_iteration(mdp: TabularMDP, start: np.ndarray | None = None, tol: float = 1e-12,
+                     max_iter: int = 10_000) -> tuple[np.ndarray, np.ndarray]:
+    """(π*, V*): a deterministic optimal policy as pi[s, a] and its exact value, alternating a
+    greedy step and a linear solve (Howard's). From `start`'s greedy policy (default: all action
+    0); an action changes only where another is better by more than tol, so ties cannot cycle.
+    With γ = 1 every policy met must end its episodes (else its linear system is singular)."""
+    pi = np.eye(mdp.num_actions)[np.zeros(mdp.num_states, np.int64)] if start is None else start
+    actions = np.argmax(q_from_v(mdp, policy_evaluation(mdp, pi)), axis=1)
+    rows = np.arange(mdp.num_states)
+    for _ in range(max_iter):
+        pi = np.eye(mdp.num_actions)[actions]
+        v = policy_evaluation(mdp, pi)
+        q = q_from_v(mdp, v)
+        best = np.argmax(q, axis=1)
+        better = q[rows, best] > q[rows, actions] + tol
+        if not better.any():
+            return pi, v
+        actions = np.where(better, best, actions)
+    raise RuntimeError("policy iteration did not converge")
 
 
 def offline_q_iteration(
