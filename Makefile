@@ -1,10 +1,10 @@
-# The two commands in the README: `make demo` and `make test`. Both build .venv themselves.
+# The commands in the README: `make demo`, `make lesson` and `make test`. Each builds .venv itself.
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-dev
 
-.PHONY: demo test test-slow lint bench clean system-deps
+.PHONY: demo lesson test test-slow lint bench clean system-deps
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -23,7 +23,12 @@ $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/pip install --quiet --no-deps icu-sepsis==2.0.1
 	touch $@ $(VENV)/.installed
 
+# tether fit on the clinicians' log of ICU-Sepsis at the standard budget (minutes); --resume reuses
+# what an earlier `make demo` trained. Its last three lines: the decision, the estimate, the report.
 demo: $(VENV)/.installed
+	$(BIN)/tether fit icu-sepsis-v0 --out fit-icu-sepsis --resume
+
+lesson: $(VENV)/.installed
 	$(BIN)/tether lesson
 
 lint: $(STAMP)

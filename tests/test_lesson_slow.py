@@ -1,4 +1,4 @@
-"""Part 1 of the default lesson (what `make demo` runs), 5 seeds: run with `make test-slow`."""
+"""Part 1 of the default lesson (what `make lesson` runs), 5 seeds: run with `make test-slow`."""
 
 import pytest
 

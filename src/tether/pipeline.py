@@ -132,7 +132,8 @@ def train_candidates(train: Dataset, budget: Budget, folder: Path, seed: int, re
                      say, progress: bool) -> list[tuple[str, str, dict, object]]:
     """(name, algorithm, options, Run) of every candidate of the grid for the data's kind, each
     in folder/NAME; with resume, a candidate that finished is loaded instead of trained."""
-    from tether.engine import Run, train as train_run
+    from tether.engine import Run
+    from tether.engine import train as train_run
     from tether.engine.folder import RunFolder
 
     grid = budget.grid["discrete" if train.discrete else "continuous"]
@@ -356,8 +357,8 @@ def _truth(ds: Dataset):
     cache = {}
 
     def value(run):
-        if run is None:
-            return sepsis.clinicians_value()
+        if run is None:  # the behaviour that logged the data: its exact value is in the metadata
+            return float(ds.metadata["true_values"]["behavior"])
         key = id(run)
         if key not in cache:
             cache[key] = sepsis.true_value_of_run(run)
