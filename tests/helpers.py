@@ -63,6 +63,16 @@ def assert_one_line_error(proc, *fragments) -> None:
         assert f in lines[0], lines[0]
 
 
+def every_algorithm() -> list:
+    """Every Algorithm whose config goes through make_config: the registry's, both action kinds,
+    and the models off-policy evaluation trains on the engine."""
+    from tether import algos
+    from tether.ope import continuous, fqe, fqe_continuous, shift
+
+    found = [algos.get(n, k) for k in algos.KINDS for n in algos.names(k)]
+    return found + [fqe.ALGORITHM, fqe_continuous.ALGORITHM, shift.DYNAMICS, continuous.GAUSSIAN_BC]
+
+
 def load_script(path: str | Path):
     """A script of tools/ or benchmarks/ (folders that are not packages) as a module, loaded once."""
     path = Path(path)

@@ -48,7 +48,7 @@ def test_a_chooser_checks_its_options_at_once():
     assert IQL(expectile=0.8).overrides == {"expectile": 0.8}
     with pytest.raises(ConfigError, match="iql has no option bogus"):
         IQL(bogus=1)
-    with pytest.raises(ConfigError, match="expectile must be float"):
+    with pytest.raises(ConfigError, match=r"iql option expectile must be a number in \(0, 1\), got 'high'"):
         IQL(expectile="high")
 
 

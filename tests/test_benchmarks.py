@@ -37,7 +37,7 @@ def run(script: Path, *args: str) -> Result:
 @pytest.mark.parametrize("item, says", [
     ("rebrac.actor_bc=0.01", "rebrac has no option actor_bc"),
     ("bc.hidden=8", "names 'bc', which is not in --algos"),
-    ("rebrac.actor_bc_coef=abc", "actor_bc_coef must be float"),
+    ("rebrac.actor_bc_coef=abc", "actor_bc_coef must be a finite number >= 0, got 'abc'"),
     ("rebrac", "expects ALGO.KEY=VALUE"),
 ])
 def test_scores_set_refuses_bad_options_before_training(tmp_path, item, says):

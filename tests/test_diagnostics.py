@@ -43,6 +43,42 @@ def test_alarm_fires_on_values_above_the_bound_once_per_seed():
     assert alarm.observe({"step": 1, "seed": 2, "loss": 1.0}) is None  # bc: nothing to judge
 
 
+def test_a_non_finite_metric_is_a_divergence_whatever_the_bound_says():
+    alarm = diag.Alarm(scale=100.0)
+    # a NaN Q compares false with the bound, so no Q counts as above it: the NaN itself fires
+    fired = alarm.observe({**_line(1000), "loss": float("nan"), "q_data": float("nan")})
+    assert fired["reason"] == "non-finite metrics: loss nan, q_data nan"
+    assert alarm.observe({"step": 1, "seed": 1, "loss": float("inf")})["reason"] == "non-finite metrics: loss inf"
+    # one action only: no other action to take a max over, so the OOD terms are −inf by construction
+    single = {**_line(1000, seed=2), "q_ood": -np.inf, "ood_gap": -np.inf, "probe_q_ood": -np.inf}
+    assert alarm.observe(single) is None
+    assert alarm.observe({**_line(2000, seed=2), "q_data": -np.inf})["reason"] == "non-finite metrics: q_data -inf"
+
+
+def test_a_run_that_goes_nan_fires_the_alarm(tiny_discrete, tmp_path):
+    """learning_rate=1e30 is in its domain (finite, > 0) and blows every parameter up within the
+    first chunk: the alarm fires on the non-finite metrics, for an algorithm with values and for
+    bc without, and the command line says so instead of "no divergence alarm"."""
+    for name in ("dqn", "bc"):
+        run = train(tiny_discrete, name, {"hidden": (8,), "learning_rate": 1e30}, steps=20, chunk_size=10,
+                    batch_size=4, progress=False)
+        assert not np.isfinite(run.metrics[-1]["loss"]), name
+        fired = run.diagnostics["alarm"]["0"]
+        assert fired["step"] == 10 and fired["reason"].startswith("non-finite metrics: "), (name, fired)
+    from helpers import run_cli
+
+    path = tmp_path / "tiny.parquet"
+    tiny_discrete.save(path)
+    argv = ["train", "--algo", "dqn", "--dataset", path, "--steps", 20, "--chunk-size", 10, "--batch-size", 4,
+            "--set", "hidden=8", "--set", "learning_rate=1e30"]
+    proc = run_cli(*argv, "--out", tmp_path / "run")
+    assert proc.returncode == 0, proc.stderr
+    assert "non-finite metrics: loss" in proc.stdout and "no divergence alarm" not in proc.stdout
+    off = run_cli(*argv, "--out", tmp_path / "off", "--no-diagnostics")
+    assert off.returncode == 0, off.stderr
+    assert "non-finite metrics: loss" in off.stdout and "diagnostics off: no alarm" in off.stdout
+
+
 def test_alarm_fires_on_a_sustained_ood_gap_rise_only():
     rising = [1, 4, 9, 15, 22, 30]  # scale 100: > 10 rise, > 10 level, rising at every check
     alarm = diag.Alarm(scale=100.0)

@@ -18,14 +18,38 @@ def temporary_of(path: Path) -> Path:
     return path.with_name(f".{path.name}{TMP_MARK}{os.getpid()}")
 
 
+def check_writable(path: str | os.PathLike, name: str) -> Path:
+    """`path` as a Path if a file can be written there, else a ConfigError naming the option (or
+    argument) `name` and the path: what the command line says before any work. An output file's
+    folder must exist already (it is never created on a guess); a file there is replaced."""
+    from tether.errors import ConfigError
+
+    path = Path(path)
+    label = f"{name} {path}" if name else str(path)
+    if path.is_dir():
+        raise ConfigError(f"{label} is a folder; give a file name")
+    folder = path.parent
+    if not folder.is_dir():
+        what = "is not a folder" if folder.exists() else "does not exist"
+        raise ConfigError(f"{label}: folder {folder} {what}")
+    if not os.access(folder, os.W_OK | os.X_OK):  # the rename into place needs the folder, not the file
+        raise ConfigError(f"{label}: folder {folder} is not writable")
+    return path
+
+
 @contextlib.contextmanager
 def atomic_open(path: str | os.PathLike) -> Iterator[BinaryIO]:
-    """A binary file that replaces `path` only when the block finishes without an exception."""
+    """A binary file that replaces `path` only when the block finishes without an exception. An
+    error opening it names `path`, not the temporary."""
     path = Path(path)
     remove_stale_temporaries(path.parent, path.name)
     tmp = temporary_of(path)
     try:
-        with open(tmp, "wb") as f:
+        try:
+            f = open(tmp, "wb")
+        except OSError as e:  # OSError(errno, ...) is the matching subclass (FileNotFoundError, ...)
+            raise OSError(e.errno, e.strerror, str(path)) from None
+        with f:
             yield f
             f.flush()
             os.fsync(f.fileno())

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -14,6 +15,33 @@ from tether.errors import TetherError
 
 console = Console()
 err = Console(stderr=True)
+
+
+class Finite(click.FloatRange):
+    """click's FloatRange that also refuses NaN and inf (which compare false with any bound, so
+    FloatRange lets them through)."""
+
+    def convert(self, value, param, ctx):
+        x = super().convert(value, param, ctx)
+        if not math.isfinite(x):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        return x
+
+    def _describe_range(self) -> str:
+        return "finite" if self.min is None and self.max is None else super()._describe_range()
+
+
+# numpy and gymnasium refuse negative seeds, JAX's keys take up to 63 bits: 32 leave room for --seeds
+SEED = click.IntRange(0, 2**32 - 1)
+
+
+def _output(path: str | None, name: str) -> None:
+    """Refuse, before any work, an output file that cannot be written ('-' is stdout): its folder
+    must exist, as for every file the command writes (tether.atomic.check_writable)."""
+    if path is not None and path != "-":
+        from tether.atomic import check_writable
+
+        check_writable(path, name)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -34,7 +62,7 @@ def cli() -> None:
               help="Seeds per learned method [default: 5; 3 with --quick].")
 @click.option("--episodes", default=100, show_default=True, type=click.IntRange(1),
               help="Behaviour episodes in the two-state dataset.")
-@click.option("--seed", default=0, show_default=True, type=int, help="Seed of the dataset and the first run.")
+@click.option("--seed", default=0, show_default=True, type=SEED, help="Seed of the dataset and the first run.")
 def lesson(out: str, quick: bool, full: bool, seeds: int | None, episodes: int, seed: int) -> None:
     """Reproduce the lesson's claims: the two-state MDP exactly, then CartPole."""
     from tether import lesson as lesson_mod
@@ -116,6 +144,7 @@ def convert(src: str, dst: str) -> None:
     from tether import load
     from tether.data.formats import save
 
+    _output(dst, "DST")
     ds = load(src)
     save(ds, dst)
     console.print(f"wrote {dst} ({ds.num_steps} steps, {ds.num_episodes} episodes)")
@@ -149,7 +178,8 @@ def import_table(file, mapping, sql, db, out, meta, **columns) -> None:
     if (file is None) == (sql is None) or (sql is None) != (db is None):
         raise click.UsageError("give either FILE or both --sql and --db")
     if meta:
-        columns["metadata"] = _parse_set(meta)
+        columns["metadata"] = _parse_meta(meta)
+    _output(out, "--out")
     ds = from_table(file, mapping, **columns) if sql is None else import_sql(sql, db, mapping, **columns)
     save(ds, out)
     for note in ds.metadata["import"]["notes"]:
@@ -166,6 +196,7 @@ def import_minari(ref: str, out: str) -> None:
     from tether.data.formats import save
     from tether.data.formats.minari import read_minari
 
+    _output(out, "--out")
     ds = read_minari(ref)
     save(ds, out)
     for note in ds.metadata.get("notes", []):
@@ -204,6 +235,7 @@ def audit(path: str, json_path: str | None, neighbours: int) -> None:
     from tether.data.audit import audit as run_audit
     from tether.data.audit import render
 
+    _output(json_path, "--json")
     report = run_audit(load(path), k=neighbours)
     if json_path == "-":
         click.echo(json.dumps(report, indent=2))
@@ -227,15 +259,33 @@ def algos() -> None:
             console.print(f"[bold]{name:8s}[/] {a.action_kind:10s} {a.summary}")
 
 
-def _parse_set(values: tuple[str, ...]) -> dict:
+def _parse_set(values: tuple[str, ...], option: str = "--set") -> dict:
     """`--set key=value` pairs; values are JSON where they parse, comma lists become lists."""
     parsed = {}
     for item in values:
         if "=" not in item:
-            raise click.BadParameter(f"expected KEY=VALUE, got {item!r}", param_hint="--set")
+            raise click.BadParameter(f"expected KEY=VALUE, got {item!r}", param_hint=option)
         key, raw = item.split("=", 1)
         parsed[key.strip()] = _value(raw) if "," not in raw else [_value(v) for v in raw.split(",")]
     return parsed
+
+
+def _parse_meta(values: tuple[str, ...]) -> dict:
+    """`--meta key=value` pairs as _parse_set reads them, with the keys tether reads checked:
+    gamma a number in (0, 1] (the discount training and evaluation take from it), env_id a name."""
+    from tether.algos.domains import DISCOUNT
+
+    meta = _parse_set(values, "--meta")
+    if "gamma" in meta:
+        try:
+            meta["gamma"] = DISCOUNT.parse(meta["gamma"])
+        except ValueError:
+            raise click.BadParameter(f"gamma must be {DISCOUNT}, got {meta['gamma']!r}",
+                                     param_hint="--meta") from None
+    if "env_id" in meta and not (isinstance(meta["env_id"], str) and meta["env_id"].strip()):
+        raise click.BadParameter(f"env_id must be an environment id, got {meta['env_id']!r}",
+                                 param_hint="--meta")
+    return meta
 
 
 def _value(raw: str):
@@ -251,7 +301,7 @@ def _value(raw: str):
               help="Dataset file, or a benchmark name (see `tether dataset list`).")
 @click.option("--steps", required=True, type=click.IntRange(1), help="Updates per seed.")
 @click.option("--seeds", default=1, show_default=True, type=click.IntRange(1), help="Independent seeds (vmapped).")
-@click.option("--seed", default=0, show_default=True, type=int, help="First seed.")
+@click.option("--seed", default=0, show_default=True, type=SEED, help="First seed.")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Run folder.")
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its latest checkpoint.")
 @click.option("--batch-size", default=256, show_default=True, type=click.IntRange(1))
@@ -284,6 +334,7 @@ def train(algo, dataset_path, steps, seeds, seed, out, resume, batch_size, chunk
 
     registry.get(algo)  # an unknown name fails before the dataset is read
     options = {**runconfig.algo_options(algo), **_parse_set(overrides)}
+    registry.check_options(algo, options)  # so do an unknown option and a value out of its domain
     ds = load(dataset_path)
     runconfig.check_dataset(ds)
     run = run_training(ds, algo, options, steps=steps, seeds=seeds, seed=seed,
@@ -309,13 +360,20 @@ def train(algo, dataset_path, steps, seeds, seed, out, resume, batch_size, chunk
                           highlight=False)
         elif not run.diagnostics["fired"]:
             console.print(f"no divergence alarm (value bound [{lo:.4g}, {hi:.4g}])", highlight=False)
+    else:
+        from tether.diagnostics import non_finite
+
+        for s, m in last.items():  # no alarm without the diagnostics, but NaN is said all the same
+            if bad := non_finite(m):
+                console.print(f"[bold red]{bad}[/], seed {s}, step {m['step']} (diagnostics off: no alarm)",
+                              highlight=False)
 
 
 @cli.command()
 @click.argument("run_dir", metavar="RUN", type=click.Path())
 @click.option("--env", "env_id", required=True, help="Gymnasium environment id, e.g. CartPole-v1.")
 @click.option("--episodes", default=10, show_default=True, type=click.IntRange(1))
-@click.option("--seed", default=0, show_default=True, type=int, help="First environment seed.")
+@click.option("--seed", default=0, show_default=True, type=SEED, help="First environment seed.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the results here.")
 def evaluate(run_dir, env_id, episodes, seed, json_path) -> None:
     """Roll every seed's policy out and print mean ± std return per seed; the results are saved
@@ -323,6 +381,7 @@ def evaluate(run_dir, env_id, episodes, seed, json_path) -> None:
     from tether.engine import Run
     from tether.rollouts import evaluate as run_eval
 
+    _output(json_path, "--json")
     result = run_eval(Run.load(run_dir), env_id, episodes=episodes, seed=seed)
     scores = result.normalized
     columns = ["seed", "return mean", "± std"] + ([] if scores is None else ["normalized score"])
@@ -356,6 +415,7 @@ def report(run_dirs, out, episodes, env_id) -> None:
     against the value bound, divergence alarms, returns, and whether each run beats BC."""
     from tether.report.runs import report as write_report
 
+    _output(out, "--out")
     written, runs, notes = write_report(list(run_dirs), out, evaluate_episodes=episodes, env_id=env_id)
     for note in notes:
         console.print(note, highlight=False)
@@ -367,7 +427,7 @@ def report(run_dirs, out, episodes, env_id) -> None:
 
 @cli.command("export")
 @click.argument("run_dir", metavar="RUN", type=click.Path())
-@click.option("--seed", type=int, default=None, help="Which of the run's seeds [default: its first].")
+@click.option("--seed", type=SEED, default=None, help="Which of the run's seeds [default: its first].")
 @click.option("--format", "fmt", required=True, type=click.Choice(["numpy", "onnx"]),
               help="numpy: one .npz of weights for tether/export_loader.py (NumPy only); "
                    "onnx: an ONNX graph, checked with onnxruntime.")
@@ -398,17 +458,17 @@ def _ope_options(f):
                      help="Behaviour probabilities: logged, else counts (tabular data), else fitted BC."),
         click.option("--bootstrap", default=200, show_default=True, type=click.IntRange(0),
                      help="Resamples of the episodes behind each percentile interval."),
-        click.option("--confidence", default=0.95, show_default=True, type=click.FloatRange(0.5, 0.999)),
+        click.option("--confidence", default=0.95, show_default=True, type=Finite(0.5, 0.999)),
         click.option("--fqe-steps", default=20_000, show_default=True, type=click.IntRange(1),
                      help="FQE updates (FQE is the model of dr and wdr)."),
         click.option("--fqe-bootstrap", default=0, show_default=True, type=click.IntRange(0),
                      help="FQE refits on resampled episodes, for FQE's own interval."),
-        click.option("--gamma", type=click.FloatRange(0.0, 1.0, min_open=True), default=None,
+        click.option("--gamma", type=Finite(0.0, 1.0, min_open=True), default=None,
                      help="Discount [default: the dataset's metadata gamma]."),
         click.option("--stochastic", is_flag=True,
                      help="Evaluate each run's action probabilities (continuous: its actor's own "
                           "Gaussian) instead of its greedy (deterministic) policy."),
-        click.option("--smoothing", default=0.1, show_default=True, type=click.FloatRange(0.0, 10.0),
+        click.option("--smoothing", default=0.1, show_default=True, type=Finite(0.0, 10.0),
                      help="Continuous runs: σ (unit actions, [-1, 1] per dimension) of the Gaussian "
                           "smoothing of act that the IS family, DR and WDR evaluate (FQE evaluates "
                           "act itself); 0: FQE only."),
@@ -416,7 +476,8 @@ def _ope_options(f):
                      help="Also predict, in a dynamics model fitted on the data, how far from the "
                           "logged states each policy leads the system; a flagged policy's fqe, dr, "
                           "wdr and model estimates carry the warning."),
-        click.option("--seed", default=0, show_default=True, type=int),
+        click.option("--seed", default=0, show_default=True, type=SEED,
+                     help="Seed of the bootstrap resamples and of the fitted models (behaviour, FQE)."),
         click.option("--env", "env_id", default=None,
                      help="Also roll the policies out in this environment: true values, rank "
                           "correlation, regret@k."),
@@ -462,6 +523,7 @@ def ope(run_dirs, method, dataset_path, json_path, **kw) -> None:
     from tether import load
     from tether.ope.commands import ope_tables, run_ope
 
+    _output(json_path, "--json")
     ev, sel = run_ope(run_dirs, load(dataset_path), methods=method, **_ope_settings(kw))
     if not _emit_json(json_path, {**ev.to_dict(), "selection": sel}):
         out = console if console.is_terminal else Console(width=160)
@@ -475,7 +537,7 @@ def ope(run_dirs, method, dataset_path, json_path, **kw) -> None:
               help="The estimator whose lower bound decides: is, pdis, wis, cwpdis, fqe, dr, wdr, model.")
 @click.option("--bound", default="bootstrap", show_default=True, type=click.Choice(["bootstrap", "hcope"]),
               help="hcope: the high-confidence IS bound (with --method is).")
-@click.option("--margin", default=0.0, show_default=True, type=float,
+@click.option("--margin", default=0.0, show_default=True, type=Finite(),
               help="How far above the behaviour's value the lower bound must be.")
 @_ope_options
 def recommend(run_dirs, method, bound, margin, dataset_path, json_path, **kw) -> None:
@@ -483,6 +545,7 @@ def recommend(run_dirs, method, bound, margin, dataset_path, json_path, **kw) ->
     from tether import load
     from tether.ope.commands import recommend_lines, run_recommend
 
+    _output(json_path, "--json")
     rec = run_recommend(run_dirs, load(dataset_path), method=method, bound=bound, margin=margin,
                         **_ope_settings(kw))
     if not _emit_json(json_path, rec.to_dict()):
@@ -511,6 +574,9 @@ def main(argv: list[str] | None = None) -> None:
     try:
         cli.main(args=argv, prog_name="tether", standalone_mode=False)
     except click.exceptions.Exit as e:
+        sys.exit(e.exit_code)
+    except click.exceptions.NoArgsIsHelpError as e:  # `tether`, `tether dataset`: the help, as click shows it
+        e.show()
         sys.exit(e.exit_code)
     except click.UsageError as e:
         hint = f" (see '{e.ctx.command_path} --help')" if e.ctx is not None else ""

@@ -17,6 +17,8 @@ algorithm's own `q_values` and `act` (nothing algorithm-specific):
   from the policy's action to the nearest action logged at those neighbours, per unit of action range.
 
 The alarm (documented in README, "Diagnostics"): a seed's alarm fires at the first check where
+(0) any of its metrics — a loss, a Q, a measurement — is NaN or infinite (`non_finite`), whatever
+the value bound says (a NaN compares false with it, so (a) would never see it), or
 (a) more than ALARM_BOUND_SHARE of its probe Q-values lie above the bound — the max in the backup
 copies overestimates forward, so they are the failure; values below the bound are reported, not
 alarmed — or (b) its OOD gap has grown for a sustained stretch: over the last GAP_WINDOW checks it
@@ -26,6 +28,7 @@ in all, and stands above GAP_RISE of the width.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import NamedTuple
@@ -191,12 +194,26 @@ def _checker(algorithm: Algorithm, cfg, spec: Spec):
 
 
 ALARM_RULE = (
-    f"fires at the first check where more than {100 * ALARM_BOUND_SHARE:g}% of the probe's Q-values lie "
+    "fires at the first check where a loss, Q or other metric is NaN or infinite, where more than"
+    f" {100 * ALARM_BOUND_SHARE:g}% of the probe's Q-values lie "
     f"above the value bound r_max/(1−γ) (plus {100 * BOUND_MARGIN:g}% of its width), or where the OOD gap "
     f"(max Q at unlogged actions − Q at the logged one) rose at {GAP_WINDOW - 2} or more of the last "
     f"{GAP_WINDOW - 1} steps between checks, by over {100 * GAP_RISE:g}% of the bound's width in all, and "
     f"exceeds {100 * GAP_RISE:g}% of that width"
 )
+# −inf by construction where a state has no other action than the logged one (Discrete(1))
+NO_OTHER_ACTION = ("q_ood", "probe_q_ood", "ood_gap")
+
+
+def non_finite(line: dict) -> str | None:
+    """'non-finite metrics: loss nan, q_data inf' for the metrics of a line that are NaN or
+    infinite, or None: a divergence whatever the value bound says."""
+    bad = [f"{k} {v}" for k, v in line.items()
+           if k not in ("step", "seed") and isinstance(v, (int, float)) and not isinstance(v, bool)
+           and not math.isfinite(v) and not (v == -math.inf and k in NO_OTHER_ACTION)]
+    if not bad:
+        return None
+    return f"non-finite metrics: {', '.join(bad[:4])}{f' and {len(bad) - 4} more' if len(bad) > 4 else ''}"
 
 
 @dataclass
@@ -211,13 +228,20 @@ class Alarm:
     def observe(self, line: dict) -> dict | None:
         """Take one metric line; returns the alarm if this line fired it (once per seed)."""
         seed = line["seed"]
-        if seed in self.fired or "q_above_bound" not in line:
+        if seed in self.fired:
             return None
+        reason = non_finite(line) or (self._off_bound(line) if "q_above_bound" in line else None)
+        if reason is None:
+            return None
+        self.fired[seed] = {"step": int(line["step"]), "reason": reason}
+        return self.fired[seed]
+
+    def _off_bound(self, line: dict) -> str | None:
         reason = None
         if line["q_above_bound"] > ALARM_BOUND_SHARE:
             reason = (f"{100 * line['q_above_bound']:.1f}% of probe Q-values above the value bound "
                       f"(largest {line['q_max']:.4g})")
-        gaps = self.gaps.setdefault(seed, [])
+        gaps = self.gaps.setdefault(line["seed"], [])
         gaps.append(line["ood_gap"])
         del gaps[:-GAP_WINDOW]
         if reason is None and len(gaps) == GAP_WINDOW:
@@ -226,10 +250,7 @@ class Alarm:
             if rises >= GAP_WINDOW - 2 and grown > GAP_RISE * self.scale and gaps[-1] > GAP_RISE * self.scale:
                 reason = (f"OOD gap grew from {gaps[0]:.4g} to {gaps[-1]:.4g} over the last "
                           f"{GAP_WINDOW} checks")
-        if reason is None:
-            return None
-        self.fired[seed] = {"step": int(line["step"]), "reason": reason}
-        return self.fired[seed]
+        return reason
 
 
 def summary(monitor_info: dict, alarm: Alarm, seeds: list[int], stopped: dict | None = None) -> dict:

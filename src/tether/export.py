@@ -12,7 +12,7 @@ import numpy as np
 
 from tether._version import __version__
 from tether.algos.core import PolicyGraph
-from tether.atomic import atomic_write
+from tether.atomic import atomic_write, check_writable
 from tether.errors import ConfigError
 from tether.extras import require
 
@@ -56,12 +56,7 @@ def check_destination(out: str | Path, format: str) -> Path:
     if format == "onnx":
         for module in ("onnx", "onnxruntime"):
             require(module, extra="onnx", feature=ONNX_FEATURE)
-    out = Path(out)
-    if out.is_dir():
-        raise ConfigError(f"--out {out} is a folder; give a file name")
-    if not out.parent.is_dir():
-        raise ConfigError(f"--out {out}: folder {out.parent} does not exist")
-    return out
+    return check_writable(out, "--out")
 
 
 def policy_graph(run, seed: int | None = None) -> tuple[int, PolicyGraph]:

@@ -105,14 +105,8 @@ class Chooser:
         return f"tether.algos.{self.__name__}"
 
     def __call__(self, **options) -> Choice:
-        errors = []
-        for kind in kinds(self.name):
-            try:
-                get(self.name, kind).make_config(options)
-                return Choice(self.name, tuple(sorted(options.items())))
-            except ConfigError as e:
-                errors.append(e)
-        raise errors[0]
+        check_options(self.name, options)
+        return Choice(self.name, tuple(sorted(options.items())))
 
     @property
     def __signature__(self) -> inspect.Signature:
@@ -129,6 +123,22 @@ CLASS_NAMES = {"awac": "AWAC", "bc": "BC", "bcq": "BCQ", "cql": "CQL", "dqn": "D
                "iql": "IQL", "rebrac": "ReBRAC", "sac": "SAC", "sacn": "SACN", "td3": "TD3",
                "td3bc": "TD3BC"}
 AWAC, BC, BCQ, CQL, DQN, EDAC, IQL, ReBRAC, SAC, SACN, TD3, TD3BC = (Chooser(n) for n in CLASS_NAMES)
+
+
+def check_options(name: str, options: dict) -> None:
+    """Refuse `options` unless some implementation of `name` takes them all, each in its domain:
+    what can be said before a dataset's action kind picks the implementation. The error is that
+    of a kind which has every option named (its domain error), else the first kind's."""
+    errors = []
+    for kind in kinds(name):
+        algorithm = get(name, kind)
+        try:
+            algorithm.make_config(options)
+            return
+        except ConfigError as e:
+            has_all = set(options) <= {f.name for f in dataclasses.fields(algorithm.config)}
+            errors.append((not has_all, len(errors), e))
+    raise min(errors, key=lambda t: t[:2])[2]
 
 
 def configure(algo, config, kind: str, origin: str = "the dataset") -> tuple[Algorithm, Any, set[str]]:
@@ -152,7 +162,7 @@ def configure(algo, config, kind: str, origin: str = "the dataset") -> tuple[Alg
                               f"{found[0].action_kind} actions, but {origin} has {kind} actions")
         default = found[0].config()
         chosen = {f.name for f in dataclasses.fields(algo) if getattr(algo, f.name) != getattr(default, f.name)}
-        return found[0], algo, chosen
+        return found[0], found[0].checked(algo), chosen
     if isinstance(algo, Choice):
         name, overrides = algo.name, algo.overrides
     elif isinstance(algo, str):
@@ -176,4 +186,5 @@ def _is_config(obj) -> bool:
 
 
 __all__ = ["AWAC", "BC", "BCQ", "CQL", "DQN", "EDAC", "IQL", "KINDS", "SAC", "SACN", "TD3", "TD3BC",
-           "Algorithm", "Batch", "Choice", "ReBRAC", "Spec", "configure", "get", "kinds", "names"]
+           "Algorithm", "Batch", "Choice", "ReBRAC", "Spec", "check_options", "configure", "get", "kinds",
+           "names"]

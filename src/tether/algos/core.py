@@ -108,7 +108,6 @@ def reward_scale(dataset) -> float:
 
 
 SQUASHES = ("clip", "tanh")
-OPTIONAL_TYPES = {"float": float, "int": int, "str": str}  # config fields `T | None = None`, by T
 POLICY_RULES = ("argmax", "constrained_argmax", "tanh_box")
 
 
@@ -263,35 +262,27 @@ class Algorithm:
         return self.action_dist(state, spec.normalize(obs), cfg, spec)
 
     def make_config(self, overrides: dict | None = None):
-        """The config with overrides applied; unknown keys are refused by name."""
+        """The config with overrides applied, each checked against its declared domain
+        (tether.algos.domains) first; unknown keys are refused by name."""
+        from tether.algos import domains
         from tether.errors import ConfigError
 
         overrides = dict(overrides or {})
-        names = {f.name: f for f in dataclasses.fields(self.config)}
+        names = [f.name for f in dataclasses.fields(self.config)]
         unknown = sorted(set(overrides) - set(names))
         if unknown:
             raise ConfigError(
                 f"{self.name} has no option {', '.join(unknown)}; its options are {', '.join(names)}"
             )
-        typed = {}
-        for key, value in overrides.items():
-            default = getattr(self.config(), key)
-            try:
-                if default is None:  # an optional number (`float | None`): None keeps the default rule
-                    typed[key] = None if value is None or str(value).lower() in ("none", "null") else (
-                        OPTIONAL_TYPES[str(names[key].type).split("|")[0].strip()](value))
-                elif isinstance(default, tuple):
-                    items = value if isinstance(value, (list, tuple)) else [value]
-                    cast = type(default[0]) if default else (lambda x: x)
-                    typed[key] = tuple(cast(x) for x in items)
-                elif isinstance(default, bool) and isinstance(value, str):
-                    typed[key] = {"true": True, "false": False}[value.lower()]
-                else:
-                    typed[key] = type(default)(value)
-            except (TypeError, ValueError, KeyError):
-                kind = str(names[key].type) if default is None else type(default).__name__
-                raise ConfigError(f"{self.name} option {key} must be {kind}, got {value!r}") from None
-        return self.config(**typed)
+        typed = {key: domains.parse(self.name, key, value) for key, value in overrides.items()}
+        cfg = self.config(**typed)
+        domains.check_rules(self.name, cfg)
+        return cfg
+
+    def checked(self, cfg):
+        """A config built directly (`IQLConfig(expectile=0.8)`), every field checked as make_config
+        checks an override."""
+        return self.make_config({f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)})
 
 
 def masked_max(q: jax.Array, mask: jax.Array) -> jax.Array:
