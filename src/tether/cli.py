@@ -554,6 +554,48 @@ def recommend(run_dirs, method, bound, margin, dataset_path, json_path, **kw) ->
             out.print(item)
 
 
+@cli.command("fit")
+@click.argument("data", metavar="DATA")
+@click.option("--mapping", type=click.Path(dir_okay=False),
+              help="DATA is an event-log table (CSV or Parquet): the TOML file naming its columns, as "
+                   "for `dataset import-table`.")
+@click.option("--budget", type=click.Choice(["quick", "standard", "thorough"]), default="standard",
+              show_default=True, help="Updates, seeds and knob grid per candidate, and the OPE's effort.")
+@click.option("--out", type=click.Path(file_okay=False), help="The folder to write (default: fit-NAME).")
+@click.option("--resume", is_flag=True, help="Continue a fit in --out: finished candidates are reused.")
+@click.option("--seed", type=SEED, default=0, show_default=True,
+              help="Seeds the episode split and the candidates' training.")
+@click.option("--method", default="wdr", show_default=True,
+              type=click.Choice(["is", "pdis", "wis", "cwpdis", "fqe", "dr", "wdr"]),
+              help="The estimator whose lower bound decides.")
+def fit_command(data, mapping, budget, out, resume, seed, method) -> None:
+    """From a log to a decision: deploy an offline-RL policy, use BC, or keep the behaviour.
+
+    DATA is a dataset file or name, or an event-log table with --mapping. The episodes are split
+    (train 60 %, select 20 %, test 20 %), BC and the offline-RL candidates are trained on the
+    first part, chosen among on the second and decided on the third. OUT gets decision.json,
+    report.html, the candidates' run folders and the chosen policy (policy.npz, policy.onnx)."""
+    from tether.pipeline import fit
+
+    if mapping is not None:
+        from tether.data.formats.table import import_table as from_table
+
+        data = from_table(data, mapping)
+    result = fit(data, budget=budget, out=out, resume=resume, seed=seed, method=method,
+                 progress=_interactive())
+    c = result.chosen
+    print({"deploy": "decision: deploy", "bc": "decision: use BC", "behavior": "decision: keep the behaviour policy"}
+          [result.decision] + (f" ({c['policy']})" if c else ""))
+    b = result.behavior
+    if c is not None:
+        print(f"estimate: {c['value']:.4g} [{c['lower']:.4g}, {c['upper']:.4g}] ({method}, held-out test "
+              f"episodes; the behaviour's {b['value']:.4g})")
+    else:
+        print(f"estimate: the behaviour's observed {b['value']:.4g} [{b['lower']:.4g}, {b['upper']:.4g}] "
+              "(held-out test episodes)")
+    print(f"report: {result.report}")
+
+
 def _print_table(title: str, columns: list[str], rows: list[list]) -> None:
     from rich.table import Table
 

@@ -170,9 +170,10 @@ def _row(policy_result, method: str, gate_row: dict | None) -> dict:
     fqe = policy_result.estimates.get("fqe")
     if fqe is not None and method != "fqe":
         out["fqe"] = fqe.value
-    if gate_row is not None:
+    if gate_row is not None:  # usable: the gate's checks of the data's support passed
         out["usable"] = "cannot support" not in gate_row["why"] and e.lower is not None
-        out["why"] = gate_row["why"]
+        if not out["usable"]:
+            out["why"] = gate_row["why"]
     return out
 
 
