@@ -323,6 +323,13 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
         behavior_ev = behavior_value(test, dataset_gamma(test, None), bootstrap=spend.bootstrap, seed=seed)
     behavior = {"value": behavior_ev.value, "lower": behavior_ev.lower, "upper": behavior_ev.upper,
                 "episodes": split["test"]}
+    truth = _truth(ds)
+    if truth is not None:  # simulator data: the true value beside every estimate, marked as such
+        for r in rows + list(test_rows.values()):
+            _, _, _, run, s = next(src for src, n in zip(sources, names, strict=True) if n == r["policy"])
+            r["true_value"] = truth(run)[run.seed_index(s)]
+        behavior["true_value"] = truth(None)
+
     decision, reason = decision_of(test_rows.get("rl"), test_rows.get("bc"), behavior, DEFAULT_CONFIDENCE)
     chosen = {"deploy": test_rows.get("rl"), "bc": test_rows.get("bc"), "behavior": None}[decision]
     policy = None
@@ -330,13 +337,6 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
         run = next(r for n, _, _, r, _ in survivors if n == chosen["candidate"])
         policy = run.policy(chosen["seed"])
         chosen = {**chosen, "run": str(Path("candidates") / chosen["candidate"])}
-
-    truth = _truth(ds)
-    if truth is not None:  # simulator data: the true value beside every estimate, marked as such
-        for r in rows + list(test_rows.values()):
-            _, _, _, run, s = next(src for src, n in zip(sources, names, strict=True) if n == r["policy"])
-            r["true_value"] = truth(run)[run.seed_index(s)]
-        behavior["true_value"] = truth(None)
 
     result = Fit(decision, reason, policy, chosen, behavior, test_rows.get("bc"), rows + out_rows,
                  folder, split=split, warnings=warnings)
