@@ -117,3 +117,34 @@ def test_wrong_input_from_python_is_the_clis_error(data):
     with pytest.raises(tether.DatasetError):
         tether.load("no-such-file.parquet")
     assert data.action_space == Discrete(2)
+
+
+@pytest.mark.parametrize(("call", "says"), [
+    (lambda d, r: tether.train(d, "bc", **{**FAST, "seed": -1}), "seed must be an integer in [0, 4294967295], got -1"),
+    (lambda d, r: tether.train(d, "bc", **{**FAST, "seeds": 0}), "seeds must be an integer >= 1, got 0"),
+    (lambda d, r: tether.train(d, "bc", **{**FAST, "checkpoint_every": "x"}), "checkpoint_every must be"),
+    (lambda d, r: tether.evaluate(r[0], "CartPole-v1", seed=-1), "seed must be an integer in [0, 4294967295]"),
+    (lambda d, r: tether.evaluate(r[0], "CartPole-v1", episodes=0), "episodes must be an integer >= 1"),
+    (lambda d, r: tether.evaluate(r[0], "CartPole-v1", max_steps=2.5), "max_steps must be"),
+    (lambda d, r: tether.recommend(r, d, margin=float("nan")), "margin must be a finite number"),
+    (lambda d, r: tether.recommend(r, d, bootstrap=-1), "bootstrap must be an integer >= 0, got -1"),
+    (lambda d, r: tether.recommend(r, d, confidence=1.0), "confidence must be a number in [0.5, 0.999]"),
+    (lambda d, r: tether.recommend(r, d, fqe_steps=0), "fqe_steps must be an integer >= 1"),
+    (lambda d, r: tether.recommend(r, d, gamma=1.5), "gamma must be a number in (0, 1]"),
+    (lambda d, r: tether.recommend(r, d, episodes=0, env_id="CartPole-v1"), "episodes must be"),
+    (lambda d, r: tether.recommend(r, d, smoothing=-0.1), "smoothing must be a number in [0, 10]"),
+    (lambda d, r: tether.ope.evaluate(r, d, "is", seed=-3), "seed must be an integer in [0, 4294967295]"),
+])
+def test_the_functions_check_the_domains_the_command_does(call, says, data, runs):
+    """The same domains as the CLI's click ranges (tether.domains.ARGUMENTS), as one ConfigError."""
+    with pytest.raises(ConfigError) as e:
+        call(data, runs)
+    assert says in str(e.value) and "\n" not in str(e.value)
+
+
+def test_evaluate_takes_the_environment_the_dataset_names(data, runs):
+    returns = tether.evaluate(runs[0].path, episodes=1)  # a run folder, and no env_id
+    assert returns.env_id == "CartPole-v1" and returns.returns.shape == (2, 1)
+    unnamed = tether.train(data.with_metadata(env_id=None), BC(**SMALL), **FAST)
+    with pytest.raises(ConfigError, match="names no environment .*--env"):
+        tether.evaluate(unnamed)

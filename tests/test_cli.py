@@ -54,6 +54,9 @@ def test_train_then_evaluate(cartpole_file, tmp_path):
     for row in saved["seeds"]:  # CartPole's reference returns: random 23.8, expert 500
         assert row["normalized"] == pytest.approx(100 * (row["mean"] - 23.8) / (500 - 23.8))
     assert (run / "evaluation.json").read_text() == (tmp_path / "ev.json").read_text()  # for the report
+    named = tether("evaluate", run, "--episodes", 1)  # the dataset's metadata names the environment
+    assert named.returncode == 0, named.stderr
+    assert "environment CartPole-v1: the one the run's dataset names" in named.stdout
 
 
 def test_bad_input_is_one_line_and_exit_2(cartpole_file, tmp_path):

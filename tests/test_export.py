@@ -232,7 +232,7 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(runs, tmp_path, capsys)
     run_dir = str(runs["bcq"].path)
     line = one_line_error(capsys, ["export", run_dir, "--seed", "7", "--format", "numpy", "--out", str(out)])
     assert "no seed 7" in line and "its seeds are 0, 1" in line
-    line = one_line_error(capsys, ["export", str(tmp_path), "--format", "onnx", "--out", str(out)])
+    line = one_line_error(capsys, ["export", str(tmp_path), "--format", "onnx", "--out", str(out.with_suffix(".onnx"))])
     assert "is not a run folder" in line
     line = one_line_error(capsys, ["export", run_dir, "--format", "tflite", "--out", str(out)])
     assert "--format" in line

@@ -20,8 +20,10 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 # Lowest first. A module may import from its own layer and the layers below it, never above.
 # "pkg.*" is a package and everything in it; a plain name is that module alone.
 LAYERS: list[tuple[str, tuple[str, ...], str]] = [
-    ("base", ("tether._version", "tether.errors", "tether.atomic", "tether.extras"),
-     "leaves that every module may use: the version, the errors, atomic writes, the extras gate"),
+    ("base", ("tether._version", "tether.errors", "tether.atomic", "tether.extras", "tether.progress",
+              "tether.domains"),
+     "leaves that every module may use: the version, the errors, atomic writes, the extras gate, "
+     "progress lines, the domains of options and arguments"),
     ("data", ("tether.data.*",),
      "files and names → a validated Dataset; knows nothing of learning, environments or suites"),
     ("algos", ("tether.algos.*",),

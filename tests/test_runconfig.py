@@ -132,7 +132,7 @@ def test_bad_run_record_and_changed_dataset(data_file, tmp_path, capsys):
     for damage, fragment in (({"spec": None}, "not a tether run config (no 'spec')"),
                              ({"algo_config": {"hidden": "wide"}}, "bc option hidden must be"),
                              ({"algo": "nope"}, "unknown algorithm 'nope'"),
-                             ({"settings": {"steps": 0}}, "steps must be at least 1")):
+                             ({"settings": {"steps": 0}}, "steps must be an integer >= 1, got 0")):
         broken = {k: v for k, v in {**record, "settings": {"steps": 5}, **damage}.items() if v is not None}
         path.write_text(json.dumps(broken))
         line = one_line_error(capsys, ["train", "--config", path, "--out", tmp_path / "r"])

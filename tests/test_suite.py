@@ -264,17 +264,22 @@ def test_another_platforms_generation_is_kept_and_trusted_by_its_own_digest(data
     assert calls == [name, name]
 
 
-def test_files_still_load_by_path_and_unknown_names_list_the_known(tmp_path):
+def test_files_still_load_by_path_and_unknown_names_show_close_ones(tmp_path):
     path = tmp_path / "small.npz"
     suite.generate("acrobot-expert-v0", steps=200).save(path)
     assert tether.load(path).num_steps >= 200 and tether.load(str(path)).discrete
     with pytest.raises(DatasetError) as err:
-        tether.load("cartpole-nope-v0")
+        tether.load("cartpole-expret-v0")
     msg = str(err.value)
-    assert msg.startswith("no such file or dataset name 'cartpole-nope-v0'; known dataset names: ")
-    assert all(n in msg for n in NAMES)
-    with pytest.raises(DatasetError, match="no such file or dataset name .*missing.parquet"):
+    assert msg.startswith("no such file or dataset name 'cartpole-expret-v0'; did you mean cartpole-expert-v0")
+    assert "acrobot-random-v0" not in msg and "`tether dataset list`" in msg  # close names only
+    with pytest.raises(DatasetError) as err:
+        tether.load("zzzz")
+    assert "did you mean" not in str(err.value) and "`tether dataset list`" in str(err.value)
+    with pytest.raises(DatasetError, match="no such file: .*missing.parquet$"):
         tether.load(tmp_path / "missing.parquet")
+    with pytest.raises(DatasetError, match=f"{tmp_path} is a folder, not a dataset file"):
+        tether.load(tmp_path)
 
 
 def test_an_unwritable_cache_says_what_to_set(tmp_path, monkeypatch):
@@ -316,9 +321,9 @@ def test_dataset_info_and_validate_take_names(data_dir):
     table = tether_cli("dataset", "info", "cartpole-narrow-v0")
     assert table.returncode == 0 and "cartpole-narrow-v0" in table.stdout
     assert tether_cli("dataset", "validate", "cartpole-narrow-v0").returncode == 0
-    bad = tether_cli("dataset", "validate", "cartpole-nope-v0")
+    bad = tether_cli("dataset", "validate", "cartpole-narow-v0")
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
-    assert "known dataset names: cartpole-random-v0" in bad.stderr
+    assert "did you mean cartpole-narrow-v0" in bad.stderr and "acrobot" not in bad.stderr
 
 
 def test_a_discrete_space_for_every_set():

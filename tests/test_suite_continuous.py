@@ -99,14 +99,14 @@ def test_numpy_actor_is_the_sac_actor():
     """The committed arrays run with NumPy give the JAX actor's mode exactly (to float32)."""
     import jax.numpy as jnp
 
-    from tether.algos.nets import TanhGaussianPolicy
+    from tether.algos.nets import TanhGaussianActor
 
     named, _ = load_layers(CONTROL["pendulum"].policies_file)
     layers = named["expert"]
     params = {"params": {"MLP_0": {f"Dense_{i}": {"kernel": jnp.asarray(w), "bias": jnp.asarray(b)}
                                    for i, (w, b) in enumerate(layers)}}}
     obs = np.random.default_rng(0).normal(size=(64, 3)).astype(np.float32)
-    mean, log_std = TanhGaussianPolicy((256, 256), 1).apply(params, obs)
+    mean, log_std = TanhGaussianActor((256, 256), 1).apply(params, obs)
     np_mean, np_log_std = ActorPolicy(layers, [-2.0], [2.0]).mean_log_std(obs)
     np.testing.assert_allclose(np_mean, mean, atol=1e-5)
     np.testing.assert_allclose(np_log_std, log_std, atol=1e-5)

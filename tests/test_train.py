@@ -170,7 +170,7 @@ def test_refusals(data, tmp_path):
         train(data, "cql2", steps=1)
     with pytest.raises(ConfigError, match="dqn has no option lr"):
         train(data, "dqn", {"lr": 1.0}, steps=1)
-    with pytest.raises(ConfigError, match="steps must be at least 1"):
+    with pytest.raises(ConfigError, match="steps must be an integer >= 1, got 0"):
         train(data, "dqn", steps=0)
     cont = Dataset.from_transitions(np.zeros((3, 2)), np.zeros((3, 1)), np.zeros(3), np.zeros((3, 2)),
                                     [0, 0, 1], [0, 0, 0], Box((-1.0,), (1.0,)), origin="cont.npz")

@@ -31,8 +31,20 @@ class Finite(click.FloatRange):
         return "finite" if self.min is None and self.max is None else super()._describe_range()
 
 
-# numpy and gymnasium refuse negative seeds, JAX's keys take up to 63 bits: 32 leave room for --seeds
-SEED = click.IntRange(0, 2**32 - 1)
+def _range(name: str) -> click.ParamType:
+    """The click type of a numeric option, from the domain of the library argument it becomes
+    (tether.domains.ARGUMENTS): the command and the Python functions hold one rule."""
+    from tether.domains import ARGUMENTS, Int, Maybe
+
+    d = ARGUMENTS[name]
+    d = d.inner if isinstance(d, Maybe) else d
+    if isinstance(d, Int):
+        return click.IntRange(d.low, d.high)
+    return Finite(d.low if math.isfinite(d.low) else None, d.high if math.isfinite(d.high) else None,
+                  min_open=d.low_open, max_open=d.high_open)
+
+
+SEED = _range("seed")
 
 
 def _output(path: str | None, name: str) -> None:
@@ -69,8 +81,7 @@ def lesson(out: str, quick: bool, full: bool, seeds: int | None, episodes: int, 
 
     if quick and full:
         raise click.UsageError("--quick and --full exclude each other")
-    result = lesson_mod.run(out, quick=quick, full=full, seeds=seeds, episodes=episodes, seed=seed,
-                            progress=_interactive())
+    result = lesson_mod.run(out, quick=quick, full=full, seeds=seeds, episodes=episodes, seed=seed)
     for item in lesson_mod.render(result):
         console.print(item)
     console.print(f"wrote {Path(out) / 'lesson.json'}, {Path(out) / 'lesson.md'} and the figures beside them")
@@ -266,6 +277,8 @@ def _parse_set(values: tuple[str, ...], option: str = "--set") -> dict:
         if "=" not in item:
             raise click.BadParameter(f"expected KEY=VALUE, got {item!r}", param_hint=option)
         key, raw = item.split("=", 1)
+        if not key.strip():
+            raise click.BadParameter(f"expected KEY=VALUE, got {item!r} (no key)", param_hint=option)
         parsed[key.strip()] = _value(raw) if "," not in raw else [_value(v) for v in raw.split(",")]
     return parsed
 
@@ -299,15 +312,15 @@ def _value(raw: str):
 @click.option("--algo", required=True, help="Algorithm name (see `tether algos`).")
 @click.option("--dataset", "dataset_path", required=True, type=click.Path(),
               help="Dataset file, or a benchmark name (see `tether dataset list`).")
-@click.option("--steps", required=True, type=click.IntRange(1), help="Updates per seed.")
-@click.option("--seeds", default=1, show_default=True, type=click.IntRange(1), help="Independent seeds (vmapped).")
+@click.option("--steps", required=True, type=_range("steps"), help="Updates per seed.")
+@click.option("--seeds", default=1, show_default=True, type=_range("seeds"), help="Independent seeds (vmapped).")
 @click.option("--seed", default=0, show_default=True, type=SEED, help="First seed.")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Run folder.")
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its latest checkpoint.")
-@click.option("--batch-size", default=256, show_default=True, type=click.IntRange(1))
-@click.option("--chunk-size", default=1000, show_default=True, type=click.IntRange(1),
+@click.option("--batch-size", default=256, show_default=True, type=_range("batch_size"))
+@click.option("--chunk-size", default=1000, show_default=True, type=_range("chunk_size"),
               help="Updates per compiled scan; metrics are logged per chunk.")
-@click.option("--checkpoint-every", default=10_000, show_default=True, type=click.IntRange(1),
+@click.option("--checkpoint-every", default=10_000, show_default=True, type=_range("checkpoint_every"),
               help="Steps between checkpoints (rounded up to whole chunks).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Algorithm option, e.g. --set learning_rate=1e-3 --set hidden=128,128.")
@@ -340,7 +353,7 @@ def train(algo, dataset_path, steps, seeds, seed, out, resume, batch_size, chunk
     run = run_training(ds, algo, options, steps=steps, seeds=seeds, seed=seed,
                        batch_size=batch_size, chunk_size=chunk_size,
                        checkpoint_every=checkpoint_every, out=out, resume=resume,
-                       progress=_interactive(), dataset_path=str(Path(dataset_path).resolve())
+                       dataset_path=str(Path(dataset_path).resolve())
                        if Path(dataset_path).is_file() else dataset_path,
                        diagnostics=not no_diagnostics, stop_on_divergence=stop_on_divergence)
     last = {m["seed"]: m for m in run.metrics}
@@ -371,18 +384,25 @@ def train(algo, dataset_path, steps, seeds, seed, out, resume, batch_size, chunk
 
 @cli.command()
 @click.argument("run_dir", metavar="RUN", type=click.Path())
-@click.option("--env", "env_id", required=True, help="Gymnasium environment id, e.g. CartPole-v1.")
-@click.option("--episodes", default=10, show_default=True, type=click.IntRange(1))
+@click.option("--env", "env_id", default=None,
+              help="Gymnasium environment id, e.g. CartPole-v1 [default: the one the run's dataset names].")
+@click.option("--episodes", default=10, show_default=True, type=_range("episodes"))
 @click.option("--seed", default=0, show_default=True, type=SEED, help="First environment seed.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the results here.")
 def evaluate(run_dir, env_id, episodes, seed, json_path) -> None:
     """Roll every seed's policy out and print mean ± std return per seed; the results are saved
     as RUN/evaluation.json, where `tether report` finds them."""
     from tether.engine import Run
+    from tether.rollouts import env_of
     from tether.rollouts import evaluate as run_eval
 
     _output(json_path, "--json")
-    result = run_eval(Run.load(run_dir), env_id, episodes=episodes, seed=seed)
+    run = Run.load(run_dir)
+    if env_id is None:
+        env_id = env_of(run)
+        console.print(f"environment {env_id}: the one the run's dataset names (--env to choose another)",
+                      highlight=False)
+    result = run_eval(run, env_id, episodes=episodes, seed=seed)
     scores = result.normalized
     columns = ["seed", "return mean", "± std"] + ([] if scores is None else ["normalized score"])
     rows = [[s, f"{m:.2f}", f"{d:.2f}"] for s, m, d in zip(result.seeds, result.mean, result.std, strict=True)]
@@ -456,19 +476,19 @@ def _ope_options(f):
         click.option("--behavior", default="auto", show_default=True,
                      type=click.Choice(["auto", "logged", "counts", "bc"]),
                      help="Behaviour probabilities: logged, else counts (tabular data), else fitted BC."),
-        click.option("--bootstrap", default=200, show_default=True, type=click.IntRange(0),
+        click.option("--bootstrap", default=200, show_default=True, type=_range("bootstrap"),
                      help="Resamples of the episodes behind each percentile interval."),
-        click.option("--confidence", default=0.95, show_default=True, type=Finite(0.5, 0.999)),
-        click.option("--fqe-steps", default=20_000, show_default=True, type=click.IntRange(1),
+        click.option("--confidence", default=0.95, show_default=True, type=_range("confidence")),
+        click.option("--fqe-steps", default=20_000, show_default=True, type=_range("fqe_steps"),
                      help="FQE updates (FQE is the model of dr and wdr)."),
-        click.option("--fqe-bootstrap", default=0, show_default=True, type=click.IntRange(0),
+        click.option("--fqe-bootstrap", default=0, show_default=True, type=_range("fqe_bootstrap"),
                      help="FQE refits on resampled episodes, for FQE's own interval."),
-        click.option("--gamma", type=Finite(0.0, 1.0, min_open=True), default=None,
+        click.option("--gamma", type=_range("gamma"), default=None,
                      help="Discount [default: the dataset's metadata gamma]."),
         click.option("--stochastic", is_flag=True,
                      help="Evaluate each run's action probabilities (continuous: its actor's own "
                           "Gaussian) instead of its greedy (deterministic) policy."),
-        click.option("--smoothing", default=0.1, show_default=True, type=Finite(0.0, 10.0),
+        click.option("--smoothing", default=0.1, show_default=True, type=_range("smoothing"),
                      help="Continuous runs: σ (unit actions, [-1, 1] per dimension) of the Gaussian "
                           "smoothing of act that the IS family, DR and WDR evaluate (FQE evaluates "
                           "act itself); 0: FQE only."),
@@ -481,7 +501,7 @@ def _ope_options(f):
         click.option("--env", "env_id", default=None,
                      help="Also roll the policies out in this environment: true values, rank "
                           "correlation, regret@k."),
-        click.option("--episodes", default=20, show_default=True, type=click.IntRange(1),
+        click.option("--episodes", default=20, show_default=True, type=_range("episodes"),
                      help="Rollouts per policy with --env."),
         click.option("--json", "json_path", type=click.Path(dir_okay=False),
                      help="Also write the results as JSON here; '-' prints only JSON."),
@@ -537,7 +557,7 @@ def ope(run_dirs, method, dataset_path, json_path, **kw) -> None:
               help="The estimator whose lower bound decides: is, pdis, wis, cwpdis, fqe, dr, wdr, model.")
 @click.option("--bound", default="bootstrap", show_default=True, type=click.Choice(["bootstrap", "hcope"]),
               help="hcope: the high-confidence IS bound (with --method is).")
-@click.option("--margin", default=0.0, show_default=True, type=Finite(),
+@click.option("--margin", default=0.0, show_default=True, type=_range("margin"),
               help="How far above the behaviour's value the lower bound must be.")
 @_ope_options
 def recommend(run_dirs, method, bound, margin, dataset_path, json_path, **kw) -> None:
@@ -581,8 +601,7 @@ def fit_command(data, mapping, budget, out, resume, seed, method) -> None:
         from tether.data.formats.table import import_table as from_table
 
         data = from_table(data, mapping)
-    result = fit(data, budget=budget, out=out, resume=resume, seed=seed, method=method,
-                 progress=_interactive())
+    result = fit(data, budget=budget, out=out, resume=resume, seed=seed, method=method)
     c = result.chosen
     print({"deploy": "decision: deploy", "bc": "decision: use BC", "behavior": "decision: keep the behaviour policy"}
           [result.decision] + (f" ({c['policy']})" if c else ""))
@@ -607,10 +626,6 @@ def _print_table(title: str, columns: list[str], rows: list[list]) -> None:
     console.print(t)
 
 
-def _interactive() -> bool:
-    return sys.stderr.isatty()
-
-
 def main(argv: list[str] | None = None) -> None:
     """Entry point: every error a person can fix is one line on stderr and exit code 2."""
     try:
@@ -625,7 +640,8 @@ def main(argv: list[str] | None = None) -> None:
         _fail(f"{e.format_message()}{hint}")
     except click.ClickException as e:
         _fail(e.format_message())
-    except (TetherError, FileNotFoundError, IsADirectoryError, PermissionError) as e:
+    except (TetherError, FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError,
+            PermissionError) as e:  # the OS's errors about a path a person gave
         _fail(str(e))
     except (KeyboardInterrupt, click.exceptions.Abort):
         err.print("tether: interrupted")

@@ -53,6 +53,11 @@ def check_destination(out: str | Path, format: str) -> Path:
     can be said before a run is loaded."""
     if format not in FORMATS:
         raise ConfigError(f"unknown export format {format!r}; known: {', '.join(FORMATS)}")
+    named = {".npz": "numpy", ".onnx": "onnx"}.get(Path(out).suffix.lower())
+    if named is not None and named != format:
+        raise ConfigError(f"{out} is named as a {named} file but the format is {format}; name it "
+                          f"{Path(out).with_suffix('.npz' if format == 'numpy' else '.onnx').name} or "
+                          f"choose --format {named}")
     if format == "onnx":
         for module in ("onnx", "onnxruntime"):
             require(module, extra="onnx", feature=ONNX_FEATURE)

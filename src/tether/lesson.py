@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from tether.atomic import atomic_write
+from tether.data.audit import dataset_gamma
 from tether.engine import train
 from tether.envs import tabular
 from tether.envs import two_state as ts
@@ -240,7 +241,7 @@ def cartpole(folder: Path, mode: Mode, *, seeds: int | None, seed: int, progress
 
     n_seeds = seeds or mode.seeds
     data = load_any(CARTPOLE_DATASET)
-    gamma = float(data.metadata.get("gamma", 0.99))
+    gamma = dataset_gamma(data)
     bound = float(data.rewards.max()) / (1.0 - gamma)
     eval_seed = 1_000_000  # evaluation episodes start from states the dataset's episodes did not
 

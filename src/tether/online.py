@@ -28,9 +28,9 @@ from tether.engine import (
     init_states,
     metric_lines,
     per_seed,
-    progress_bar,
 )
 from tether.errors import ConfigError
+from tether.progress import Progress
 from tether.rollouts import make_vector_env
 
 
@@ -148,7 +148,7 @@ def train_online(
     episode_return = np.zeros(seeds)
     size, done, metrics, run_state = 0, 0, [], (state, key)
     try:
-        with progress_bar(progress, f"{algorithm.name} online", settings, 0) as advance:
+        with Progress(f"online {algorithm.name} ×{settings.seeds} seeds", settings.steps, enabled=progress) as advance:
             while done < settings.steps:
                 rows = {k: [] for k in Replay._fields}
                 valid, cut, finished = [], [], [[] for _ in range(seeds)]

@@ -34,14 +34,11 @@ def algo_options(algo: str) -> dict:
     if loaded is None or not loaded["set"]:
         return {}
     path, options = loaded["path"], loaded["set"]
-    errors = []
-    for kind in algos.kinds(algo):  # the dataset's kind is not known yet: any kind's options do
-        try:
-            algos.get(algo, kind).make_config(options)
-            return dict(options)
-        except ConfigError as e:
-            errors.append(e)
-    raise ConfigError(f"{path}: key {SET_KEY}: {errors[0]}") from None
+    try:  # the dataset's kind is not known yet: any kind's options do
+        algos.check_options(algo, options)
+    except ConfigError as e:
+        raise ConfigError(f"{path}: key {SET_KEY}: {e}") from None
+    return dict(options)
 
 
 def check_dataset(ds) -> None:
@@ -64,9 +61,11 @@ def read(path: str | Path) -> tuple[dict, str | None]:
     """(options by key, dataset digest or None) from a TOML file or a run's config.json."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_bytes().decode()
     except OSError as e:
         raise ConfigError(f"cannot read config {path} ({e.strerror or e})") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path} is not UTF-8 text (byte {e.object[e.start]:#04x} at offset {e.start})") from None
     if path.suffix == ".json":
         try:
             data = json.loads(text)

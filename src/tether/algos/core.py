@@ -69,12 +69,25 @@ class Spec:
     @classmethod
     def from_dict(cls, d: dict) -> Spec:
         from tether.data.spaces import space_from_dict
+        from tether.domains import COUNT, POSITIVE, Real
 
-        mean, std = d.get("obs_mean"), d.get("obs_std")
-        return cls(int(d["obs_dim"]), space_from_dict(d["action_space"]),
-                   None if mean is None else tuple(float(x) for x in mean),
-                   None if std is None else tuple(float(x) for x in std),
-                   float(d.get("reward_scale", 1.0)))
+        def check(domain, key, value):  # ValueError naming the key: RunConfig.from_dict names the file
+            try:
+                return domain.parse(value)
+            except (TypeError, ValueError, OverflowError):
+                raise ValueError(f"{key} must be {domain.text}, got {value!r}") from None
+
+        obs_dim = check(COUNT, "obs_dim", d["obs_dim"])
+        stats = []
+        for key in ("obs_mean", "obs_std"):
+            values = d.get(key)
+            if values is not None:
+                if not isinstance(values, list) or len(values) != obs_dim:
+                    raise ValueError(f"{key} must be a list of obs_dim = {obs_dim} numbers, got {values!r}")
+                values = tuple(check(POSITIVE if key == "obs_std" else Real(), key, x) for x in values)
+            stats.append(values)
+        return cls(obs_dim, space_from_dict(d["action_space"]), *stats,
+                   check(POSITIVE, "reward_scale", d.get("reward_scale", 1.0)))
 
     def normalize(self, obs: jax.Array) -> jax.Array:
         """(obs − mean) / std with the dataset's statistics, or obs unchanged without them."""

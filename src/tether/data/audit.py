@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tether.data.dataset import Dataset
+from tether.data.dataset import Dataset, metadata_gamma
 from tether.data.summary import describe
 
 NEIGHBOURS = 50  # k of the k-nearest-neighbour coverage: enough to estimate a share of 2%
@@ -204,9 +204,10 @@ def _entropy(p: np.ndarray) -> float:
 
 
 def dataset_gamma(ds: Dataset, default: float = 0.99) -> float:
-    """The discount the dataset's metadata declares, else the default."""
-    g = ds.metadata.get("gamma")
-    return float(g) if isinstance(g, (int, float)) and 0.0 < g <= 1.0 else default
+    """The discount the dataset's metadata declares, else the default where it declares none (a
+    bad one is a DatasetError: tether.data.dataset.metadata_gamma)."""
+    g = metadata_gamma(ds.metadata, ds.origin)
+    return default if g is None else g
 
 
 def value_range(r_min: float, r_max: float, gamma: float, horizon: int | None = None) -> tuple[float, float]:

@@ -8,6 +8,7 @@ apart (``final_observations``), so observations live once in memory.
 from __future__ import annotations
 
 import hashlib
+import numbers
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -18,6 +19,7 @@ import numpy as np
 from tether.data import formats
 from tether.data.formats.checks import flags
 from tether.data.spaces import ActionSpace, Box, Discrete
+from tether.domains import DISCOUNT
 from tether.errors import DatasetError
 
 
@@ -359,7 +361,22 @@ class Dataset:
                 f"episode {e} ends at row {int(ends[e])} with neither terminal nor timeout set, "
                 f"and it is not the last episode of the log"
             )
+        if not isinstance(self.metadata, dict):
+            fail(f"metadata must be a table of keys and values, got {type(self.metadata).__name__}")
+        metadata_gamma(self.metadata, where)  # the one field of it that training and OPE read
         return self
+
+
+def metadata_gamma(metadata: dict, origin: str) -> float | None:
+    """The discount a dataset's metadata declares (its `gamma`), None where it declares none. Every
+    reader of it goes through here: anything but a number in (0, 1] is a DatasetError naming the
+    file and the field, never a silent default."""
+    g = metadata.get("gamma")
+    if g is None:
+        return None
+    if isinstance(g, bool) or not isinstance(g, numbers.Real) or not DISCOUNT.contains(float(g)):
+        raise DatasetError(f"metadata gamma of {origin} must be {DISCOUNT.text}, got {g!r}")
+    return float(g)
 
 
 def load_file(path: str | os.PathLike) -> Dataset:

@@ -40,10 +40,18 @@ ActionSpace = Discrete | Box
 
 
 def space_from_dict(d: dict) -> ActionSpace:
+    """The space a header or run record stores; ValueError for one that cannot be a space."""
     if d.get("kind") == "discrete":
-        return Discrete(int(d["n"]))
+        n = d["n"]
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ValueError(f"a discrete action space needs n, a whole number >= 1, got {n!r}")
+        return Discrete(n)
     if d.get("kind") == "continuous":
-        return Box(tuple(float(x) for x in d["low"]), tuple(float(x) for x in d["high"]))
+        low, high = (np.asarray(d[k], dtype=np.float64).reshape(-1) for k in ("low", "high"))
+        if not len(low) or low.shape != high.shape or np.isnan(low).any() or np.isnan(high).any() \
+                or (low > high).any():
+            raise ValueError(f"a continuous action space needs low <= high, as many of each, got {d!r}")
+        return Box(tuple(low.tolist()), tuple(high.tolist()))
     raise ValueError(f"unknown action space {d!r}")
 
 

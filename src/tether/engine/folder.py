@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -39,6 +40,7 @@ EVALUATION_FILE = "evaluation.json"
 CHECKPOINT_DIR = "checkpoints"
 LOCK_FILE = ".lock"
 KEEP_CHECKPOINTS = 2
+_CHECKPOINT = re.compile(r"step_\d{10,}\.msgpack")  # as write_checkpoint names them
 
 
 class RunFolder:
@@ -137,16 +139,29 @@ class RunFolder:
     # ------------------------------------------------------------------ metrics and reports
 
     def metrics(self) -> list[dict]:
-        """The metric lines; a torn last line (a crash mid-write) is dropped."""
+        """The metric lines; a torn last line (a crash mid-write) is dropped, a damaged line with
+        lines after it is a ConfigError naming the file and the line."""
         f = self.path / METRICS_FILE
         if not f.is_file():
             return []
+        try:
+            raw = f.read_bytes().decode()
+        except (OSError, UnicodeDecodeError) as e:
+            raise ConfigError(f"{f} is not a readable metrics file ({e})") from None
+        text = raw.splitlines()
         lines = []
-        for raw in f.read_text().splitlines():
+        for i, line in enumerate(text):
             try:
-                lines.append(json.loads(raw))
+                m = json.loads(line)
             except json.JSONDecodeError:
-                break
+                if i == len(text) - 1 and not raw.endswith("\n"):
+                    break  # torn: the write of the last line was cut
+                raise ConfigError(f"{f} is damaged: line {i + 1} is not JSON ({line[:40]!r})") from None
+            if not (isinstance(m, dict) and all(isinstance(m.get(k), int) and not isinstance(m.get(k), bool)
+                                                for k in ("step", "seed"))):
+                raise ConfigError(f"{f} is damaged: line {i + 1} is not a metrics line (an object "
+                                  f"with a step and a seed), got {line[:40]!r}")
+            lines.append(m)
         return lines
 
     def has_metrics_file(self) -> bool:
@@ -162,7 +177,13 @@ class RunFolder:
 
     def diagnostics(self) -> dict | None:
         f = self.path / DIAGNOSTICS_FILE
-        return read_json(f, "diagnostics file") if f.is_file() else None
+        if not f.is_file():
+            return None
+        d = read_json(f, "diagnostics file", table=True)
+        _shaped(f, "diagnostics file", isinstance(d.get("bound"), list) and len(d["bound"]) == 2
+                and all(_number(x) for x in d["bound"]) and isinstance(d.get("alarm"), dict)
+                and isinstance(d.get("rule"), str), "a value bound, an alarm and its rule")
+        return d
 
     def write_diagnostics(self, report: dict) -> None:
         with self.lock():
@@ -170,7 +191,14 @@ class RunFolder:
 
     def evaluation(self) -> dict | None:
         f = self.path / EVALUATION_FILE
-        return read_json(f, "evaluation file") if f.is_file() else None
+        if not f.is_file():
+            return None
+        d = read_json(f, "evaluation file", table=True)
+        seeds = d.get("seeds")
+        _shaped(f, "evaluation file", isinstance(d.get("env_id"), str) and isinstance(seeds, list) and seeds
+                and all(isinstance(x, dict) and _number(x.get("mean")) for x in seeds),
+                "an env_id and each seed's mean return")
+        return d
 
     def write_evaluation(self, data: bytes) -> None:
         with self.lock():
@@ -182,7 +210,9 @@ class RunFolder:
         return (self.path / PARAMS_FILE).is_file()
 
     def checkpoints(self) -> list[Path]:
-        return sorted((self.path / CHECKPOINT_DIR).glob("step_*.msgpack"))
+        """The checkpoint files, oldest first; a file of any other name there is not one."""
+        return sorted(p for p in (self.path / CHECKPOINT_DIR).glob("step_*.msgpack")
+                      if _CHECKPOINT.fullmatch(p.name))
 
     def latest_checkpoint(self) -> Path | None:
         found = self.checkpoints()
@@ -243,6 +273,11 @@ class RunFolder:
             if self.exists() and not resume:
                 raise ConfigError(f"{self.path} already holds a run; pass --resume to continue it, or "
                                   "choose another --out")
+            for name in (CHECKPOINT_DIR, CONFIG_FILE, METRICS_FILE):  # ours to write: of the right kind
+                where = self.path / name
+                if where.exists() and where.is_dir() != (name == CHECKPOINT_DIR):
+                    kind = "a folder" if name == CHECKPOINT_DIR else "a file"
+                    raise ConfigError(f"{where} must be {kind}; the run folder {self.path} is damaged")
             for where in (self.path, self.path / CHECKPOINT_DIR):  # what killed writes left
                 remove_stale_temporaries(where)
             if resume and self.exists():
@@ -309,15 +344,28 @@ def read_state(path: Path, template):
         raise ConfigError(f"{path} is damaged or belongs to another run ({type(e).__name__}: {e})") from None
 
 
+def _number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _shaped(path: Path, what: str, ok: bool, needs: str) -> None:
+    if not ok:
+        raise ConfigError(f"{path} is not a readable {what} (it lacks {needs})")
+
+
 def _holder(fd: int, lock_file: Path) -> str:
     """'PID N' of the process holding the lock whose file is open as `fd`, for the refusal."""
     pid = os.pread(fd, 32, 0).decode(errors="replace").strip()
     return f"PID {pid}" if pid.isdigit() else f"PID unknown: {lock_file} names none yet"
 
 
-def read_json(path: Path, what: str = "tether run config"):
-    """A run folder's JSON file; unreadable or damaged → a ConfigError naming the file."""
+def read_json(path: Path, what: str = "tether run config", table: bool = False):
+    """A run folder's JSON file (with `table`, it must hold an object); unreadable or damaged → a
+    ConfigError naming the file."""
     try:
-        return json.loads(Path(path).read_text())
+        data = json.loads(Path(path).read_text())
     except (OSError, ValueError) as e:
         raise ConfigError(f"{path} is not a readable {what} ({e})") from None
+    if table and not isinstance(data, dict):
+        raise ConfigError(f"{path} is not a readable {what} (it holds a {type(data).__name__}, not an object)")
+    return data

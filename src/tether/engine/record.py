@@ -12,6 +12,7 @@ from tether import algos
 from tether._version import __version__
 from tether.algos.core import Algorithm, Spec
 from tether.data.dataset import Dataset, fingerprint
+from tether.domains import argument
 from tether.errors import ConfigError
 
 
@@ -27,14 +28,9 @@ class Settings:
     checkpoint_every: int = 10_000  # steps, rounded up to whole chunks; the end is always saved
 
     def __post_init__(self):
-        for name in ("steps", "seeds", "batch_size", "chunk_size", "checkpoint_every"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise ConfigError(f"{name} must be an integer, got {value!r}")
-            if value < 1:
-                raise ConfigError(f"{name} must be at least 1, got {value}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ConfigError(f"seed must be an integer of at least 0, got {self.seed!r}")
+        # the domains of tether.train's arguments (tether.domains.ARGUMENTS); 3.0 is kept as 3
+        for f in dataclasses.fields(self):
+            object.__setattr__(self, f.name, argument(f.name, getattr(self, f.name)))
 
     @property
     def seed_values(self) -> list[int]:

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,11 +16,12 @@ import numpy as np
 from tether import algos
 from tether import diagnostics as diag
 from tether.algos.core import Algorithm, Spec, observation_stats, reward_scale
-from tether.data.dataset import Dataset
+from tether.data.dataset import Dataset, metadata_gamma
 from tether.engine.device import DeviceData, chunk_runner, init_keys, init_states, per_seed
 from tether.engine.folder import RunFolder
 from tether.engine.record import DatasetRef, RunConfig, Settings
-from tether.errors import ConfigError, DatasetError
+from tether.errors import ConfigError
+from tether.progress import Progress
 
 
 @dataclass
@@ -188,14 +188,10 @@ def train(
     if not isinstance(dataset, Dataset):
         raise ConfigError(f"train takes a tether Dataset (tether.load(PATH)), got {type(dataset).__name__}")
     algorithm, cfg, chosen = algos.configure(algo, config, dataset.action_space.kind, dataset.origin)
-    settings = Settings(*(_integer(name, v) for name, v in (
-        ("steps", steps), ("seeds", seeds), ("seed", seed), ("batch_size", batch_size),
-        ("chunk_size", chunk_size), ("checkpoint_every", checkpoint_every))))
-    hint = dataset.metadata.get("gamma")
+    settings = Settings(steps, seeds, seed, batch_size, chunk_size, checkpoint_every)  # each in its domain
+    hint = metadata_gamma(dataset.metadata, dataset.origin)
     if "gamma" not in chosen and hint is not None and hasattr(cfg, "gamma"):
-        if isinstance(hint, bool) or not isinstance(hint, (int, float)) or not 0.0 < float(hint) <= 1.0:
-            raise DatasetError(f"metadata gamma of {dataset.origin} must be a number in (0, 1], got {hint!r}")
-        cfg = dataclasses.replace(cfg, gamma=float(hint))  # the dataset's own discount
+        cfg = dataclasses.replace(cfg, gamma=hint)  # the dataset's own discount
     spec = Spec(dataset.obs_dim, dataset.action_space)
     if getattr(cfg, "normalize_observations", False):  # statistics of the data, kept in the run
         spec = Spec(dataset.obs_dim, dataset.action_space, *observation_stats(dataset.observations))
@@ -255,16 +251,6 @@ def train(
                record, report)
 
 
-def _integer(name: str, value) -> int:
-    """An engine setting as an int: 3 and 3.0 are 3; 2.5, "x" and True are refused by name."""
-    if isinstance(value, bool) or isinstance(value, float) and not value.is_integer():
-        raise ConfigError(f"{name} must be an integer, got {value!r}")
-    try:
-        return int(value)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{name} must be an integer, got {value!r}") from None
-
-
 def metric_lines(chunk_metrics: dict, step: int, settings: Settings) -> list[dict]:
     host = {k: np.asarray(v) for k, v in chunk_metrics.items()}
     return [
@@ -273,46 +259,11 @@ def metric_lines(chunk_metrics: dict, step: int, settings: Settings) -> list[dic
     ]
 
 
-class progress_bar:
-    """A rich progress bar with steps/s and ETA; silent when disabled."""
+class progress_bar(Progress):
+    """train()'s progress: tether.progress.Progress (a bar on a terminal, a plain line every few
+    seconds otherwise) labelled by the run's algorithm and seeds. A hook by name: benchmarks/peers.py
+    puts a chunk timer in its place."""
 
     def __init__(self, enabled: bool, name: str, settings: Settings, done: int):
-        self.enabled, self.name, self.settings, self.done = enabled, name, settings, done
-
-    def __enter__(self):
-        if not self.enabled:
-            return lambda n: None
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            Progress,
-            TextColumn,
-            TimeElapsedColumn,
-            TimeRemainingColumn,
-        )
-
-        self.bar = Progress(
-            TextColumn(f"[bold]{self.name}[/] ×{self.settings.seeds} seeds"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("{task.fields[rate]} steps/s"),
-            TimeElapsedColumn(),
-            TextColumn("eta"),
-            TimeRemainingColumn(),
-            transient=False,
-        )
-        self.bar.start()
-        self.task = self.bar.add_task("train", total=self.settings.steps, completed=self.done, rate="…")
-        self.t0, self.n0 = time.perf_counter(), 0
-
-        def advance(n: int):
-            self.n0 += n
-            rate = self.n0 / max(time.perf_counter() - self.t0, 1e-9)
-            self.bar.update(self.task, advance=n, rate=f"{rate:,.0f}")
-
-        return advance
-
-    def __exit__(self, *exc):
-        if self.enabled:
-            self.bar.stop()
-        return False
+        seeds = f"{settings.seeds} seed{'s' if settings.seeds > 1 else ''}"
+        super().__init__(f"train {name} ×{seeds}", settings.steps, done=done, enabled=enabled)

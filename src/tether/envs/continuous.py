@@ -76,9 +76,10 @@ class ControlEnv:
     def generate(self, name: str, level: str, steps: int | None, seed_of) -> Dataset:
         target = self.dataset_steps if steps is None else steps
         if level == "random":
-            return rollouts(self.env_id, None, steps=target, seed=seed_of(name))
+            return rollouts(self.env_id, None, steps=target, seed=seed_of(name), label=f"generating {name}")
         if level in ("medium", "expert"):
-            return rollouts(self.env_id, self.policy(level), steps=target, seed=seed_of(name))
+            return rollouts(self.env_id, self.policy(level), steps=target, seed=seed_of(name),
+                            label=f"generating {name}")
         if level == "medium-replay":
             ds = load_file(self.replay_file)
             if steps is not None:

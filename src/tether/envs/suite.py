@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from tether.data.dataset import Dataset, fingerprint, load_file
+from tether.data.registry import close_names
 from tether.envs.behavior import EpsilonGreedy, Expert, acrobot_expert, cartpole_expert
 from tether.envs.collect import rollouts, seed_of
 from tether.errors import DatasetError
@@ -70,9 +71,11 @@ class Env:
             # each part has its own label, so its env seeds differ from every other part's and set's
             share = math.ceil(target / len(MIXED_PARTS))
             parts = [rollouts(self.env_id, self.policy(self.epsilon(lv)), steps=share,
-                              seed=seed_of(f"{name}/{lv}")) for lv in MIXED_PARTS]
+                              seed=seed_of(f"{name}/{lv}"), label=f"generating {name} ({lv} part)")
+                     for lv in MIXED_PARTS]
             return Dataset.concatenate(parts, origin=name)
-        return rollouts(self.env_id, self.policy(self.epsilon(level)), steps=target, seed=seed_of(name))
+        return rollouts(self.env_id, self.policy(self.epsilon(level)), steps=target, seed=seed_of(name),
+                        label=f"generating {name}")
 
     def describe_level(self, level: str) -> str:
         if level == "mixed":
@@ -264,8 +267,7 @@ def get(name: str) -> Entry:
     try:
         return REGISTRY[name]
     except KeyError:
-        raise DatasetError(f"no dataset named {name!r}; known dataset names: "
-                           f"{', '.join(REGISTRY)}") from None
+        raise DatasetError(f"no dataset named {name!r}{close_names(name, REGISTRY)}") from None
 
 
 # ---------------------------------------------------------------------- generation

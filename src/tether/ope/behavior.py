@@ -99,7 +99,7 @@ def bc_model(dataset: Dataset, steps: int = 3000, seed: int = 0, hidden=(64, 64)
     from tether.engine import train
 
     run = train(dataset, "bc", {"hidden": tuple(hidden)}, steps=steps, seeds=1, seed=seed,
-                batch_size=256, chunk_size=min(1000, steps), progress=False, diagnostics=False)
+                batch_size=256, chunk_size=min(1000, steps), progress=True, diagnostics=False)
     out = [run.action_probs(dataset.observations[i:i + 65_536])[0]
            for i in range(0, dataset.num_steps, 65_536)]
     return np.concatenate(out).astype(np.float64)

@@ -4,6 +4,7 @@ evaluate every seed's policy, roll them out when an environment is given, render
 from __future__ import annotations
 
 from tether.data.dataset import Dataset
+from tether.domains import arguments
 from tether.ope.core import OPEError, StochasticRunPolicy, policies_of
 from tether.ope.evaluate import Evaluation, evaluate, observed, rows, shift_lines
 from tether.ope.gate import Recommendation, recommend
@@ -31,6 +32,7 @@ def run_ope(runs, dataset: Dataset, *, methods="all", env_id=None, episodes=20, 
             stochastic=False, smoothing=None, **options) -> tuple[Evaluation, dict | None]:
     """Every estimator's value of every seed of `runs` (Run objects or run folders) on `dataset`,
     and, with an environment, each one's error against rollouts."""
+    arguments(episodes=episodes, env_seed=env_seed, smoothing=smoothing)  # the rest: ope.evaluate's
     policies, names, _, _ = policies_of(list(runs), dataset, stochastic, smoothing)
     ev = evaluate(policies, dataset, methods, names=names, **options)
     sel = with_truth(ev, policies, env_id, episodes, env_seed) if env_id else None
@@ -44,6 +46,7 @@ def run_recommend(runs, dataset: Dataset, *, method="wdr", bound="bootstrap", ma
     `.deploy`, `.reason`, and `.policy` — the chosen seed as a tether.engine.Policy (act, probs,
     export) — or None to keep the behaviour policy. Options as tether.ope.evaluate's; with
     `env_id`, each estimate is also compared with rollouts there."""
+    arguments(episodes=episodes, env_seed=env_seed, smoothing=smoothing, margin=margin)
     policies, names, kinds, sources = policies_of(list(runs), dataset, stochastic, smoothing)
     if bound == "hcope" and method != "is":
         raise OPEError("the hcope bound is trajectory-wise IS's: use it with --method is")

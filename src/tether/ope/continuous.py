@@ -27,6 +27,7 @@ from tether.algos.core import SQUASHES, Algorithm, Spec, observation_stats
 from tether.algos.nets import MLP, TANH_CLIP
 from tether.data.dataset import Dataset
 from tether.data.spaces import Box
+from tether.progress import Progress
 
 DEFAULT_SMOOTHING = 0.1  # σ in unit actions ([−1, 1] per dimension): 5 % of each dimension's range
 BOUND_TOL = 1e-5  # in unit actions: a logged action this close to a bound sits on it
@@ -320,10 +321,12 @@ def behavior_model(dataset: Dataset, steps: int = 3000, seed: int = 0, hidden=(6
     carry = (states, jax.random.fold_in(key, 1)[None])
     run = runner(GAUSSIAN_BC, cfg, spec, 256)
     done = 0
-    while done < steps:
-        n = min(1000, steps - done)
-        carry, _ = run(carry, data, n)
-        done += n
+    with Progress("behaviour model (Gaussian BC)", steps) as advance:
+        while done < steps:
+            n = min(1000, steps - done)
+            carry, _ = run(carry, data, n)
+            done += n
+            advance(n)
     params = jax.tree.map(lambda x: x[0], carry[0].params)
     apply = jax.jit(lambda o: _gbc_net(spec, cfg).apply(params["mean"], o))
     mean_u = np.concatenate([np.asarray(apply(jnp.asarray(normalize(dataset.observations[i:i + 65_536]))))

@@ -9,8 +9,9 @@ from typing import Protocol
 
 import numpy as np
 
-from tether.data.dataset import Dataset
+from tether.data.dataset import Dataset, metadata_gamma
 from tether.data.spaces import ActionSpace, Discrete
+from tether.domains import argument
 from tether.errors import TetherError
 
 DEFAULT_CONFIDENCE = 0.95
@@ -252,12 +253,13 @@ def _jsonable(x):
 
 
 def dataset_gamma(dataset: Dataset, gamma: float | None) -> float:
-    g = dataset.metadata.get("gamma") if gamma is None else gamma
+    """`gamma` as given (tether.domains' argument), else the dataset's metadata gamma."""
+    if gamma is not None:
+        return argument("gamma", gamma)
+    g = metadata_gamma(dataset.metadata, dataset.origin)
     if g is None:
         raise OPEError(f"{dataset.origin} has no gamma in its metadata; pass gamma (--gamma)")
-    if not isinstance(g, (int, float)) or not 0.0 < float(g) <= 1.0:
-        raise OPEError(f"gamma must be a number in (0, 1], got {g!r} for {dataset.origin}")
-    return float(g)
+    return g
 
 
 def check_policy(policy: Policy, dataset: Dataset) -> None:

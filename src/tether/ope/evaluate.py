@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from tether.data.dataset import Dataset
+from tether.domains import arguments
 from tether.ope import dr, fqe, fqe_continuous, importance, model, shift
 from tether.ope.behavior import Behavior, behavior_of, tabular_states
 from tether.ope.core import (
@@ -28,8 +29,14 @@ NEEDS_FQE = ("fqe", "dr", "wdr")
 
 
 def parse_methods(text: str | list[str] | tuple[str, ...]) -> list[str]:
-    items = [m.strip().lower() for m in (text.split(",") if isinstance(text, str) else text) if m.strip()]
-    if items == ["all"] or not items:
+    """"all" or a comma list of METHODS; an empty list, or an empty name in one, is refused."""
+    raw = text.split(",") if isinstance(text, str) else list(text)
+    items = [str(m).strip().lower() for m in raw]
+    if not items or "" in items:
+        given = text if isinstance(text, str) else ",".join(map(str, raw))
+        raise OPEError(f"the method list {given!r} {'is empty' if not given.strip() else 'has an empty name'}; "
+                       f"give all, or a comma list of {', '.join(METHODS)}")
+    if items == ["all"]:
         return list(METHODS)
     unknown = [m for m in items if m not in METHODS]
     if unknown:
@@ -82,6 +89,9 @@ def evaluate(policies: list, dataset: Dataset, methods="all", *, names: list[str
     state_shift=True also runs tether.ope.shift's check for each policy (a dynamics model fitted
     once, or the one given: a ShiftCheck from shift.prepare_check on this dataset): a flagged
     policy's fqe, dr, wdr and model estimates carry its warning."""
+    bootstrap, confidence, seed, fqe_steps, fqe_bootstrap = arguments(
+        bootstrap=bootstrap, confidence=confidence, seed=seed, fqe_steps=fqe_steps,
+        fqe_bootstrap=fqe_bootstrap).values()  # gamma: dataset_gamma
     methods = parse_methods(methods)
     if any(is_run(p) for p in policies):  # runs and run folders: every seed's policy
         policies, found, _, _ = policies_of(policies, dataset)

@@ -32,6 +32,7 @@ from tether.ope.core import (
     policy_probs,
     resample_counts,
 )
+from tether.progress import Progress
 
 
 @dataclass(frozen=True)
@@ -174,10 +175,12 @@ def train_members(init_fn, cfg, spec: Spec, run, data, members: int, seed: int, 
     states = jax.jit(jax.vmap(lambda k: init_fn(k, spec, cfg)))(keys)
     carry = (states, jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))
     done, last = 0, None
-    while done < steps:
-        length = min(chunk_size, steps - done)
-        carry, last = run(carry, data, length)
-        done += length
+    with Progress(f"FQE, {members} fit{'s' if members > 1 else ''}", steps) as advance:
+        while done < steps:
+            length = min(chunk_size, steps - done)
+            carry, last = run(carry, data, length)
+            done += length
+            advance(length)
     return carry[0], {k: np.asarray(v) for k, v in last.items()}
 
 

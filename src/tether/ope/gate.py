@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from tether.data.dataset import Dataset
+from tether.domains import argument
 from tether.ope import importance
 from tether.ope.core import DEFAULT_CONFIDENCE, OPEError, Policy, policies_of
 from tether.ope.evaluate import DESCRIPTIONS, METHODS, NEEDS_Q, Evaluation, evaluate
@@ -137,6 +138,7 @@ def recommend(policies: list[Policy], dataset: Dataset, *, method: str = "wdr", 
     behaviour policy is kept."""
     if method not in METHODS:
         raise OPEError(f"unknown OPE method {method!r}; known: {', '.join(METHODS)}")
+    margin = argument("margin", margin)
     policies, found, found_kinds, sources = policies_of(policies, dataset)
     names = names or found
     ev = evaluate(policies, dataset, [method], names=names, confidence=confidence, **evaluate_options)

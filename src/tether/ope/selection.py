@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from tether.ope.core import OPEError, Policy
+from tether.progress import Progress
 
 
 def ranks(x: np.ndarray) -> np.ndarray:
@@ -90,20 +91,22 @@ def rollout_values(policies: list[Policy], env_id: str, *, episodes: int = 20, g
         undisc = np.zeros(n_p * episodes)
         t = np.zeros(n_p * episodes)
         done = np.zeros(n_p * episodes, bool)
-        for _ in range(max_steps):
-            o = np.asarray(obs, np.float32).reshape(n_p, episodes, -1)
-            a = np.concatenate([draw_actions(p, o[i], rng) for i, p in enumerate(policies)])
-            obs, r, term, trunc, _ = env.step(a.astype(np.float32) if space.kind == "continuous"
-                                              else a.astype(np.int64))
-            live = ~done
-            disc += np.where(live, gamma ** t * r, 0.0)
-            undisc += np.where(live, r, 0.0)
-            t += live
-            done |= term | trunc
-            if done.all():
-                break
-        else:
-            raise OPEError(f"{env_id}: episodes did not end within {max_steps} steps")
+        with Progress(f"true values by rollouts in {env_id}", n_p * episodes, unit="episodes") as advance:
+            for _ in range(max_steps):
+                o = np.asarray(obs, np.float32).reshape(n_p, episodes, -1)
+                a = np.concatenate([draw_actions(p, o[i], rng) for i, p in enumerate(policies)])
+                obs, r, term, trunc, _ = env.step(a.astype(np.float32) if space.kind == "continuous"
+                                                  else a.astype(np.int64))
+                live = ~done
+                disc += np.where(live, gamma ** t * r, 0.0)
+                undisc += np.where(live, r, 0.0)
+                t += live
+                done |= term | trunc
+                advance(int((done & live).sum()))
+                if done.all():
+                    break
+            else:
+                raise OPEError(f"{env_id}: episodes did not end within {max_steps} steps")
     finally:
         env.close()
     d, u = disc.reshape(n_p, episodes), undisc.reshape(n_p, episodes)

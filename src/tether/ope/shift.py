@@ -37,6 +37,7 @@ from tether.algos.core import Algorithm, Batch, Metrics, Spec
 from tether.algos.nets import MLP
 from tether.data.dataset import Dataset
 from tether.ope.core import OPEError, effective_horizon
+from tether.progress import Progress
 
 STEPS = 20_000  # the model's updates: at 3 000 the line test's episodes ended 2 to 3 steps late
 STARTS = 256  # logged initial states the rollouts begin from, at most
@@ -170,11 +171,13 @@ def fit_dynamics(dataset: Dataset, steps: int = STEPS, seed: int = 0, hidden=(64
     carry = (states, jax.random.fold_in(key, 1)[None])
     run = c.runner(DYNAMICS, cfg, spec, 256)
     done, loss = 0, float("nan")
-    while done < steps:
-        n = min(1000, steps - done)
-        carry, metrics = run(carry, data, n)
-        done += n
-        loss = float(metrics["loss"][0])
+    with Progress("dynamics model (state shift)", steps) as advance:
+        while done < steps:
+            n = min(1000, steps - done)
+            carry, metrics = run(carry, data, n)
+            done += n
+            loss = float(metrics["loss"][0])
+            advance(n)
     params = jax.tree.map(lambda x: x[0], carry[0].params)
     return DynamicsModel(params, cfg, spec, normalize, mean, std, loss)
 

@@ -50,7 +50,7 @@ class FoundRun:
 
     @property
     def dataset_key(self) -> str:
-        d = self.config.get("dataset", {})
+        d = self.config.get("dataset") or {}
         return d.get("sha256") or d.get("origin") or "?"
 
     @property
@@ -72,6 +72,7 @@ def read_run_folder(path: str | Path) -> FoundRun:
     """Everything a run folder holds, and a list of what it lacks; not a run folder → ConfigError."""
     folder = run_files.RunFolder(path)
     config = folder.record_dict()
+    folder.record()  # the typed record refuses a damaged one by its key; the report reads the table
     missing = []
     metrics = folder.metrics()
     if not folder.has_metrics_file():
@@ -101,7 +102,7 @@ def evaluate_missing(runs: list[FoundRun], episodes: int, seed: int = 0, env_id:
 
     done = []
     for r in runs:
-        env = env_id or r.config.get("dataset", {}).get("metadata", {}).get("env_id")
+        env = env_id or ((r.config.get("dataset") or {}).get("metadata") or {}).get("env_id")
         if r.evaluation is not None or env is None or not (r.has_params or r.last_checkpoint):
             continue
         writer = run_files.RunFolder(r.path).writer()

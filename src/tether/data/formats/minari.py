@@ -25,6 +25,7 @@ from tether.data.formats.header import header_json
 from tether.data.spaces import Box, Discrete, space_from_gymnasium
 from tether.errors import DatasetError
 from tether.extras import require
+from tether.progress import Progress
 
 _ID = re.compile(r"^[\w.-]+(/[\w.-]+){0,2}$")
 _VERSIONED_ID = re.compile(r"^[\w.-]+(/[\w.-]+){0,2}-v\d+$")
@@ -73,7 +74,11 @@ def read_minari(ref: str | os.PathLike) -> Dataset:
     origin = f"Minari dataset {ref}"
     try:
         md = minari.MinariDataset(folder)
-        episodes = list(md.iterate_episodes())
+        with Progress(f"import-minari {ref}", md.total_episodes, unit="episodes") as advance:
+            episodes = []
+            for ep in md.iterate_episodes():
+                episodes.append(ep)
+                advance(1)
     except (ValueError, KeyError, OSError, AssertionError) as e:
         raise DatasetError(f"{origin} cannot be read by Minari: {' '.join(str(e).split()) or type(e).__name__}") from None
     if not episodes:
@@ -247,7 +252,8 @@ def write_minari(ds: Dataset, out: str | os.PathLike | None = None, dataset_id: 
             "description": str(ds.metadata.get("description", f"written by tether from {ds.origin}")),
             "tether": json.loads(header_json(ds))["metadata"],
         })
-        storage.update_episodes(_buffers(ds, EpisodeBuffer))
+        with Progress(f"export-minari {dest.name}", ds.num_steps) as advance:
+            storage.update_episodes(_buffers(ds, EpisodeBuffer, advance))
         if out is None:  # Minari lists a namespaced id only under a namespace it knows
             parse_dataset_id = require("minari.dataset.minari_dataset", extra="minari",
                                        feature=feature).parse_dataset_id
@@ -263,9 +269,10 @@ def write_minari(ds: Dataset, out: str | os.PathLike | None = None, dataset_id: 
     return dest
 
 
-def _buffers(ds: Dataset, EpisodeBuffer):
+def _buffers(ds: Dataset, EpisodeBuffer, advance):
     for k, (s, e) in enumerate(zip(ds.episode_starts, ds.episode_ends, strict=True)):
         infos = {} if ds.behavior_probs is None else {"behavior_prob": ds.behavior_probs[s:e]}
+        advance(int(e - s))  # Minari writes each episode as it is drawn from here
         yield EpisodeBuffer(
             id=k,
             observations=np.concatenate([ds.observations[s:e], ds.final_observations[k:k + 1]]),

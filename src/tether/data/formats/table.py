@@ -19,7 +19,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from tether.data.dataset import Dataset
+from tether.data.dataset import Dataset, metadata_gamma
 from tether.data.spaces import Box, Discrete
 from tether.errors import ConfigError, DatasetError
 
@@ -83,6 +83,7 @@ class TableMapping:
             raise ConfigError(f"num_actions in {origin} must be a positive integer, got {n!r}")
         if not isinstance(out.get("metadata", {}), dict):
             raise ConfigError(f"metadata in {origin} must be a table of keys and values")
+        metadata_gamma(out.get("metadata", {}), origin)  # refused here, not where it is first read
         stray = sorted(set(out["categorical"]) - set(out["obs"]))
         if stray:
             raise ConfigError(f"categorical column {stray[0]!r} in {origin} is not one of the obs columns")
@@ -99,6 +100,9 @@ class TableMapping:
             raise ConfigError(f"no such mapping file: {path}") from None
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"{path.name} is not valid TOML: {e}") from None
+        except UnicodeDecodeError as e:
+            raise ConfigError(f"{path.name} is not UTF-8 text (byte {e.object[e.start]:#04x} at offset "
+                              f"{e.start})") from None
         d.update({k: v for k, v in overrides.items() if v is not None})
         return cls.from_dict(d, origin=path.name)
 
