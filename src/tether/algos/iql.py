@@ -65,10 +65,12 @@ def expectile_loss(diff: jax.Array, expectile: float) -> jax.Array:
     return weight * diff**2
 
 
-def value_loss(params, batch: Batch, q_target: jax.Array, cfg: IQLConfig, spec: Spec) -> tuple[jax.Array, jax.Array]:
-    """E[L₂^τ(min_i Q'_i(s, a) − V(s))] (Eq. 5), and V(s)."""
-    v = _nets(spec, cfg)[1].apply(params["v"], batch.observations)[:, 0]
-    return expectile_loss(q_target - v, cfg.expectile).mean(), v
+def value_loss(v_net, v_params, observations: jax.Array, q_target: jax.Array,
+               expectile: float) -> tuple[jax.Array, jax.Array]:
+    """E[L₂^τ(min_i Q'_i(s, a) − V(s))] (Eq. 5): V is an upper expectile of Q at the logged
+    actions; and V(s). Continuous IQL's too."""
+    v = v_net.apply(v_params, observations)[:, 0]
+    return expectile_loss(q_target - v, expectile).mean(), v
 
 
 def q_loss(params, batch: Batch, cfg: IQLConfig, spec: Spec) -> tuple[jax.Array, Metrics]:
@@ -96,7 +98,7 @@ def update(state: IQLState, batch: Batch, cfg: IQLConfig, spec: Spec) -> tuple[I
     # The three losses touch disjoint parameters, so one gradient of their sum is the three
     # updates of the paper taken at once (Adam is per-parameter).
     def loss_fn(params):
-        v_loss, v = value_loss(params, batch, q_target, cfg, spec)
+        v_loss, v = value_loss(_nets(spec, cfg)[1], params["v"], batch.observations, q_target, cfg.expectile)
         critic, backed = q_loss(params, batch, cfg, spec)
         adv = jax.lax.stop_gradient(q_target - v)
         a_loss, weight_metrics = actor_loss(params, batch, adv, cfg, spec)

@@ -21,7 +21,7 @@ from tether.algos.core import (
     polyak,
     tanh_actor_graph,
 )
-from tether.algos.iql import expectile_loss
+from tether.algos.iql import value_loss
 from tether.algos.nets import INITS, MLP, Critic, GaussianActor, gaussian_log_prob
 from tether.errors import ConfigError
 
@@ -73,12 +73,6 @@ def init(key: jax.Array, spec: Spec, cfg: IQLConfig) -> IQLState:
     return IQLState(params, params["q"], _optimizer(cfg).init(params), key)
 
 
-def value_loss(params, b: Batch, q_target: jax.Array, cfg: IQLConfig, spec: Spec) -> tuple[jax.Array, jax.Array]:
-    """E[L₂^τ(min_i Q'_i(s, a) − V(s))]: V is an upper expectile of Q at the logged actions (Eq. 5)."""
-    v = nets(spec, cfg)[1].apply(params["v"], b.observations)[:, 0]
-    return expectile_loss(q_target - v, cfg.expectile).mean(), v
-
-
 def q_loss(params, b: Batch, cfg: IQLConfig, spec: Spec) -> tuple[jax.Array, Metrics]:
     """Σ_i E[(Q_i(s, a) − r − γ (1 − d) V(s'))²], V(s') held constant (Eq. 6)."""
     q_net, v_net, _ = nets(spec, cfg)
@@ -103,7 +97,7 @@ def update(state: IQLState, b: Batch, cfg: IQLConfig, spec: Spec) -> tuple[IQLSt
     # The three losses touch disjoint parameters, so one gradient of their sum is the paper's
     # three updates taken at once (Adam is per-parameter); V(s') and A are held constant.
     def loss_fn(params):
-        v_loss, v = value_loss(params, b, q_target, cfg, spec)
+        v_loss, v = value_loss(nets(spec, cfg)[1], params["v"], b.observations, q_target, cfg.expectile)
         critic, backed = q_loss(params, b, cfg, spec)
         adv = jax.lax.stop_gradient(q_target - v)
         a_loss, weighted = actor_loss(params, b, adv, cfg, spec)
