@@ -108,7 +108,12 @@ def check_data(ds: Dataset) -> list[str]:
     from tether.data.audit import audit
 
     found = audit(ds)
-    warnings = list(found["warnings"])
+    rare = [w for w in found["warnings"] if w.startswith("action ") and "steps (under 1%)" in w]
+    warnings = [w for w in found["warnings"] if w not in rare]
+    if rare:  # one line for the rare actions, not one per action
+        names = ", ".join(w.split()[1] for w in rare)
+        warnings.append(f"{len(rare)} actions appear in under 1% of steps ({names}): a policy that "
+                        "chooses them is extrapolating")
     if ds.behavior_probs is None:
         warnings.append("the log has no behaviour probabilities: importance weights use a fitted "
                         "model of the behaviour, whose errors bias them")
