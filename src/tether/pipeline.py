@@ -108,12 +108,14 @@ def check_data(ds: Dataset) -> list[str]:
     from tether.data.audit import audit
 
     found = audit(ds)
-    rare = [w for w in found["warnings"] if w.startswith("action ") and "steps (under 1%)" in w]
-    warnings = [w for w in found["warnings"] if w not in rare]
-    if rare:  # one line for the rare actions, not one per action
-        names = ", ".join(w.split()[1] for w in rare)
-        warnings.append(f"{len(rare)} actions appear in under 1% of steps ({names}): a policy that "
-                        "chooses them is extrapolating")
+    rare = found.get("rare_actions", [])  # the audit warns once per such action; the report once
+    lines = tuple(f"action {a} appears in " for a in rare)
+    warnings = [w for w in found["warnings"] if not w.startswith(lines)] if rare else list(found["warnings"])
+    if rare:
+        from tether.data.audit import RARE_ACTION
+
+        warnings.append(f"{len(rare)} actions appear in under {100 * RARE_ACTION:g}% of steps "
+                        f"({', '.join(map(str, rare))}): a policy that chooses them is extrapolating")
     if ds.behavior_probs is None:
         warnings.append("the log has no behaviour probabilities: importance weights use a fitted "
                         "model of the behaviour, whose errors bias them")
@@ -147,8 +149,8 @@ def train_candidates(train: Dataset, budget: Budget, folder: Path, seed: int, re
         name = candidate_name(algo, options)
         path = folder / name
         config = {"hidden": budget.hidden, **options}
-        done = resume and RunFolder(path).exists() and RunFolder(path).has_params()
-        if done:
+        run_folder = RunFolder(path)
+        if resume and run_folder.exists() and run_folder.has_params():
             run = Run.load(path)
             if run.step >= budget.steps:
                 say(f"candidate {i}/{len(grid)} {name}: finished before, reused")
@@ -158,7 +160,7 @@ def train_candidates(train: Dataset, budget: Budget, folder: Path, seed: int, re
         run = train_run(train, algo, config, steps=budget.steps, seeds=budget.seeds, seed=seed,
                         batch_size=budget.batch_size, chunk_size=min(1000, budget.steps),
                         checkpoint_every=max(1000, budget.steps // 4), out=path,
-                        resume=resume and RunFolder(path).exists(), progress=progress)
+                        resume=resume and run_folder.exists(), progress=progress)
         out.append((name, algo, options, run))
     return out
 
@@ -201,9 +203,10 @@ def decision_of(rl: dict | None, bc: dict | None, behavior: dict, confidence: fl
     base = behavior["value"]
     bc_value = None if bc is None else bc["value"]
     if rl is not None and rl.get("usable") and rl["lower"] > base and (bc_value is None or rl["lower"] > bc_value):
+        versus_bc = "no BC estimate was usable" if bc_value is None else f"BC's estimate {bc_value:.4g}"
         return "deploy", (f"Deploy {rl['policy']}: on the held-out test episodes the {pct} lower bound of "
                           f"its estimate is {rl['lower']:.4g}, above the behaviour's observed {base:.4g} "
-                          f"and BC's estimate {bc_value if bc_value is None else f'{bc_value:.4g}'}.")
+                          f"and {versus_bc}.")
     if bc is not None and bc.get("usable") and bc["lower"] > base:
         why = ("no offline-RL candidate's estimate was usable" if rl is None or not rl.get("usable") else
                f"the best offline-RL candidate, {rl['policy']}, has lower bound {rl['lower']:.4g}, "

@@ -156,6 +156,7 @@ def _discrete_coverage(ds: Dataset, rows: np.ndarray, k: int, out: dict, warn: l
     out["rare_at_states"] = rare.mean(axis=0).tolist()  # per action: share of states where it is rare
     out["supported_actions_per_state"] = float((~rare).sum(axis=1).mean())
     out["single_action_states"] = float(((~rare).sum(axis=1) == 1).mean())
+    out["rare_actions"] = [a for a in range(n) if freq[a] < RARE_ACTION]  # under RARE_ACTION of all steps
     for a in range(n):
         if freq[a] < RARE_ACTION:
             warn.append(f"action {a} appears in {100 * freq[a]:.2g}% of steps (under {100 * RARE_ACTION:g}%): "
