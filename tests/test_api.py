@@ -104,7 +104,7 @@ def test_ope_and_the_gate_take_runs_and_name_them_uniquely(runs, data, tmp_path)
     ev = tether.ope.evaluate([*runs, twin, twin], data, "wis", bootstrap=10)
     assert [p.name for p in ev.policies] == ["bc/seed0", "bc/seed1", "cql/seed0", "cql/seed1",
                                              "bc-2/seed0", "bc-3/seed0"]
-    gate = dict(method="fqe", fqe_steps=100, fqe_bootstrap=10)
+    gate = dict(method="fqe", fqe_steps=100, fqe_bootstrap=3)
     rec = tether.recommend(runs, data, margin=-1e9, **gate)  # a margin any candidate passes
     assert rec.deploy and rec.policy is not None and rec.policy.name == rec.choice, rec.reason
     out = rec.policy.export(tmp_path / "chosen.onnx")  # three lines: recommend, .policy, .export

@@ -121,6 +121,9 @@ def test_monitor_measures_every_seed_on_the_probe(tiny_discrete):
 # The short-horizon version of the lesson's CartPole claim: γ = 0.9 and a target copy every 250
 # updates make the naive backup reach (and cross) the bound in a few thousand updates.
 SHORT = {"hidden": (64, 64), "gamma": 0.9}
+# naive DQN that diverges within 2 000 updates (its alarm fired at 1 500 in both seeds): small
+# networks and a target copied every 100 updates
+DIVERGING = {"hidden": (32, 32), "gamma": 0.9, "target_update_period": 100}
 
 
 @pytest.fixture(scope="module")
@@ -145,7 +148,7 @@ def test_alarm_fires_for_naive_dqn_and_not_for_the_fixes(narrow):
 
 
 def test_stop_on_divergence_keeps_the_last_healthy_state(narrow, tmp_path):
-    cfg = {**SHORT, "target_update_period": 250}
+    cfg = DIVERGING
     run = train(narrow, "dqn", cfg, steps=6000, seeds=2, chunk_size=500, checkpoint_every=500,
                 out=tmp_path / "run", stop_on_divergence=True, progress=False)
     stopped = run.diagnostics["stopped"]
@@ -172,10 +175,10 @@ def jax_leaves(tree):
 
 
 def test_resumed_run_rebuilds_the_same_alarm(narrow, tmp_path):
-    cfg = {**SHORT, "target_update_period": 250}
-    whole = train(narrow, "dqn", cfg, steps=2500, seeds=1, chunk_size=500, progress=False)
-    train(narrow, "dqn", cfg, steps=1500, seeds=1, chunk_size=500, out=tmp_path / "r", progress=False)
-    resumed = train(narrow, "dqn", cfg, steps=2500, seeds=1, chunk_size=500, out=tmp_path / "r",
+    cfg = DIVERGING
+    whole = train(narrow, "dqn", cfg, steps=2000, seeds=1, chunk_size=500, progress=False)
+    train(narrow, "dqn", cfg, steps=1000, seeds=1, chunk_size=500, out=tmp_path / "r", progress=False)
+    resumed = train(narrow, "dqn", cfg, steps=2000, seeds=1, chunk_size=500, out=tmp_path / "r",
                     resume=True, progress=False)
     assert resumed.diagnostics["alarm"] == whole.diagnostics["alarm"]
     assert whole.diagnostics["fired"] == [0]

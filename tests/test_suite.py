@@ -21,9 +21,10 @@ ARRAYS = ("observations", "actions", "rewards", "terminals", "timeouts", "episod
 NAMES = [f"{env}-{level}-v0" for env in ("cartpole", "acrobot")
          for level in ("random", "medium", "expert", "mixed", "narrow")]
 SMALL = 1_500  # steps of the small sets that check determinism
-# Full-size sets checked against the registry in the fast tests: the one the CLI tests load, and
-# Acrobot's mixed set (a union of three policies, and the floating-point-heaviest dynamics).
-FAST_FULL = ["cartpole-narrow-v0", "acrobot-mixed-v0"]
+# Full-size sets checked against the registry in the fast tests: the one the CLI tests load.
+# Acrobot's mixed set (a union of three policies, and the floating-point-heaviest dynamics) costs
+# 12 s and is the slow tier's, with the others; the small sets' determinism is checked below.
+FAST_FULL = ["cartpole-narrow-v0"]
 
 _full: dict[str, Dataset] = {}
 _generate = suite.generate  # tests below replace suite.generate to count calls

@@ -43,7 +43,10 @@ def test_small_regeneration_is_bit_identical(name):
     a.validate()
 
 
-@pytest.mark.parametrize("name", PENDULUM)
+# the random and medium sets in the fast tier (the plain digest, and a trained actor's platform
+# rule); the expert and medium-expert sets, which add nothing new to check, in the slow tier
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if "expert" in n else n
+                                  for n in PENDULUM])
 def test_pendulum_sets_match_the_registry(name, data_dir, caplog):
     ds = tether.load(name)
     e = suite.get(name)

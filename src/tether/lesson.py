@@ -36,11 +36,14 @@ class Mode:
     sizes: tuple[int, ...]  # episodes of the narrow dataset for "a large dataset does not solve it"
     size_seeds: int
     eval_episodes: int
+    two_state_hidden: tuple[int, ...] | None = None  # the two-state part's networks; None: the algorithms' defaults
 
 
 MODES = {
+    # quick: 64×64 networks on the two-state MDP (two states need no more; the 256×256 default
+    # costs three times as long there)
     "quick": Mode(steps=4_000, seeds=3, online_steps=4_000, sizes=(10, 40, 200), size_seeds=2,
-                  eval_episodes=3),
+                  eval_episodes=3, two_state_hidden=(64, 64)),
     "default": Mode(steps=25_000, seeds=5, online_steps=25_000, sizes=(10, 40, 200), size_seeds=2,
                     eval_episodes=5),
     "full": Mode(steps=60_000, seeds=5, online_steps=60_000, sizes=(10, 20, 40, 100, 200),
@@ -58,7 +61,8 @@ def run(out: str | Path = "runs/lesson", *, quick: bool = False, full: bool = Fa
     result = {}
     if "two_state" in parts:
         result["two_state"] = two_state(out / "two_state", quick=quick, seeds=seeds or mode.seeds,
-                                        episodes=episodes, seed=seed, progress=progress)
+                                        episodes=episodes, seed=seed, progress=progress,
+                                        hidden=mode.two_state_hidden)
     if "cartpole" in parts:
         result["cartpole"] = cartpole(out / "cartpole", mode, seeds=seeds, seed=seed, progress=progress)
     from tether.report import lesson_report
@@ -68,7 +72,8 @@ def run(out: str | Path = "runs/lesson", *, quick: bool = False, full: bool = Fa
     return result
 
 
-def two_state(folder: Path, *, quick: bool, seeds: int, episodes: int, seed: int, progress: bool) -> dict:
+def two_state(folder: Path, *, quick: bool, seeds: int, episodes: int, seed: int, progress: bool,
+              hidden: tuple[int, ...] | None = None) -> dict:
     mdp = ts.mdp()
     v_star, q_star = tabular.value_iteration(mdp)
     v_behavior = tabular.policy_evaluation(mdp, ts.BEHAVIOR)
@@ -89,7 +94,8 @@ def two_state(folder: Path, *, quick: bool, seeds: int, episodes: int, seed: int
     runs = {}
     for name in ("dqn", "bc"):
         shutil.rmtree(folder / name, ignore_errors=True)  # the lesson owns its run folders
-        runs[name] = train(data, name, steps=steps[name], seeds=seeds, seed=seed, batch_size=64,
+        runs[name] = train(data, name, None if hidden is None else {"hidden": hidden}, steps=steps[name],
+                           seeds=seeds, seed=seed, batch_size=64,
                            chunk_size=500, out=folder / name, progress=progress)
 
     dqn_seeds = []

@@ -16,7 +16,7 @@ from tether.ope import calibration
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from test_algos_continuous import pendulum_controller  # noqa: E402
 
-FAST = ["--fqe-steps", "300", "--bootstrap", "20"]
+FAST = ["--fqe-steps", "300", "--fqe-bootstrap", "2", "--bootstrap", "20"]
 # a coverage table of our own, not the benchmark's latest: fqe calibrated for continuous actions, pdis unmeasured
 KNOWN = {"tabular": {}, "features": {}, "continuous": {"fqe": (0.95, 50)}}
 

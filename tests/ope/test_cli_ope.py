@@ -34,7 +34,7 @@ def files(tmp_path_factory):
 
 def test_ope_json_and_table(files, capsys):
     main(["ope", str(files / "bc"), "--dataset", str(files / "two.parquet"), "--fqe-steps", "500",
-          "--bootstrap", "50", "--json", "-"])
+          "--fqe-bootstrap", "2", "--bootstrap", "50", "--json", "-"])
     out = json.loads(capsys.readouterr().out)
     assert out["behavior_model"].startswith("estimated: action frequencies")
     (pol,) = out["policies"]

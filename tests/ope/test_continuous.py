@@ -231,7 +231,7 @@ def test_far_policy_warns_refuses_and_never_gives_nan():
     d = bandit(2000, 11)
     far = GaussianPolicy(lambda o: 2.6 + 0 * o, 0.1, SPACE, "far")  # 3.5+ σ_b from every behaviour mean
     ev = evaluate([far], d, ["is", "wis", "fqe", "wdr", "model"], behavior="logged", bootstrap=50,
-                  fqe_steps=300, fqe_config=SMALL_FQE)
+                  fqe_steps=300, fqe_bootstrap=2, fqe_config=SMALL_FQE)
     (p,) = ev.policies
     assert p.overlap["checked"] and p.overlap["unsupported_mass"] > 0.9
     for m in ("fqe", "wdr"):

@@ -26,7 +26,7 @@ from tether.ope.selection import compare, ranks, regret_at_k, spearman
 
 CONSERVATIVE = np.array([[1.0, 0.0], [1.0, 0.0]])
 NAIVE = np.array([[1.0, 0.0], [0.0, 1.0]])
-SMALL_FQE = {"fqe_steps": 3000, "fqe_config": {"hidden": (32, 32)}}
+SMALL_FQE = {"fqe_steps": 1500, "fqe_config": {"hidden": (32, 32)}}
 # a coverage table of our own, so that these tests do not hang on what the benchmark last measured:
 # model and fqe calibrated for tabular data, wis measured to undercover, wdr on too few cases
 KNOWN = {"tabular": {"model": (0.97, 100), "fqe": (0.96, 60), "wis": (0.70, 100), "wdr": (0.95, 12)},
@@ -46,7 +46,7 @@ def data():
 @pytest.fixture(scope="module")
 def two_state_evaluation(data):
     return evaluate([TabularPolicy(NAIVE, "naive"), TabularPolicy(CONSERVATIVE, "conservative")], data,
-                    "all", **SMALL_FQE)
+                    "all", bootstrap=200, **SMALL_FQE)
 
 
 @pytest.mark.parametrize("method", ["wdr", "model", "wis", "fqe"])

@@ -69,12 +69,15 @@ def true_off_share(check: shift.ShiftCheck, push_of) -> np.ndarray:
     return np.mean(off, axis=1)
 
 
-# the discrete case is the slow tier's: each case fits a 20 000-update dynamics model
+# the discrete case is the slow tier's: it fits the default 20 000-update dynamics model
 @pytest.mark.parametrize("discrete", [False, pytest.param(True, marks=pytest.mark.slow)])
 def test_a_drifting_policy_is_flagged_and_a_holding_one_is_not(discrete):
     data = line_data(discrete)
     hold, drift = policies(discrete)
-    check = shift.prepare_check(data, GAMMA)  # fitted once, for the evaluation and the truth below
+    # fitted once, for the evaluation and the truth below; the fast case with a smaller model
+    # (3 000 updates of 32×32: the off-data shares below stay within 0.08 of the truth's)
+    small = {} if discrete else {"steps": 3_000, "hidden": (32, 32)}
+    check = shift.prepare_check(data, GAMMA, **small)
     ev = evaluate([hold, drift], data, "fqe" if not discrete else "fqe,wis", fqe_steps=500, bootstrap=20,
                   fqe_bootstrap=2, state_shift=check)
     h, d = (p.state_shift for p in ev.policies)
