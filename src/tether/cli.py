@@ -47,6 +47,30 @@ def _range(name: str) -> click.ParamType:
 SEED = _range("seed")
 
 
+class RayCluster(click.ParamType):
+    """--ray's value: auto (a cluster running here, else a new local one), local (a new local one),
+    or a cluster's address (HOST:PORT or ray://HOST:PORT)."""
+
+    name = "auto|local|ADDRESS"
+
+    def convert(self, value, param, ctx):
+        text = str(value).strip()
+        if text in ("auto", "local") or text.startswith("ray://") and len(text) > 6:
+            return text
+        host, _, port = text.rpartition(":")
+        if host and port.isdigit() and 0 < int(port) < 65536:
+            return text
+        self.fail(f"{value!r} is not auto, local or a Ray address (HOST:PORT or ray://HOST:PORT)", param, ctx)
+
+
+def ray_option(command):
+    return click.option(
+        "--ray", type=RayCluster(), default=None, is_flag=False, flag_value="auto",
+        help="Train on a Ray cluster, as Ray Tune trials (the ray extra): auto (the default value: "
+             "a cluster started here with `ray start --head`, else a new local one), local, or "
+             "HOST:PORT. Every node must see the output folder.")(command)
+
+
 def _output(path: str | None, name: str) -> None:
     """Refuse, before any work, an output file that cannot be written ('-' is stdout): its folder
     must exist, as for every file the command writes (tether.atomic.check_writable)."""
@@ -607,7 +631,8 @@ def recommend(run_dirs, method, bound, margin, allow_unmeasured, dataset_path, j
               type=click.Choice(["is", "pdis", "wis", "cwpdis", "fqe", "dr", "wdr", "model"]),
               help="The estimator whose lower bound decides; it must be calibrated for the data "
                    "[default: the first calibrated of wdr, model, fqe, dr, pdis, cwpdis].")
-def fit_command(data, mapping, budget, out, resume, seed, method) -> None:
+@ray_option
+def fit_command(data, mapping, budget, out, resume, seed, method, ray) -> None:
     """From a log to a decision: deploy an offline-RL policy, use BC, or keep the behaviour.
 
     DATA is a dataset file or name, or an event-log table with --mapping. The episodes are split
@@ -620,7 +645,7 @@ def fit_command(data, mapping, budget, out, resume, seed, method) -> None:
         from tether.data.formats.table import import_table as from_table
 
         data = from_table(data, mapping)
-    result = fit(data, budget=budget, out=out, resume=resume, seed=seed, method=method)
+    result = fit(data, budget=budget, out=out, resume=resume, seed=seed, method=method, ray=ray)
     c = result.chosen
     print({"deploy": "decision: deploy", "bc": "decision: use BC", "behavior": "decision: keep the behaviour policy"}
           [result.decision] + (f" ({c['policy']})" if c else ""))
@@ -632,6 +657,28 @@ def fit_command(data, mapping, budget, out, resume, seed, method) -> None:
         print(f"estimate: the behaviour's observed {b['value']:.4g} [{b['lower']:.4g}, {b['upper']:.4g}] "
               "(held-out test episodes)")
     print(f"report: {result.report}")
+
+
+@cli.command("sweep")
+@click.argument("spec", metavar="SPEC.toml", type=click.Path(dir_okay=False))
+@click.option("--out", type=click.Path(file_okay=False),
+              help="The folder to write (default: the spec's out, else sweep-NAME).")
+@click.option("--resume", is_flag=True, help="Continue a sweep in --out: finished runs are kept.")
+@ray_option
+def sweep_command(spec, out, resume, ray) -> None:
+    """Train a grid of runs from a TOML spec: datasets × algorithms × option values.
+
+    Each run is an engine run with its own run folder (OUT/DATASET/NAME), in this process one
+    after another, or with --ray as Ray Tune trials (a worker that dies is retried from its last
+    checkpoint). OUT/sweep.json holds every run's final metrics; docs/scale.md shows a spec."""
+    from tether.sweep import sweep
+
+    rows = sweep(spec, out=out, ray=ray, resume=resume,
+                 say=lambda text: print(f"tether sweep: {text}", file=sys.stderr, flush=True))
+    keys = sorted({k for r in rows for k in r["metrics"]} & {"loss", "q_data", "q_ood", "td_error", "actor_loss"})
+    _print_table("sweep", ["run", "step", *keys],
+                 [[r["name"], r["step"], *(f"{r['metrics'][k]:.4g}" if k in r["metrics"] else "" for k in keys)]
+                  for r in rows])
 
 
 def _print_table(title: str, columns: list[str], rows: list[list]) -> None:

@@ -16,6 +16,7 @@ EXTRAS = {
     "minari": ("minari", "h5py"),
     "d4rl": ("h5py",),
     "onnx": ("onnx", "onnxruntime"),
+    "ray": ("ray",),
 }
 
 

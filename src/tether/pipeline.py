@@ -33,6 +33,7 @@ DECISIONS = ("deploy", "bc", "behavior")
 SPLIT = (0.6, 0.2, 0.2)  # train, select, test: shares of the episodes
 MIN_EPISODES = 30  # below this the evaluation parts are too small to decide anything
 DECISION_FILE, SPLIT_FILE, REPORT_FILE = "decision.json", "split.json", "report.html"
+TRAIN_FILE = "train-part.parquet"  # the training part as a file, for candidates trained on Ray
 
 
 @dataclass(frozen=True)
@@ -153,33 +154,48 @@ def candidate_name(algo: str, options: dict) -> str:
 
 
 def train_candidates(train: Dataset, budget: Budget, folder: Path, seed: int, resume: bool,
-                     say, progress: bool, tabular: bool = False) -> list[tuple[str, str, dict, object]]:
+                     say, progress: bool, tabular: bool = False,
+                     ray: str | None = None) -> list[tuple[str, str, dict, object]]:
     """(name, algorithm, options, Run) of every candidate of the grid for the data's kind, each
-    in folder/NAME; with resume, a candidate that finished is loaded instead of trained."""
+    in folder/NAME; with resume, a candidate that finished is loaded instead of trained. Each is
+    a tether.trials.Trial: run here one after another, or with `ray` (a cluster, see
+    tether.trials.connected) as Ray Tune trials reading the training part from folder/../TRAIN_FILE."""
+    from tether import trials
     from tether.engine import Run
-    from tether.engine import train as train_run
     from tether.engine.folder import RunFolder
 
     grid = trained_grid(train, budget, tabular)
-    out = []
+    done, todo = {}, []
     for i, (algo, options) in enumerate(grid, 1):
         name = candidate_name(algo, options)
         path = folder / name
-        config = {"hidden": budget.hidden, **options}
         run_folder = RunFolder(path)
         if resume and run_folder.exists() and run_folder.has_params():
             run = Run.load(path)
             if run.step >= budget.steps:
                 say(f"candidate {i}/{len(grid)} {name}: finished before, reused")
-                out.append((name, algo, options, run))
+                done[name] = run
                 continue
-        say(f"candidate {i}/{len(grid)} {name}: {budget.steps:,} updates × {budget.seeds} seeds")
-        run = train_run(train, algo, config, steps=budget.steps, seeds=budget.seeds, seed=seed,
-                        batch_size=budget.batch_size, chunk_size=min(1000, budget.steps),
-                        checkpoint_every=max(1000, budget.steps // 4), out=path,
-                        resume=resume and run_folder.exists(), progress=progress)
-        out.append((name, algo, options, run))
-    return out
+        todo.append(trials.Trial(name, train, algo, {"hidden": budget.hidden, **options}, str(path),
+                                 steps=budget.steps, seeds=budget.seeds, seed=seed,
+                                 batch_size=budget.batch_size, chunk_size=min(1000, budget.steps),
+                                 checkpoint_every=max(1000, budget.steps // 4)))
+    if ray is None:
+        for trial in todo:
+            i = 1 + [candidate_name(a, o) for a, o in grid].index(trial.name)
+            say(f"candidate {i}/{len(grid)} {trial.name}: {budget.steps:,} updates × {budget.seeds} seeds")
+            done[trial.name] = trials.run_trial(trial, resume=resume, progress=progress)
+    elif todo:
+        data_file = folder.parent / TRAIN_FILE
+        if not data_file.exists():  # the workers read the training part from the shared folder
+            train.save(data_file)
+        todo = [dataclasses.replace(t, data=str(data_file.resolve()), folder=str(Path(t.folder).resolve()))
+                for t in todo]
+        say(f"training {len(todo)} candidates as Ray Tune trials (--ray {ray})")
+        trials.run(todo, ray=ray, storage=folder.parent, resume=resume, say=say)
+        for trial in todo:
+            done[trial.name] = Run.load(trial.folder)
+    return [(candidate_name(a, o), a, o, done[candidate_name(a, o)]) for a, o in grid]
 
 
 @dataclass
@@ -389,9 +405,12 @@ def decision_of(rl: dict | None, bc: dict | None, behavior: dict, confidence: fl
 
 
 def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = None, resume: bool = False,
-        seed: int = 0, method: str | None = None, progress: bool = True, quiet: bool = False) -> Fit:
+        seed: int = 0, method: str | None = None, progress: bool = True, quiet: bool = False,
+        ray: str | None = None) -> Fit:
     """Take `data` (a Dataset, a dataset file or a benchmark name) to a decision; see the module's
-    docstring. `out` (default: fit-<dataset>) is the folder it writes; `method` the OPE estimator
+    docstring. `out` (default: fit-<dataset>) is the folder it writes; `ray` trains the candidates
+    as Ray Tune trials on that cluster ("auto", "local" or an address; tether.trials.connected),
+    which must see `out` (shared storage on several machines); `method` the OPE estimator
     that decides (default: the first calibrated for the data's kind, tether.ope.calibration.default_method);
     `budget` one of BUDGETS (or a Budget of your own)."""
     from tether.data.registry import load_any
@@ -448,7 +467,7 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
 
     say(f"3/5 training candidates ({budget} budget)")
     trained = train_candidates(train, spend, folder / "candidates", seed, resume, say, progress,
-                               tabular=kind == "tabular")
+                               tabular=kind == "tabular", ray=ray)
     survivors, out_rows = [], []
     for name, algo, options, run in trained:
         fired = _fired(run)

@@ -243,13 +243,16 @@ class RunFolder:
             raise skipped[0]
         return None
 
-    def write_checkpoint(self, step: int, carry) -> None:
+    def write_checkpoint(self, step: int, carry) -> Path:
+        """Write the checkpoint of `step` (keeping the newest KEEP_CHECKPOINTS); its path."""
         with self.lock():
             folder = self.path / CHECKPOINT_DIR
             folder.mkdir(exist_ok=True)
-            atomic_write(folder / f"step_{step:010d}.msgpack", serialize(step, carry))
+            path = folder / f"step_{step:010d}.msgpack"
+            atomic_write(path, serialize(step, carry))
             for old in self.checkpoints()[:-KEEP_CHECKPOINTS]:
                 old.unlink()
+            return path
 
     def clear_checkpoints_after(self, step: int) -> None:
         with self.lock():

@@ -172,6 +172,7 @@ def train(
     dataset_path: str | None = None,
     diagnostics: bool = True,
     stop_on_divergence: bool = False,
+    on_chunk=None,
 ) -> Run:
     """Train `seeds` independent runs of `algo` on `dataset` for `steps` updates each.
 
@@ -183,7 +184,10 @@ def train(
     bit-identical results (a folder with none starts fresh; both are said on stderr). `diagnostics` measures every seed on a probe of dataset states after each chunk (see
     tether.diagnostics); `stop_on_divergence` stops at the first chunk where any seed's divergence
     alarm fires and keeps every seed's parameters from the end of the chunk before (the last
-    healthy state), as params.msgpack and as the latest checkpoint.
+    healthy state), as params.msgpack and as the latest checkpoint. `on_chunk(step, lines,
+    checkpoint)` is called after each chunk with its metric lines (one per seed) and the path of
+    the checkpoint written for it (None when none was), once the folder holds them: the hook a
+    scheduler (tether.trials on Ray Tune) reports progress and checkpoints through.
     """
     if not isinstance(dataset, Dataset):
         raise ConfigError(f"train takes a tether Dataset (tether.load(PATH)), got {type(dataset).__name__}")
@@ -230,15 +234,18 @@ def train(
                 if fired and stop_on_divergence:
                     carry = jax.tree.map(jnp.asarray, healthy)
                     stopped = {"step": done, "kept_step": before, "seeds": fired}
+                written = None
                 if folder is not None:
                     folder.append_metrics(lines)
                     if stopped:
                         folder.clear_checkpoints_after(before)
-                        folder.write_checkpoint(before, carry)
+                        written = folder.write_checkpoint(before, carry)
                     elif done // every > before // every or done == settings.steps:
-                        folder.write_checkpoint(done, carry)
+                        written = folder.write_checkpoint(done, carry)
                     if monitor:
                         folder.write_diagnostics(diag.summary(monitor.info, alarm, settings.seed_values, stopped))
+                if on_chunk is not None:
+                    on_chunk(before if stopped else done, lines, written)
                 advance(length)
                 if stopped:
                     done = before
