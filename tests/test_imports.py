@@ -199,6 +199,12 @@ SCRIPT = textwrap.dedent("""
                              Discrete(2)).save(path)
     out = {"file_steps": tether.load(path).num_steps,
            "suite_after_file": "tether.envs.suite" in sys.modules}
+    # a training run from a file imports nothing it does not use (pandas came with pyarrow's
+    # to_numpy where Ray Tune had installed it)
+    tether.train(tether.load(path), "bc", {"hidden": [4]}, steps=2, chunk_size=2, progress=False)
+    unused = ("pandas", "matplotlib", "gymnasium", "mujoco", "onnx", "onnxruntime", "scipy", "ray", "psycopg",
+              "minari", "h5py", "tether.envs.suite", "tether.ope", "tether.report")
+    out["training_imported"] = sorted(m for m in unused if m in sys.modules)
     named = tether.load("pendulum-medium-replay-v0")  # read from a shipped asset, no simulation
     out["name"] = [named.origin, named.num_steps, "tether.envs.suite" in sys.modules]
     for m in sys.argv[2].split(","):
@@ -218,6 +224,7 @@ def test_loading_a_file_leaves_the_suite_alone_and_no_module_imports_an_extra(tm
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout.splitlines()[-1])
     assert out["file_steps"] == 3 and out["suite_after_file"] is False
+    assert out["training_imported"] == []
     assert out["name"] == ["pendulum-medium-replay-v0", 1991, True]
     assert out["extras_loaded"] == [], "importing every tether module imported extras"
 

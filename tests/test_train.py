@@ -184,3 +184,35 @@ def test_refusals(data, tmp_path):
               resume=True, progress=False)
     with pytest.raises(ConfigError, match="not a run folder"):
         Run.load(tmp_path)
+
+
+def test_on_the_cpu_the_dataset_is_held_once_and_its_device_copy_reused(tiny_continuous, tmp_path):
+    """The device's buffers are host memory on the CPU backend: after a run the Dataset's large
+    arrays are read-only views of them, a second run reuses them, and replacing an array of the
+    Dataset builds them anew. A Parquet file's observations and final observations load as the
+    two halves of one array, which the device copy takes without concatenating."""
+    from tether.data.dataset import load_file
+    from tether.engine.device import DeviceData, _with_finals
+
+    ds = load_file(tiny_continuous.save(tmp_path / "d.parquet"))
+    assert _with_finals(ds) is ds.observations.base and ds.final_observations.base is ds.observations.base
+    first = train(ds, "bc", {"hidden": (8,)}, steps=4, chunk_size=2, batch_size=4, progress=False)
+    data = DeviceData.from_dataset(ds)
+    for name, device in (("observations", data.observations), ("actions", data.actions),
+                         ("rewards", data.rewards)):
+        host = getattr(ds, name)
+        assert np.shares_memory(host, np.asarray(device)) and not host.flags.writeable, name
+    assert np.shares_memory(ds.final_observations, np.asarray(data.observations))
+    np.testing.assert_array_equal(ds.observations, tiny_continuous.observations)  # the same values
+    again = train(ds, "bc", {"hidden": (8,)}, steps=4, chunk_size=2, batch_size=4, progress=False)
+    assert DeviceData.from_dataset(ds) is data
+    for a, b in zip(jax.tree.leaves(first.state), jax.tree.leaves(again.state), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    ds.rewards = ds.rewards * 2.0
+    assert DeviceData.from_dataset(ds) is not data
+
+
+def test_a_box_built_from_lists_is_hashable_and_equal_to_its_tuple_twin():
+    box = Box([-1, 0], np.array([1.0, 2.0]))
+    assert box == Box((-1.0, 0.0), (1.0, 2.0)) and hash(box) == hash(Box((-1.0, 0.0), (1.0, 2.0)))
+    assert box.low == (-1.0, 0.0) and all(isinstance(x, float) for x in box.high)

@@ -121,9 +121,9 @@ def make_monitor(algorithm: Algorithm, cfg, spec: Spec, ds: Dataset, size: int =
     if ds.discrete:
         support = neighbour_action_shares(ds, rows, k).astype(np.float32)
     else:
-        obs = standardize(ds.observations, ds.observations)
-        ref = reference_rows(ds.num_steps)
-        support = ds.actions[ref[nearest(obs[rows], obs[ref], k)]].astype(np.float32)
+        ref = reference_rows(ds.num_steps)  # only the rows the search needs are scaled (no copy of the data)
+        support = ds.actions[ref[nearest(standardize(ds.observations[rows], ds.observations),
+                                         standardize(ds.observations[ref], ds.observations), k)]].astype(np.float32)
     probe = Probe(jnp.asarray(ds.observations[rows]),
                   jnp.asarray(ds.actions[rows].astype(np.int32 if ds.discrete else np.float32)),
                   jnp.asarray(returns[rows].astype(np.float32)),

@@ -24,9 +24,13 @@ _BLOCK = 16_384  # dataset rows per distance block: bounds memory at P × _BLOCK
 
 
 def standardize(obs: np.ndarray, reference: np.ndarray) -> np.ndarray:
-    """Observations scaled per dimension by the reference's mean and std (constant dims kept at 0)."""
-    mean = reference.mean(axis=0)
-    std = reference.std(axis=0)
+    """Observations scaled per dimension by the reference's mean and std (constant dims kept at 0).
+    The statistics are taken in blocks of rows (two passes, float64), so a reference of every
+    logged step costs no copy of it: pass only the rows to scale as `obs`."""
+    n, block = len(reference), 1 << 16
+    mean = sum(reference[i:i + block].sum(axis=0, dtype=np.float64) for i in range(0, n, block)) / n
+    var = sum(np.square(reference[i:i + block] - mean).sum(axis=0) for i in range(0, n, block)) / n
+    std = np.sqrt(var)
     return ((obs - mean) / np.where(std > 0, std, 1.0)).astype(np.float32)
 
 
@@ -77,9 +81,9 @@ _merge_jit = None
 def neighbour_action_shares(ds: Dataset, rows: np.ndarray, k: int = NEIGHBOURS) -> np.ndarray:
     """[len(rows), n]: per queried step, the share of each action among its k nearest logged steps
     (standardized observations; the step itself counts as one of them). Discrete only."""
-    obs = standardize(ds.observations, ds.observations)
     ref = reference_rows(ds.num_steps)
-    idx = ref[nearest(obs[rows], obs[ref], k)]
+    idx = ref[nearest(standardize(ds.observations[rows], ds.observations),
+                      standardize(ds.observations[ref], ds.observations), k)]
     n = ds.action_space.n
     counts = np.zeros((len(rows), n))
     np.add.at(counts, (np.repeat(np.arange(len(rows)), idx.shape[1]), ds.actions[idx].ravel()), 1.0)
@@ -185,9 +189,9 @@ def _continuous_coverage(ds: Dataset, rows: np.ndarray, k: int, out: dict, warn:
         "min": a.min(axis=0).tolist(), "max": a.max(axis=0).tolist(),
         "mean": a.mean(axis=0).tolist(), "std": a.std(axis=0).tolist(),
     }
-    obs = standardize(ds.observations, ds.observations)
     ref = reference_rows(ds.num_steps)
-    idx = ref[nearest(obs[rows], obs[ref], k)]
+    idx = ref[nearest(standardize(ds.observations[rows], ds.observations),
+                      standardize(ds.observations[ref], ds.observations), k)]
     local_std = a[idx].std(axis=1)  # [rows, dims]: spread of the neighbours' actions
     out["local_action_std"] = local_std.mean(axis=0).tolist()
     out["local_action_std_of_range"] = (local_std.mean(axis=0) / width).tolist()

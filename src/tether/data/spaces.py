@@ -28,6 +28,14 @@ class Box:
 
     kind = "continuous"
 
+    def __post_init__(self):
+        # lists and arrays are taken as given; stored as tuples of floats, the space is hashable
+        # (the engine keys its compiled programs on it) and compares equal however it was built
+        for name in ("low", "high"):
+            value = getattr(self, name)
+            items = np.asarray(value, dtype=np.float64).reshape(-1) if not isinstance(value, tuple) else value
+            object.__setattr__(self, name, tuple(float(x) for x in items))
+
     @property
     def dim(self) -> int:
         return len(self.low)

@@ -26,14 +26,28 @@ class DeviceData(NamedTuple):
 
     @classmethod
     def from_dataset(cls, ds: Dataset) -> DeviceData:
+        """The dataset on the device, once per Dataset on the CPU backend: there the device's
+        buffers are host memory, so the Dataset's observations, final observations, continuous
+        actions and rewards become read-only views of them (one copy of the data in memory, not
+        two) and every later run on the same Dataset reuses them."""
+        cached = getattr(ds, _CACHE, None)
+        if cached is not None and all(a is b for a, b in zip(cached[0], _arrays(ds), strict=True)):
+            return cached[1]
         actions = ds.actions.astype(np.int32) if ds.discrete else ds.actions
-        return cls(
-            jnp.asarray(np.concatenate([ds.observations, ds.final_observations])),
-            jnp.asarray(actions),
-            jnp.asarray(ds.rewards),
-            jnp.asarray(ds.terminals.astype(np.float32)),
-            jnp.asarray(ds.next_index.astype(np.int32)),
-        )
+        # device_put, not jnp.asarray: on the CPU backend asarray's transfer peaks at twice the
+        # array (650 MB above the host copy for a 325 MB array), device_put's at once
+        data = cls(*(jax.device_put(a) for a in (
+            _with_finals(ds), actions, ds.rewards, ds.terminals.astype(np.float32),
+            ds.next_index.astype(np.int32))))
+        if jax.default_backend() == "cpu":
+            n = ds.num_steps
+            joint = np.asarray(data.observations)  # zero-copy on CPU: the device buffer itself
+            ds.observations, ds.final_observations = joint[:n], joint[n:]
+            if not ds.discrete:
+                ds.actions = np.asarray(data.actions)
+            ds.rewards = np.asarray(data.rewards)
+            setattr(ds, _CACHE, (_arrays(ds), data))
+        return data
 
     def sample(self, key: jax.Array, batch_size: int) -> Batch:
         n = self.next_index.shape[0]
@@ -55,6 +69,40 @@ class DeviceData(NamedTuple):
             next_actions=self.actions[jnp.where(has_next, nxt, idx)],
             has_next_action=has_next.astype(jnp.float32),
         )
+
+
+def release_freed_heap() -> None:
+    """Give the C heap's free pages back to the OS (glibc's malloc_trim; elsewhere nothing): XLA's
+    compiler frees what it used, and glibc keeps it. After a run's first chunk, on IQL 256×256
+    that was 227 MB of a 747 MB process."""
+    import ctypes
+
+    try:
+        trim = ctypes.CDLL(None).malloc_trim
+    except (OSError, AttributeError):
+        return
+    trim(0)
+
+
+_CACHE = "_device_data"  # the attribute of a Dataset holding (the arrays it was built from, DeviceData)
+
+
+def _arrays(ds: Dataset) -> tuple:
+    """The arrays a DeviceData is built from: a Dataset whose arrays were replaced is built anew."""
+    return (ds.observations, ds.final_observations, ds.actions, ds.rewards, ds.terminals, ds.episode_starts)
+
+
+def _with_finals(ds: Dataset) -> np.ndarray:
+    """[N + E, d]: every step's observation, then each episode's final one; the Dataset's own
+    buffer where its observations and final observations are the two halves of one array (as
+    the Parquet reader gives them), else a concatenation."""
+    obs, fin = ds.observations, ds.final_observations
+    base = obs.base
+    if (base is not None and fin.base is base and base.ndim == 2 and base.shape[0] == len(obs) + len(fin)
+            and base.dtype == obs.dtype and base.flags.c_contiguous and obs.ctypes.data == base.ctypes.data
+            and fin.ctypes.data == obs.ctypes.data + obs.nbytes):
+        return base
+    return np.concatenate([obs, fin])
 
 
 @lru_cache(maxsize=64)

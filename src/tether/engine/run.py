@@ -17,7 +17,14 @@ from tether import algos
 from tether import diagnostics as diag
 from tether.algos.core import Algorithm, Spec, observation_stats, reward_scale
 from tether.data.dataset import Dataset, metadata_gamma
-from tether.engine.device import DeviceData, chunk_runner, init_keys, init_states, per_seed
+from tether.engine.device import (
+    DeviceData,
+    chunk_runner,
+    init_keys,
+    init_states,
+    per_seed,
+    release_freed_heap,
+)
 from tether.engine.folder import RunFolder
 from tether.engine.record import DatasetRef, RunConfig, Settings
 from tether.errors import ConfigError
@@ -218,7 +225,7 @@ def train(
         alarm = diag.Alarm(monitor.scale) if monitor else None
         for line in metrics if alarm else ():  # a resumed run's alarm, rebuilt from its metrics
             alarm.observe(line)
-        stopped = None
+        stopped, trimmed = None, False
         every = max(1, -(-settings.checkpoint_every // settings.chunk_size)) * settings.chunk_size
         with progress_bar(progress, algorithm.name, settings, done) as advance:
             while done < settings.steps:
@@ -226,6 +233,10 @@ def train(
                 length = min(settings.chunk_size - done % settings.chunk_size, settings.steps - done)
                 healthy = jax.tree.map(np.array, carry) if stop_on_divergence else None  # a host copy
                 carry, chunk_metrics = chunk_fn(carry, data, length)
+                if not trimmed:  # the first chunk compiled its programs: the compiler's memory is free
+                    jax.block_until_ready(carry)
+                    release_freed_heap()
+                    trimmed = True
                 before, done = done, done + length
                 measured = monitor.check(carry[0]) if monitor else {}
                 lines = metric_lines({**chunk_metrics, **measured}, done, settings)

@@ -17,9 +17,37 @@ VECTOR = "fixed_size_list<float32>"  # stands for any list size in the column ch
 BATCH_ROWS = 1 << 17
 
 
+# The column types tether writes, as NumPy dtypes. Reading goes through the arrays' buffers:
+# pyarrow's to_numpy imports pandas where it is installed (Ray Tune installs it), 40 MB of a
+# training process's memory for nothing.
+DTYPES = {pa.int64(): np.dtype(np.int64), pa.float32(): np.dtype(np.float32), pa.bool_(): np.dtype(bool)}
+
+
+def _numpy(arr: pa.Array) -> np.ndarray:
+    """A primitive Arrow array with no nulls (a column batch, its validity, a flattened list) as a
+    NumPy array, read from its buffers (booleans are bit-packed)."""
+    data = arr.buffers()[1]
+    if arr.type == pa.bool_():
+        bits = np.frombuffer(data, np.uint8) if data is not None else np.zeros(0, np.uint8)
+        return np.unpackbits(bits, count=arr.offset + len(arr), bitorder="little")[arr.offset:].astype(bool)
+    dtype = DTYPES[arr.type]
+    return np.frombuffer(data, dtype, count=len(arr), offset=arr.offset * dtype.itemsize)
+
+
+def _arrow(x: np.ndarray) -> pa.Array:
+    """A 1-D NumPy array of a DTYPES type as an Arrow array with no nulls, built from its buffer
+    (pa.array checks for pandas objects, importing pandas where it is installed)."""
+    x = np.ascontiguousarray(x)
+    if x.dtype == bool:
+        bits = np.packbits(x, bitorder="little")
+        return pa.Array.from_buffers(pa.bool_(), len(x), [None, pa.py_buffer(bits)])
+    (kind,) = [t for t, d in DTYPES.items() if d == x.dtype]
+    return pa.Array.from_buffers(kind, len(x), [None, pa.py_buffer(x)])
+
+
 def _vectors(x: np.ndarray, null: np.ndarray | None = None) -> pa.FixedSizeListArray:
-    mask = None if null is None else pa.array(null)
-    return pa.FixedSizeListArray.from_arrays(pa.array(x.reshape(-1)), x.shape[1], mask=mask)
+    mask = None if null is None else _arrow(null)
+    return pa.FixedSizeListArray.from_arrays(_arrow(x.reshape(-1)), x.shape[1], mask=mask)
 
 
 def write(ds, file: BinaryIO) -> None:
@@ -30,19 +58,19 @@ def write(ds, file: BinaryIO) -> None:
     final = np.zeros_like(ds.observations)
     final[last] = ds.final_observations
     columns = {
-        "episode": pa.array(ds.episode_index.astype(np.int64, copy=False)),
-        "step": pa.array(
-            np.arange(ds.num_steps) - np.repeat(ds.episode_starts, ds.episode_lengths)
+        "episode": _arrow(ds.episode_index.astype(np.int64, copy=False)),
+        "step": _arrow(
+            (np.arange(ds.num_steps) - np.repeat(ds.episode_starts, ds.episode_lengths)).astype(np.int64)
         ),
         "observation": _vectors(ds.observations),
-        "action": pa.array(ds.actions) if ds.discrete else _vectors(ds.actions),
-        "reward": pa.array(ds.rewards),
-        "terminal": pa.array(ds.terminals),
-        "timeout": pa.array(ds.timeouts),
+        "action": _arrow(ds.actions) if ds.discrete else _vectors(ds.actions),
+        "reward": _arrow(ds.rewards),
+        "terminal": _arrow(ds.terminals),
+        "timeout": _arrow(ds.timeouts),
         "final_observation": _vectors(final, null=~is_last),
     }
     if ds.behavior_probs is not None:
-        columns["behavior_prob"] = pa.array(ds.behavior_probs)
+        columns["behavior_prob"] = _arrow(ds.behavior_probs)
     table = pa.table(columns, metadata={b"tether": header_json(ds).encode()})
     # Dictionaries pay off for the integer columns only; on float columns they made reading a
     # 1M x 17 observation column 4x slower. Page checksums turn a flipped byte into an error on
@@ -60,6 +88,10 @@ def read(path: Path) -> dict:
     except (pa.ArrowException, OSError) as e:
         detail = " ".join(str(e).split()) or type(e).__name__
         raise DatasetError(f"{origin} is not a readable Parquet file: {detail}") from None
+    finally:
+        # Arrow's allocator keeps the decoded batches' pages for reuse: on a 1M x 17 set that was
+        # 150 MB held after the arrays were copied out. Nothing Arrow-side outlives the read.
+        pa.default_memory_pool().release_unused()
 
 
 def _column(
@@ -68,6 +100,7 @@ def _column(
     expected: pa.DataType | str,
     origin: str,
     present: np.ndarray | None = None,
+    into: np.ndarray | None = None,
 ) -> np.ndarray:
     """One column as a NumPy array of its non-null rows; ``present``: the rows that must be set.
 
@@ -86,12 +119,13 @@ def _column(
     if present is None:
         present = np.ones(pf.metadata.num_rows, dtype=bool)
     rows = int(present.sum())
-    dtype = (t.value_type if vector else t).to_pandas_dtype()
-    out = np.empty((rows, t.list_size) if vector else rows, dtype=dtype)
+    dtype = DTYPES[t.value_type if vector else t]
+    shape = (rows, t.list_size) if vector else (rows,)
+    out = into if into is not None and into.shape == shape and into.dtype == dtype else np.empty(shape, dtype)
     row = filled = 0
     for batch in pf.iter_batches(batch_size=BATCH_ROWS, columns=[name]):
         arr = batch.column(0)
-        valid = arr.is_valid().to_numpy(zero_copy_only=False)
+        valid = _numpy(arr.is_valid())
         wrong = np.flatnonzero(valid != present[row : row + len(arr)])
         if len(wrong):
             i = int(wrong[0])
@@ -99,7 +133,7 @@ def _column(
             raise DatasetError(
                 f"column {name} is {state} at row {row + i}, where it must be {must}, in {origin}"
             )
-        values = (arr.flatten() if vector else arr.drop_null()).to_numpy(zero_copy_only=False)
+        values = _numpy(arr.flatten() if vector else arr.drop_null())
         k = int(valid.sum())
         out[filled : filled + k] = values.reshape(out[filled : filled + k].shape)
         row += len(arr)
@@ -145,14 +179,21 @@ def _read(pf: pq.ParquetFile, origin: str) -> dict:
     if "behavior_prob" in pf.schema_arrow.names:
         probs = _column(pf, "behavior_prob", pa.float32(), origin)
     discrete = isinstance(space, Discrete)
+    # observations and final observations as the two halves of one array: the engine's device
+    # copy takes it as it is, with no concatenated copy on the host
+    t = pf.schema_arrow.field("observation").type if "observation" in pf.schema_arrow.names else None
+    joint = (np.empty((n + len(starts), t.list_size), np.float32)
+             if t is not None and pa.types.is_fixed_size_list(t) and t.value_type == pa.float32() else None)
+    observations = _column(pf, "observation", VECTOR, origin, into=None if joint is None else joint[:n])
     return dict(
-        observations=_column(pf, "observation", VECTOR, origin),
+        observations=observations,
         actions=_column(pf, "action", pa.int64() if discrete else VECTOR, origin),
         rewards=_column(pf, "reward", pa.float32(), origin),
         terminals=_column(pf, "terminal", pa.bool_(), origin),
         timeouts=_column(pf, "timeout", pa.bool_(), origin),
         episode_starts=starts,
-        final_observations=_column(pf, "final_observation", VECTOR, origin, present=is_last),
+        final_observations=_column(pf, "final_observation", VECTOR, origin, present=is_last,
+                                   into=None if joint is None else joint[n:]),
         action_space=space,
         behavior_probs=probs,
         metadata=metadata,
