@@ -19,6 +19,9 @@ from tether import trials
 from tether.engine import Run, train
 from tether.engine.folder import RunFolder
 
+# ray.init starts its processes with fork + exec from this multithreaded process; JAX warns of any fork
+pytestmark = pytest.mark.filterwarnings(r"ignore:os\.fork\(\) was called:RuntimeWarning")
+
 
 def leaves(run) -> list[np.ndarray]:
     return [np.asarray(x) for x in jax.tree.leaves(run.state)]

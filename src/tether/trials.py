@@ -18,6 +18,7 @@ import math
 import os
 import shutil
 import sys
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -195,13 +196,10 @@ def connected(address: str, runtime_env: dict | None = None):
         if runtime_env:
             kwargs["runtime_env"] = runtime_env
         try:
-            if address == "auto":
-                try:
-                    ray.init(address="auto", **kwargs)
-                except ConnectionError:
-                    ray.init(**kwargs)
-            else:
-                ray.init(address=ray_address(address), **kwargs)
+            with warnings.catch_warnings():
+                # ray.init starts its processes with fork + exec; JAX warns of any fork
+                warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
+                _init(ray, address, kwargs)
         except (ConnectionError, ValueError, RuntimeError) as e:
             first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             raise ConfigError(f"--ray {address}: cannot connect to a Ray cluster ({first})") from None
@@ -211,6 +209,16 @@ def connected(address: str, runtime_env: dict | None = None):
     finally:
         if started:
             ray.shutdown()
+
+
+def _init(ray, address: str, kwargs: dict) -> None:
+    if address == "auto":
+        try:
+            ray.init(address="auto", **kwargs)
+        except ConnectionError:
+            ray.init(**kwargs)
+    else:
+        ray.init(address=ray_address(address), **kwargs)
 
 
 def reachable(address: str, timeout: float = 5.0) -> None:
