@@ -113,3 +113,38 @@ def test_an_unreachable_cluster_is_one_line(data_file, tmp_path):
     spec = write_spec(tmp_path, data_file)
     assert_one_line_error(run_cli("sweep", spec, "--out", tmp_path / "o", "--ray", "127.0.0.1:1"),
                           "--ray 127.0.0.1:1: cannot connect to a Ray cluster there")
+
+
+def test_a_trial_restored_from_its_checkpoint_alone_ends_as_an_uninterrupted_one(data_file, tmp_path):
+    """What a Ray retry on a node without the run folder does: the folder is rebuilt from the
+    files a trial reports as its checkpoint (the record and the newest state), and the run
+    continues from there to the parameters an uninterrupted run has."""
+    import shutil
+
+    import jax
+
+    from tether import trials
+    from tether.engine.folder import CHECKPOINT_DIR
+
+    def trial(folder, steps):
+        return trials.Trial("t", str(data_file), "cql", {"hidden": [8], "alpha": 1.0}, str(folder), steps=steps,
+                            seeds=2, batch_size=32, chunk_size=50, checkpoint_every=100, diagnostics=False)
+
+    trials.run_trial(trial(tmp_path / "cut", 200))
+    saved = tmp_path / "reported"  # as the trainable reports it
+    (saved / CHECKPOINT_DIR).mkdir(parents=True)
+    for name in trials.RECORD_FILES:
+        if (tmp_path / "cut" / name).exists():
+            shutil.copy2(tmp_path / "cut" / name, saved / name)
+    newest = sorted((tmp_path / "cut" / CHECKPOINT_DIR).iterdir())[-1]
+    shutil.copy2(newest, saved / CHECKPOINT_DIR / newest.name)
+    trials.restore_folder(saved, tmp_path / "elsewhere")
+    resumed = trials.run_trial(trial(tmp_path / "elsewhere", 400))
+    whole = trials.run_trial(trial(tmp_path / "whole", 400))
+    assert resumed.step == 400
+    for a, b in zip(jax.tree.leaves(resumed.state), jax.tree.leaves(whole.state), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # a folder at least as new as the checkpoint is left as it is
+    before = (tmp_path / "whole" / "metrics.jsonl").read_bytes()
+    trials.restore_folder(saved, tmp_path / "whole")
+    assert (tmp_path / "whole" / "metrics.jsonl").read_bytes() == before
