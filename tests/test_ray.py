@@ -125,7 +125,7 @@ alpha = 1.0
 """
 
 
-@pytest.mark.slow  # 50 s: a second driver process and 30 000-update runs, for the window to kill in
+@pytest.mark.slow  # 30 s: a second driver process and 30 000-update runs, for the window to kill in
 def test_a_killed_driver_resumes_without_retraining_finished_trials(cluster, data_file, tmp_path):
     """A sweep's driver, its own process on the module's cluster, killed once the bc run has
     finished and the cql run is under way; --resume restores the Tune experiment."""
@@ -163,7 +163,6 @@ def test_a_killed_driver_resumes_without_retraining_finished_trials(cluster, dat
     assert same_parameters(Run.load(cql.path), whole)
 
 
-@pytest.mark.slow  # 20 s: two fits; the trials' equality is the fast tier's (the first test)
 def test_fit_on_ray_trains_the_candidates_it_trains_here(cluster, tmp_path):
     from test_fit import TINY, bandit, known_coverage  # noqa: F401  (the fit tests' tiny setting)
     from tether import pipeline
