@@ -21,6 +21,8 @@ jax.config.update("jax_disable_most_optimizations", True)
 # runs (a program compiled before is loaded, a changed one compiles anew). A fresh machine starts
 # with an empty cache. TETHER_TEST_XLA_CACHE=off disables it, or names another folder.
 _cache = os.environ.get("TETHER_TEST_XLA_CACHE", str(Path.home() / ".cache" / "tether" / "xla-tests"))
+# The commands that tests start as processes use the same folder (tether.xla.use_compilation_cache).
+os.environ["TETHER_XLA_CACHE"] = _cache
 if _cache != "off":
     jax.config.update("jax_compilation_cache_dir", _cache)
     # programs that compile in under 50 ms (single eager operations) cost more to write than to redo

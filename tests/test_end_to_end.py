@@ -34,3 +34,26 @@ def test_the_installed_script_fails_in_one_line_and_writes_nothing(tmp_path):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("tether: error: ") and "missing.parquet" in lines[0]
     assert "Traceback" not in proc.stderr and not (tmp_path / "runs").exists()
+
+
+def test_the_command_keeps_its_compiled_programs_for_the_next_one(tmp_path):
+    """tether.xla.use_compilation_cache: the command turns JAX's persistent cache on (through
+    JAX's environment variables, before JAX is imported) in $TETHER_XLA_CACHE; a second
+    identical command compiles nothing new there; TETHER_XLA_CACHE=off leaves it off."""
+    rollouts("CartPole-v1", episodes=3, seed=0).save(tmp_path / "cartpole.parquet")
+    # every program cached (no compile-time threshold), so that "nothing new" cannot depend on timing
+    env = {**{k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"},
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
+
+    def train(out, cache):
+        return subprocess.run([sys.executable, "-m", "tether", "train", "--algo", "bc", "--dataset",
+                               "cartpole.parquet", "--steps", "20", "--chunk-size", "10", "--set", "hidden=8",
+                               "--no-diagnostics", "--out", out], capture_output=True, text=True, cwd=tmp_path,
+                              timeout=300, env={**env, "TETHER_XLA_CACHE": cache})
+
+    assert train("runs/a", str(tmp_path / "xla")).returncode == 0
+    first = sorted(p.name for p in (tmp_path / "xla").iterdir())
+    assert first  # the programs of a training run
+    assert train("runs/b", str(tmp_path / "xla")).returncode == 0
+    assert sorted(p.name for p in (tmp_path / "xla").iterdir()) == first  # loaded, none compiled anew
+    assert train("runs/c", "off").returncode == 0 and not (tmp_path / "off").exists()

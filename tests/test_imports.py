@@ -21,7 +21,7 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 # "pkg.*" is a package and everything in it; a plain name is that module alone.
 LAYERS: list[tuple[str, tuple[str, ...], str]] = [
     ("base", ("tether._version", "tether.errors", "tether.atomic", "tether.extras", "tether.progress",
-              "tether.domains"),
+              "tether.domains", "tether.xla"),
      "leaves that every module may use: the version, the errors, atomic writes, the extras gate, "
      "progress lines, the domains of options and arguments"),
     ("data", ("tether.data.*",),

@@ -694,6 +694,9 @@ def _print_table(title: str, columns: list[str], rows: list[list]) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point: every error a person can fix is one line on stderr and exit code 2."""
+    from tether.xla import use_compilation_cache
+
+    use_compilation_cache()  # a command's programs compile once per machine, not once per command
     try:
         cli.main(args=argv, prog_name="tether", standalone_mode=False)
     except click.exceptions.Exit as e:

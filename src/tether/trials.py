@@ -140,6 +140,9 @@ def trainable(config: dict) -> None:
     """The Ray Tune function trainable of one trial (config["trial"]: Trial.to_config())."""
     import tempfile
 
+    from tether.xla import use_compilation_cache
+
+    use_compilation_cache()  # a worker loads what another compiled for the same algorithm and shapes
     tune = _tune()
     trial = Trial.from_config(config["trial"])
     checkpoint = tune.get_checkpoint()
