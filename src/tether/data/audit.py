@@ -20,7 +20,9 @@ AUDIT_STATES = 2_000  # states at which state-conditional coverage is measured
 NEIGHBOUR_POOL = 200_000  # at most this many logged steps are searched for neighbours
 RARE_SHARE = 0.05  # an action below this share of a state's neighbours is "rarely taken there"
 RARE_ACTION = 0.01  # an action below this share of all steps gets a warning of its own
-_BLOCK = 16_384  # dataset rows per distance block: bounds memory at P × _BLOCK floats
+_BLOCK = 4_096  # dataset rows per distance block: bounds memory at a few P × _BLOCK floats
+# (at 16 384 rows the 1 024 probe states' search peaked 450 MB above the process: the divergence
+# monitor's start set a training run's peak)
 
 
 def standardize(obs: np.ndarray, reference: np.ndarray) -> np.ndarray:
@@ -59,11 +61,10 @@ def _merge_block_impl(q, block, best_d, best_i, start, valid, k):
 
     d = (q * q).sum(1, keepdims=True) - 2.0 * q @ block.T + (block * block).sum(1)[None, :]
     d = jnp.where(jnp.arange(block.shape[0])[None, :] < valid, d, jnp.inf)
-    cand_d = jnp.concatenate([best_d, d], axis=1)
-    cand_i = jnp.concatenate([best_i, start + jnp.arange(block.shape[0], dtype=jnp.int32)[None, :]
-                              .repeat(q.shape[0], 0)], axis=1)
-    neg, pos = jax.lax.top_k(-cand_d, k)
-    return -neg, jnp.take_along_axis(cand_i, pos, axis=1)
+    neg, pos = jax.lax.top_k(-jnp.concatenate([best_d, d], axis=1), k)
+    # positions below k are the best so far, the others rows of this block (no [Q, B] index array)
+    kept = jnp.take_along_axis(best_i, jnp.minimum(pos, k - 1), axis=1)
+    return -neg, jnp.where(pos < k, kept, start + pos - k).astype(jnp.int32)
 
 
 def _merge_block(q, block, best_d, best_i, start, valid, k):
