@@ -79,10 +79,11 @@ def test_a_sweep_trains_every_run_writes_its_table_and_resumes(data_file, tmp_pa
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     # again without --resume: refused; with it, finished runs stay as they are
     assert_one_line_error(run_cli("sweep", spec, "--out", out), "already holds files", "--resume")
-    before = (out / "two" / "bc" / "metrics.jsonl").read_bytes()
+    files = [out / "two" / "bc" / name for name in ("metrics.jsonl", "params.msgpack")]
+    before = [(f.stat().st_mtime_ns, f.read_bytes()) for f in files]  # retraining would rewrite the same bytes
     proc = run_cli("sweep", spec, "--out", out, "--resume")
     assert proc.returncode == 0, proc.stderr
-    assert (out / "two" / "bc" / "metrics.jsonl").read_bytes() == before
+    assert [(f.stat().st_mtime_ns, f.read_bytes()) for f in files] == before
 
 
 @pytest.mark.parametrize("change, words", [
@@ -107,6 +108,18 @@ def test_a_bad_ray_address_is_one_line(data_file, tmp_path):
     spec = write_spec(tmp_path, data_file)
     assert_one_line_error(run_cli("sweep", spec, "--out", tmp_path / "o", "--ray", "nowhere"),
                           "'nowhere' is not auto, local or a Ray address")
+
+
+def test_a_ray_value_outside_its_domain_is_refused_before_any_work(tmp_path):
+    from test_fit import bandit
+    from tether import pipeline
+    from tether.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"ray must be auto, local or a Ray address .*got 'nowhere'"):
+        pipeline.fit(bandit(), ray="nowhere", out=tmp_path / "fit", quiet=True)
+    with pytest.raises(ConfigError, match=r"ray must be auto, local or a Ray address"):
+        sweeping.sweep(tmp_path / "missing.toml", ray="host:99999")
+    assert not (tmp_path / "fit").exists()
 
 
 def test_an_unreachable_cluster_is_one_line(data_file, tmp_path):

@@ -48,19 +48,18 @@ SEED = _range("seed")
 
 
 class RayCluster(click.ParamType):
-    """--ray's value: auto (a cluster running here, else a new local one), local (a new local one),
-    or a cluster's address (HOST:PORT or ray://HOST:PORT)."""
+    """--ray's value, as tether.domains.ARGUMENTS["ray"] parses it."""
 
     name = "auto|local|ADDRESS"
 
     def convert(self, value, param, ctx):
-        text = str(value).strip()
-        if text in ("auto", "local") or text.startswith("ray://") and len(text) > 6:
-            return text
-        host, _, port = text.rpartition(":")
-        if host and port.isdigit() and 0 < int(port) < 65536:
-            return text
-        self.fail(f"{value!r} is not auto, local or a Ray address (HOST:PORT or ray://HOST:PORT)", param, ctx)
+        from tether.domains import ARGUMENTS
+
+        domain = ARGUMENTS["ray"].inner
+        try:
+            return domain.parse(value)
+        except ValueError:
+            self.fail(f"{value!r} is not {domain.text}", param, ctx)
 
 
 def ray_option(command):

@@ -157,6 +157,25 @@ class Maybe(Domain):
         return self.inner.parse(value)
 
 
+@dataclass(frozen=True)
+class RayAddress(Domain):
+    """Where runs go on Ray: auto (a cluster started here, else a new local one), local (a new
+    local one), or a cluster's address."""
+
+    text = "auto, local or a Ray address (HOST:PORT or ray://HOST:PORT)"
+
+    def parse(self, value) -> str:
+        if not isinstance(value, str):
+            raise ValueError(value)
+        text = value.strip()
+        if text in ("auto", "local"):
+            return text
+        host, _, port = text.removeprefix("ray://").rpartition(":")
+        if host and port.isdigit() and 0 < int(port) < 65536:
+            return text
+        raise ValueError(value)
+
+
 DISCOUNT = Real(0.0, 1.0, low_open=True)  # γ = 0 learns nothing beyond one reward
 RATE = Real(0.0, low_open=True)  # a step size: 0 never moves, below 0 climbs the loss
 POSITIVE = Real(0.0, low_open=True)
@@ -189,6 +208,7 @@ ARGUMENTS: dict[str, Domain] = {
     "gamma": Maybe(DISCOUNT),  # none: the dataset's metadata gamma
     "smoothing": Maybe(Real(0.0, 10.0)),  # σ in unit actions; none: the default
     "margin": Real(),
+    "ray": Maybe(RayAddress()),  # none: in this process
 }
 
 

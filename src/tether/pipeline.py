@@ -162,27 +162,22 @@ def train_candidates(train: Dataset, budget: Budget, folder: Path, seed: int, re
     tether.trials.connected) as Ray Tune trials reading the training part from folder/../TRAIN_FILE."""
     from tether import trials
     from tether.engine import Run
-    from tether.engine.folder import RunFolder
 
     grid = trained_grid(train, budget, tabular)
     done, todo = {}, []
     for i, (algo, options) in enumerate(grid, 1):
         name = candidate_name(algo, options)
-        path = folder / name
-        run_folder = RunFolder(path)
-        if resume and run_folder.exists() and run_folder.has_params():
-            run = Run.load(path)
-            if run.step >= budget.steps:
-                say(f"candidate {i}/{len(grid)} {name}: finished before, reused")
-                done[name] = run
-                continue
-        todo.append(trials.Trial(name, train, algo, {"hidden": budget.hidden, **options}, str(path),
-                                 steps=budget.steps, seeds=budget.seeds, seed=seed,
-                                 batch_size=budget.batch_size, chunk_size=min(1000, budget.steps),
-                                 checkpoint_every=max(1000, budget.steps // 4)))
+        trial = trials.Trial(name, train, algo, {"hidden": budget.hidden, **options}, str(folder / name),
+                             steps=budget.steps, seeds=budget.seeds, seed=seed, batch_size=budget.batch_size,
+                             chunk_size=min(1000, budget.steps), checkpoint_every=max(1000, budget.steps // 4))
+        run = trials.finished(trial) if resume else None
+        if run is not None:
+            say(f"candidate {i}/{len(grid)} {name}: finished before, reused")
+            done[name] = run
+        else:
+            todo.append((i, trial))
     if ray is None:
-        for trial in todo:
-            i = 1 + [candidate_name(a, o) for a, o in grid].index(trial.name)
+        for i, trial in todo:
             say(f"candidate {i}/{len(grid)} {trial.name}: {budget.steps:,} updates × {budget.seeds} seeds")
             done[trial.name] = trials.run_trial(trial, resume=resume, progress=progress)
     elif todo:
@@ -190,7 +185,7 @@ def train_candidates(train: Dataset, budget: Budget, folder: Path, seed: int, re
         if not data_file.exists():  # the workers read the training part from the shared folder
             train.save(data_file)
         todo = [dataclasses.replace(t, data=str(data_file.resolve()), folder=str(Path(t.folder).resolve()))
-                for t in todo]
+                for _, t in todo]
         say(f"training {len(todo)} candidates as Ray Tune trials (--ray {ray})")
         trials.run(todo, ray=ray, storage=folder.parent, resume=resume, say=say)
         for trial in todo:
@@ -423,6 +418,9 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
         raise ConfigError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ConfigError(f"seed must be an integer of at least 0, got {seed!r}")
+    from tether.domains import argument
+
+    ray = argument("ray", ray)  # before any work
     spend = budget if isinstance(budget, Budget) else BUDGETS[budget]
     budget = budget if isinstance(budget, str) else "custom"
     ds = data if isinstance(data, Dataset) else load_any(data)

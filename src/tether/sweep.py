@@ -59,7 +59,7 @@ def trials_of(spec: dict, where: str | Path, out: Path) -> list:
     """The spec's trials (tether.trials.Trial), every key checked against its domain first."""
     from tether import algos
     from tether.pipeline import candidate_name
-    from tether.trials import Trial
+    from tether.trials import Trial, repeated
 
     def bad(key: str, why: str) -> ConfigError:
         return ConfigError(f"{where}: {key}: {why}")
@@ -116,10 +116,8 @@ def trials_of(spec: dict, where: str | Path, out: Path) -> list:
             label = candidate_name(algo, {k: v for k, v in point.items() if isinstance(v, (int, float))})
             trials.append(Trial(name=f"{safe_name(data)}/{label}", data=data, algo=algo, options=options,
                                 folder=str((out / safe_name(data) / label).resolve()), **settings))
-    names = [t.name for t in trials]
-    if len(set(names)) != len(names):
-        dup = sorted({n for n in names if names.count(n) > 1})[0]
-        raise bad("datasets", f"two entries give the same run folder {dup}; give each a distinct name")
+    if dup := repeated(trials):
+        raise bad("datasets", f"two entries give the same run folder {dup[0]}; give each a distinct name")
     return trials
 
 
@@ -144,8 +142,10 @@ def summary(trials: list) -> list[dict]:
 def sweep(spec_path: str | Path, *, out: str | Path | None = None, ray: str | None = None,
           resume: bool = False, progress: bool = True, say=None) -> list[dict]:
     """Run the spec's trials (on Ray when `ray` names a cluster) and write OUT/sweep.json; its rows."""
+    from tether.domains import argument
     from tether.trials import run
 
+    ray = argument("ray", ray)  # before anything is read or written
     spec = read_spec(spec_path)
     folder = Path(out if out is not None else spec.get("out", f"sweep-{Path(spec_path).stem}"))
     if folder.exists() and not folder.is_dir():

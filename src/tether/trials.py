@@ -283,13 +283,20 @@ def _dirname(trial) -> str:
     return f"{trial.config['trial']['name'].replace('/', '--')}-{trial.trial_id}"
 
 
+def repeated(trials: list[Trial]) -> list[str]:
+    """The names more than one of `trials` has (each names its run folder), sorted."""
+    names = [t.name for t in trials]
+    return sorted({n for n in names if names.count(n) > 1})
+
+
 def run(trials: list[Trial], *, ray: str | None = None, storage: Path | None = None, resume: bool = False,
         progress: bool = True, say=None) -> None:
     """Every trial: in this process (`ray` None), or as Ray Tune trials on the cluster `ray`
     names ("auto", "local" or an address), Ray's state under `storage`."""
-    names = [t.name for t in trials]
-    if len(set(names)) != len(names):
-        dup = sorted({n for n in names if names.count(n) > 1})
+    from tether.domains import argument
+
+    ray = argument("ray", ray)
+    if dup := repeated(trials):
         raise ConfigError(f"trial names must be unique; repeated: {', '.join(dup)}")
     if ray is None:
         run_local(trials, resume=resume, progress=progress, say=say)
