@@ -122,18 +122,26 @@ def restore_folder(checkpoint: Path, folder: Path) -> None:
     """Where the run folder lacks the state a trial's checkpoint holds (a node without the shared
     storage, or a folder lost), put the checkpoint's files there; otherwise leave it alone (it is
     at least as new: the engine resumes from its newest checkpoint)."""
-    from tether.engine.folder import CHECKPOINT_DIR, RunFolder
+    from tether.engine.folder import RunFolder
 
     held = RunFolder(folder).latest_checkpoint_step() if folder.is_dir() else None
     theirs = RunFolder(checkpoint).latest_checkpoint_step()
     if theirs is None or held is not None and held >= theirs:
         return
-    (folder / CHECKPOINT_DIR).mkdir(parents=True, exist_ok=True)
+    copy_state(checkpoint, folder, RunFolder(checkpoint).checkpoints())
+
+
+def copy_state(source: Path, target: Path, checkpoints: list[Path]) -> None:
+    """A run folder's record (RECORD_FILES) and the given checkpoint files, from `source` into
+    `target`: what a trial's checkpoint holds, either way."""
+    from tether.engine.folder import CHECKPOINT_DIR
+
+    (target / CHECKPOINT_DIR).mkdir(parents=True, exist_ok=True)
     for name in RECORD_FILES:
-        if (checkpoint / name).is_file():
-            shutil.copy2(checkpoint / name, folder / name)
-    for ckpt in RunFolder(checkpoint).checkpoints():
-        shutil.copy2(ckpt, folder / CHECKPOINT_DIR / ckpt.name)
+        if (source / name).is_file():
+            shutil.copy2(source / name, target / name)
+    for ckpt in checkpoints:
+        shutil.copy2(ckpt, target / CHECKPOINT_DIR / ckpt.name)
 
 
 def trainable(config: dict) -> None:
@@ -156,31 +164,21 @@ def trainable(config: dict) -> None:
             tune.report(metrics)
             return
         with tempfile.TemporaryDirectory() as d:  # the record and the newest state, not the whole folder
-            from tether.engine.folder import CHECKPOINT_DIR
-
-            (Path(d) / CHECKPOINT_DIR).mkdir()
-            for name in RECORD_FILES:
-                if (Path(trial.folder) / name).is_file():
-                    shutil.copy2(Path(trial.folder) / name, Path(d) / name)
-            shutil.copy2(written, Path(d) / CHECKPOINT_DIR / written.name)
+            copy_state(Path(trial.folder), Path(d), [written])
             tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(d))
 
-    reported = []
-    run = run_trial(trial, resume=True, on_chunk=lambda *a: (reported.append(a[0]), report(*a)))
-    if not reported:  # finished before this start (a restored experiment): its last chunk, once
-        last = [m for m in run.metrics if m["step"] == run.step]
-        tune.report(chunk_report(run.step, last) if last else {"step": run.step})
+    done = finished(trial)
+    if done is not None:  # finished before this start (a restored experiment): its last chunk, once
+        last = [m for m in done.metrics if m["step"] == done.step]
+        tune.report(chunk_report(done.step, last) if last else {"step": done.step})
+        return
+    run_trial(trial, resume=True, on_chunk=report)
 
 
 def _tune():
     from tether.extras import require
 
     return require("ray.tune", extra="ray", feature="running trials on Ray (--ray)")
-
-
-def ray_address(value: str) -> str | None:
-    """--ray's value as ray.init takes it: None (start a local cluster) for "local", else itself."""
-    return None if value == "local" else value
 
 
 @contextlib.contextmanager
@@ -220,8 +218,8 @@ def _init(ray, address: str, kwargs: dict) -> None:
             ray.init(address="auto", **kwargs)
         except ConnectionError:
             ray.init(**kwargs)
-    else:
-        ray.init(address=ray_address(address), **kwargs)
+    else:  # "local": no address, a new cluster
+        ray.init(address=None if address == "local" else address, **kwargs)
 
 
 def reachable(address: str, timeout: float = 5.0) -> None:
