@@ -57,6 +57,7 @@ def one(level: str, seed: int, budget: str, patients: int | None) -> dict:
             "spibb_true": {r["policy"]: r["true_value"] for r in candidates if r["algo"] == "spibb"},
             "true": true, "behaviour_true": behaviour_true, "estimate_lower": lower, "estimate_upper": upper,
             "covers": bool(lower is not None and lower <= true <= upper),
+            "gain": None if chosen is None else [chosen.get("gain"), chosen.get("gain_lower"), chosen.get("gain_upper")],
             "best_candidate_true": max(r["true_value"] for r in candidates),
             "mean_candidate_true": float(np.mean([r["true_value"] for r in candidates])),
             "minutes": minutes, "episodes": ds.num_episodes, "reason": result.reason}

@@ -103,6 +103,22 @@ def test_the_three_decisions_follow_their_rule():
     assert fitting.decision_of(None, None, behavior, 0.95)[0] == "behavior"
 
 
+def test_a_paired_gain_decides_where_the_candidates_have_one():
+    behavior = {"value": 0.78}
+    # its own lower bound is below the behaviour's observed value, but on the same resampled
+    # episodes it is above the behaviour by at least 0.01: deploy
+    rl = {**row("spibb/seed0", 0.81, 0.77), "gain": 0.03, "gain_lower": 0.01, "gain_upper": 0.05}
+    decision, reason = fitting.decision_of(rl, None, behavior, 0.95)
+    assert decision == "deploy" and "+0.01" in reason and "same resampled episodes" in reason
+    # a lower bound above the behaviour's value whose paired gain's interval reaches below 0: not evidence
+    loose = {**row("cql/seed0", 0.9, 0.8), "gain": 0.12, "gain_lower": -0.01, "gain_upper": 0.2}
+    assert fitting.decision_of(loose, None, behavior, 0.95)[0] == "behavior"
+    # beating BC is asked of the paired gain over BC's estimate too
+    bc = {**row("bc/seed0", 0.8, 0.75), "gain": 0.02, "gain_lower": 0.005, "gain_upper": 0.04}
+    assert fitting.decision_of({**rl, "over_bc_lower": -0.002}, bc, behavior, 0.95)[0] == "bc"
+    assert fitting.decision_of({**rl, "over_bc_lower": 0.002}, bc, behavior, 0.95)[0] == "deploy"
+
+
 def test_fit_decides_writes_its_evidence_and_resumes(tmp_path, capsys, known_coverage):
     ds = bandit(150)
     out = tmp_path / "fit"

@@ -33,7 +33,12 @@ DECISIONS = ("deploy", "bc", "behavior")
 SPLIT = (0.6, 0.2, 0.2)  # train, select, test: shares of the episodes
 MIN_EPISODES = 30  # below this the evaluation parts are too small to decide anything
 DECISION_FILE, SPLIT_FILE, REPORT_FILE = "decision.json", "split.json", "report.html"
-TRAIN_FILE = "train-part.parquet"  # the training part as a file, for candidates trained on Ray
+TRAIN_FILE = "train-part.parquet"
+# On tabular data fit decides with the count model, its training part's counts standing in for the
+# pairs a held-out part never shows (tether.ope.model): importance weights of policies that act
+# greedily over many steps are too thin there (on ICU-Sepsis WDR's 95% intervals of SPIBB policies
+# span 0.2 to 0.4 on 4,000 episodes, the count model's about 0.04)
+FIT_PREFERENCE = {"tabular": "model"}  # the training part as a file, for candidates trained on Ray
 
 
 @dataclass(frozen=True)
@@ -287,8 +292,9 @@ def calibration_words(kind: str) -> str:
 
 def choose_method(ds: Dataset, method: str | None, tab=False) -> tuple[str | None, str, str | None]:
     """(the deciding method or None, the data's kind, why none) for fit: the one asked for, which
-    must be calibrated for the data's kind, else the first calibrated (calibration.default_method);
-    `tab` the data's tabular_states where already computed."""
+    must be calibrated for the data's kind, else FIT_PREFERENCE's for the kind where calibrated,
+    else the first calibrated (calibration.default_method); `tab` the data's tabular_states where
+    already computed."""
     from tether.ope import calibration
 
     kind = calibration.kind_of(ds, tab)
@@ -297,7 +303,8 @@ def choose_method(ds: Dataset, method: str | None, tab=False) -> tuple[str | Non
         if problem:
             raise ConfigError(f"--method {method}: {problem}")
         return method, kind, None
-    found = calibration.default_method(kind)
+    preferred = FIT_PREFERENCE.get(kind)
+    found = preferred if preferred and calibration.calibrated(preferred, kind) else calibration.default_method(kind)
     return found, kind, None if found else calibration.refusal("wdr", kind)
 
 
@@ -355,43 +362,80 @@ def selection_confidence(candidates: int, confidence: float) -> float:
 
 
 def estimate(policies, names, kinds, part: Dataset, method: str, budget: Budget, seed: int, support=None,
-             confidence: float | None = None):
-    """Every policy's estimate on one part of the data, with the gate's checks per candidate;
-    `support` a whole_log_support function (tabular data); `confidence` of the intervals
-    (default: tether.ope.core.DEFAULT_CONFIDENCE)."""
-    from tether.ope.core import DEFAULT_CONFIDENCE
+             confidence: float | None = None, fallback: Dataset | None = None):
+    """Every policy's estimate on one part of the data, with the gate's checks per candidate and
+    its paired gain over the behaviour (gain, gain_lower, gain_upper: the estimate minus the
+    observed mean, over the same resampled episodes); `support` a whole_log_support function
+    (tabular data); `confidence` of the intervals (default: tether.ope.core.DEFAULT_CONFIDENCE);
+    `fallback` the counts the model estimator uses for pairs `part` never shows."""
+    from tether.ope.core import DEFAULT_CONFIDENCE, paired_gain
     from tether.ope.evaluate import evaluate
     from tether.ope.gate import decide
 
+    level = DEFAULT_CONFIDENCE if confidence is None else confidence
     methods = [method] if method == "fqe" else [method, "fqe"]  # FQE's value is shown beside the method's
     ev = evaluate(policies, part, methods, names=names, bootstrap=budget.bootstrap, seed=seed,
                   fqe_steps=budget.fqe_steps, fqe_bootstrap=None if method == "fqe" else 0,
-                  behavior="auto" if support is None else support(part),
-                  confidence=DEFAULT_CONFIDENCE if confidence is None else confidence)
+                  behavior="auto" if support is None else support(part), confidence=level,
+                  model_fallback=fallback)
     gate = decide(ev, method=method, kinds=kinds, calibrated_only=False)  # fit chose a calibrated method
     rows = [_row(p, method, g) for p, g in zip(ev.policies, gate.candidates, strict=True)]
+    for p, row in zip(ev.policies, rows, strict=True):
+        gain = paired_gain(p.estimates[method], ev.behavior, level) if row.get("usable") else None
+        if gain is not None:
+            row.update(gain=gain[0], gain_lower=gain[1], gain_upper=gain[2])
     return ev, rows
 
 
+def _clears(row: dict, base: float) -> bool:
+    """Whether a test row beats the behaviour: its paired gain's lower bound above 0, or (no paired
+    resamples) its own lower bound above the behaviour's observed value."""
+    if row.get("gain_lower") is not None:
+        return row["gain_lower"] > 0
+    return row["lower"] > base
+
+
+def _beats_bc(rl: dict, bc: dict | None) -> bool:
+    if bc is None or not bc.get("usable"):
+        return True
+    if rl.get("over_bc_lower") is not None:
+        return rl["over_bc_lower"] > 0
+    return rl["lower"] > bc["value"]
+
+
+def _evidence(row: dict, base: float, pct: str) -> str:
+    if row.get("gain_lower") is not None:
+        return (f"its estimated gain over the behaviour's observed {base:.4g} is {row['gain']:+.4g}, "
+                f"{pct} interval [{row['gain_lower']:+.4g}, {row['gain_upper']:+.4g}] over the same "
+                "resampled episodes")
+    return f"the {pct} lower bound of its estimate is {row['lower']:.4g}, against the behaviour's observed {base:.4g}"
+
+
 def decision_of(rl: dict | None, bc: dict | None, behavior: dict, confidence: float) -> tuple[str, str]:
-    """The decision and its one-sentence reason, from the finalists' test-part rows."""
+    """The decision and its one-sentence reason, from the finalists' test-part rows: a candidate
+    beats the behaviour when its paired gain's interval lies above 0 (_clears), and the offline-RL
+    finalist beats BC when its paired gain over BC's estimate does (over_bc_lower)."""
     pct = f"{100 * confidence:g}%"
     base = behavior["value"]
     bc_value = None if bc is None else bc["value"]
-    if rl is not None and rl.get("usable") and rl["lower"] > base and (bc_value is None or rl["lower"] > bc_value):
-        versus_bc = "no BC estimate was usable" if bc_value is None else f"BC's estimate {bc_value:.4g}"
-        return "deploy", (f"Deploy {rl['policy']}: on the held-out test episodes the {pct} lower bound of "
-                          f"its estimate is {rl['lower']:.4g}, above the behaviour's observed {base:.4g} "
+    if rl is not None and rl.get("usable") and _clears(rl, base) and _beats_bc(rl, bc):
+        if bc is None or not bc.get("usable"):
+            versus_bc = "no BC estimate was usable"
+        elif rl.get("over_bc_lower") is not None:
+            versus_bc = f"its gain over BC's estimate {bc_value:.4g} has lower bound {rl['over_bc_lower']:+.4g}"
+        else:
+            versus_bc = f"its lower bound is above BC's estimate {bc_value:.4g}"
+        return "deploy", (f"Deploy {rl['policy']}: on the held-out test episodes {_evidence(rl, base, pct)}, "
                           f"and {versus_bc}.")
-    if bc is not None and bc.get("usable") and bc["lower"] > base:
+    if bc is not None and bc.get("usable") and _clears(bc, base):
         why = ("no offline-RL candidate's estimate was usable" if rl is None or not rl.get("usable") else
-               f"the best offline-RL candidate, {rl['policy']}, has lower bound {rl['lower']:.4g}, "
-               f"not above both the behaviour's {base:.4g} and BC's {bc_value:.4g}")
-        return "bc", (f"Use BC ({bc['policy']}): its {pct} lower bound {bc['lower']:.4g} on the held-out "
-                      f"test episodes is above the behaviour's observed {base:.4g}, and {why}.")
-    best = max((r for r in (rl, bc) if r is not None and r.get("usable")), key=lambda r: r["lower"], default=None)
+               f"the best offline-RL candidate, {rl['policy']}, does not beat both the behaviour and BC "
+               f"with {pct} confidence")
+        return "bc", f"Use BC ({bc['policy']}): on the held-out test episodes {_evidence(bc, base, pct)}, and {why}."
+    best = max((r for r in (rl, bc) if r is not None and r.get("usable")),
+               key=lambda r: r["gain_lower"] if r.get("gain_lower") is not None else r["lower"] - base, default=None)
     detail = ("no candidate's estimate was usable" if best is None else
-              f"the best lower bound, {best['policy']}'s, is {best['lower']:.4g}")
+              f"the best, {best['policy']}: {_evidence(best, base, pct)}")
     return "behavior", (f"Keep the behaviour policy: nothing beats its observed {base:.4g} on the held-out "
                         f"test episodes with {pct} confidence ({detail}).")
 
@@ -500,13 +544,13 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
         raise ConfigError("every candidate diverged; nothing is left to evaluate")
     support = whole_log_support(ds, tab)
     chooser = selection_confidence(len(policies), DEFAULT_CONFIDENCE)
-    _, rows = estimate(policies, names, kinds, select, method, spend, seed, support, chooser)
+    _, rows = estimate(policies, names, kinds, select, method, spend, seed, support, chooser, fallback=train)
     for row, role, (name, algo, options, _, s) in zip(rows, kinds, sources, strict=True):
         row.update(candidate=name, algo=algo, options=options, seed=s, kind=role, confidence=chooser)
 
-    def best(kind):
+    def best(kind):  # the largest lower bound of the paired gain (else of the estimate) at the chooser's level
         usable = [i for i, r in enumerate(rows) if r["kind"] == kind and r.get("usable")]
-        return max(usable, key=lambda i: rows[i]["lower"], default=None)
+        return max(usable, key=lambda i: rows[i].get("gain_lower", rows[i]["lower"]), default=None)
 
     finalists = [i for i in (best("rl"), best("bc")) if i is not None]
     say(f"5/5 deciding on the test part: {', '.join(names[i] for i in finalists) or 'no usable candidate'}")
@@ -515,11 +559,18 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
     if finalists:
         final_policies = [policy_on(sources[i][3], sources[i][4], test) for i in finalists]
         ev, trows = estimate(final_policies, [names[i] for i in finalists], [kinds[i] for i in finalists],
-                             test, method, spend, seed, support)
+                             test, method, spend, seed, support, fallback=train)
         behavior_ev = ev.behavior
         for i, tr in zip(finalists, trows, strict=True):
             test_rows[kinds[i]] = {**tr, "candidate": rows[i]["candidate"], "algo": rows[i]["algo"],
                                    "options": rows[i]["options"], "seed": rows[i]["seed"]}
+        if len(finalists) == 2 and test_rows["rl"].get("usable") and test_rows["bc"].get("usable"):
+            from tether.ope.core import DEFAULT_CONFIDENCE as level, paired_gain
+
+            rl_e, bc_e = (p.estimates[method] for p in ev.policies)
+            over = paired_gain(rl_e, bc_e, level)
+            if over is not None:
+                test_rows["rl"].update(over_bc=over[0], over_bc_lower=over[1], over_bc_upper=over[2])
     else:
         from tether.ope.core import behavior_value, dataset_gamma
 
@@ -614,6 +665,10 @@ def _fmt(x) -> str:
     return "—" if x is None else f"{x:.4g}"
 
 
+def _gain(row: dict, key: str) -> str:
+    return f"{row[key]:+.4g} [{row[key + '_lower']:+.4g}, {row[key + '_upper']:+.4g}]"
+
+
 def _write_report(result: Fit, ds: Dataset, budget: str, method: str, simulator: bool) -> Path:
     from tether.report.document import Document
 
@@ -626,6 +681,8 @@ def _write_report(result: Fit, ds: Dataset, budget: str, method: str, simulator:
     if result.chosen is not None:
         c = result.chosen
         lines.append(f"Chosen: {c['policy']} ({method}): {_fmt(c['value'])} [{_fmt(c['lower'])}, {_fmt(c['upper'])}]"
+                     + (f"; gain over the behaviour {_gain(c, 'gain')}" if c.get("gain") is not None else "")
+                     + (f"; over BC {_gain(c, 'over_bc')}" if c.get("over_bc") is not None else "")
                      + (f"; true value {_fmt(c.get('true_value'))} (simulator)" if simulator else "") + ".")
     if simulator:
         lines.append(f"Simulator data: the true values below are exact ({ds.metadata.get('simulator')}'s "
@@ -634,7 +691,9 @@ def _write_report(result: Fit, ds: Dataset, budget: str, method: str, simulator:
     s = result.split
     doc.para(f"Episodes split by seed {s['seed']}: {s['train']} to train on, {s['select']} to choose the "
              f"finalists on, {s['test']} to decide on (no candidate was trained or chosen on them). "
-             f"Budget {budget}; estimator {method} with a bootstrap interval.")
+             f"Budget {budget}; estimator {method} with a bootstrap interval. A candidate's gain is its "
+             "estimate minus the behaviour's observed value on the same resampled episodes, so the two "
+             "estimates' common noise cancels; the decision asks that gain's interval to lie above 0.")
     if result.warnings:
         doc.heading("What weakens the evidence")
         doc.bullets(result.warnings)
@@ -643,13 +702,15 @@ def _write_report(result: Fit, ds: Dataset, budget: str, method: str, simulator:
     if levels:
         doc.para(f"Intervals at {100 * max(levels):.4g}%: the 95% level corrected (Bonferroni) for choosing "
                  "among the candidates, which favours a candidate whose estimate is precise.")
-    header = ["policy", method, "interval", "fqe", "usable"] + (["true value (simulator)"] if simulator else [])
+    header = (["policy", method, "interval", "gain over the behaviour", "fqe", "usable"]
+              + (["true value (simulator)"] if simulator else []))
     table = []
     for r in result.candidates:
         if "policy" not in r:
-            table.append([r["candidate"], "—", "—", "—", r["why"]] + (["—"] if simulator else []))
+            table.append([r["candidate"], "—", "—", "—", "—", r["why"]] + (["—"] if simulator else []))
             continue
         table.append([r["policy"], _fmt(r["value"]), f"[{_fmt(r['lower'])}, {_fmt(r['upper'])}]",
+                      _gain(r, "gain") if r.get("gain") is not None else "—",
                       _fmt(r.get("fqe")), "yes" if r.get("usable") else r.get("why", "no")]
                      + ([_fmt(r.get("true_value"))] if simulator else []))
     doc.table(header, table)

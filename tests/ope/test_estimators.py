@@ -208,3 +208,54 @@ def test_estimate_entry_point_and_json(two_state_data):
     assert d["supported"] and d["value"] == pytest.approx(0.9)
     e = estimate(TabularPolicy(NAIVE), two_state_data, "wis")
     assert e.to_dict()["value"] is None and e.to_dict()["unsupported"]
+
+
+def _one_state(actions, rewards, origin):
+    """One-step episodes from one state, the behaviour's probabilities (0.5 each) logged."""
+    from tether.data import Dataset, Discrete
+
+    n = len(actions)
+    obs = np.tile(np.asarray([[1.0, 0.0]], np.float32), (n, 1))
+    return Dataset.from_transitions(obs, np.asarray(actions, np.int64), np.asarray(rewards, np.float32),
+                                    np.zeros_like(obs), np.ones(n, bool), np.zeros(n, bool), Discrete(2),
+                                    behavior_probs=np.full(n, 0.5, np.float32), metadata={"gamma": 0.9},
+                                    origin=origin)
+
+
+def test_the_count_model_takes_the_pairs_a_part_lacks_from_its_fallback():
+    rng = np.random.default_rng(0)
+    part = _one_state(np.zeros(40), rng.random(40) < 0.3, "part")  # only action 0 shown
+    other = _one_state(np.r_[np.zeros(30), np.ones(30)], np.r_[np.ones(30), rng.random(30) < 0.6], "other")
+    mixed = TabularPolicy(np.array([[0.5, 0.5]]))
+    assert "never shows" in model.estimate(mixed, part).unsupported
+    e = model.estimate(mixed, part, fallback=other, bootstrap=200)
+    # action 0 from the part alone (the fallback's action-0 rewards, all 1, are not used); action 1 from the fallback
+    r0, r1 = part.rewards.mean(), other.rewards[other.actions == 1].mean()
+    assert e.value == pytest.approx(0.5 * r0 + 0.5 * r1, abs=1e-6)
+    assert e.details["fallback"] == "other" and e.details["fallback_visits"] == pytest.approx(0.5)
+    assert e.lower < e.value < e.upper and e.samples.shape == (200,)
+    # a policy on the part's own pairs is the part's value whatever the fallback holds
+    zero = TabularPolicy(np.array([[1.0, 0.0]]))
+    assert model.estimate(zero, part, fallback=other).value == pytest.approx(model.estimate(zero, part).value)
+    assert model.estimate(zero, part, fallback=other).details["fallback_visits"] == 0.0
+    # a pair neither shows is refused
+    only_zero = _one_state(np.zeros(10), np.ones(10), "zeros")
+    assert "neither the data nor its fallback" in model.estimate(mixed, part, fallback=only_zero).unsupported
+
+
+def test_a_paired_gain_cancels_the_noise_two_estimates_share():
+    from tether.ope.core import paired_gain
+
+    rng = np.random.default_rng(1)
+    d = _one_state(rng.random(80) < 0.5, rng.random(80) < 0.5, "coin")
+    base = behavior_value(d, bootstrap=300, seed=3)
+    inp = prepare(TabularPolicy(np.array([[0.5, 0.5]])), d)  # the behaviour itself: every weight is 1
+    same = importance.from_inputs("is", inp, bootstrap=300, seed=3)
+    assert same.value == pytest.approx(base.value) and same.upper - same.lower > 0.1
+    gain, lo, hi = paired_gain(same, base, 0.95)
+    assert gain == pytest.approx(0.0) and lo == pytest.approx(0.0) and hi == pytest.approx(0.0)
+    # other seeds' resamples do not pair: the difference then has the width of both
+    other = importance.from_inputs("is", inp, bootstrap=300, seed=4)
+    _, lo, hi = paired_gain(other, base, 0.95)
+    assert hi - lo > same.upper - same.lower
+    assert paired_gain(same, base.__class__("behavior", None, None, None), 0.95) is None

@@ -223,6 +223,9 @@ class Estimate:
     details: dict = field(default_factory=dict)
     unsupported: str | None = None
     warnings: list[str] = field(default_factory=list)
+    # each bootstrap resample's value, in the order of resample_counts(episodes, bootstrap, seed):
+    # estimates of one part with one seed share their resamples, so differences pair (paired_gain)
+    samples: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @property
     def supported(self) -> bool:
@@ -393,12 +396,31 @@ def behavior_value(dataset: Dataset, gamma: float | None = None, *, bootstrap: i
     """The behaviour's own value: the mean discounted return of the logged episodes, on-policy."""
     g = dataset_gamma(dataset, gamma)
     returns = episodes_of(dataset, g).returns
-    lo, hi, _ = bootstrap_interval(lambda c: c @ returns / len(returns), len(returns), float(returns.mean()),
-                                   bootstrap=bootstrap, confidence=confidence, seed=seed)
+    lo, hi, samples = bootstrap_interval(lambda c: c @ returns / len(returns), len(returns),
+                                         float(returns.mean()), bootstrap=bootstrap, confidence=confidence,
+                                         seed=seed)
     return Estimate("behavior", float(returns.mean()), lo, hi,
                     {"episodes": len(returns), "bootstrap": bootstrap, "confidence": confidence,
                      "interval": INTERVAL_WORDS,
-                     "undiscounted_return": float(dataset.episode_returns.mean()), "gamma": g})
+                     "undiscounted_return": float(dataset.episode_returns.mean()), "gamma": g},
+                    samples=samples)
+
+
+def paired_gain(est: Estimate, base: Estimate, confidence: float) -> tuple[float, float, float] | None:
+    """(estimate − base, and the percentile interval of that difference over the resamples both
+    share) for two estimates of one part with one seed (their Estimate.samples), or None where
+    either has no resamples or fewer than half of them are defined in both. A difference of two
+    estimates on the same episodes varies less than either where they move together, as a model's
+    estimate and the on-policy mean do."""
+    if est.value is None or base.value is None or est.samples is None or base.samples is None:
+        return None
+    if len(est.samples) != len(base.samples) or len(est.samples) == 0:
+        return None
+    d = np.asarray(est.samples, np.float64) - np.asarray(base.samples, np.float64)
+    if np.isfinite(d).sum() < 0.5 * len(d):
+        return None
+    lo, hi = percentile_interval(d, confidence)
+    return est.value - base.value, lo, hi
 
 
 # ---------------------------------------------------------------------- bootstrap over episodes

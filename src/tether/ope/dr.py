@@ -94,7 +94,7 @@ def from_inputs(method: str, inp: Inputs, q: np.ndarray, *, bootstrap: int = DEF
     # and the interval misses the model's error (benchmarks/results/ope-coverage: 0.33–0.81
     # coverage below the floor, 0.91–1.00 above it)
     details["ess_horizon"] = details["ess_basis"] = effective_sample_size(inp.weights[:, horizon_step(inp) - 1])
-    return vet(Estimate(method, value, lo, hi, details, warnings=inp.warnings()),
+    return vet(Estimate(method, value, lo, hi, details, warnings=inp.warnings(), samples=samples),
                value_range(inp.dataset, inp.gamma))
 
 

@@ -85,12 +85,14 @@ def evaluate(policies: list, dataset: Dataset, methods="all", *, names: list[str
              gamma: float | None = None, behavior: str | Behavior = "auto",
              bootstrap: int = DEFAULT_BOOTSTRAP, confidence: float = DEFAULT_CONFIDENCE, seed: int = 0,
              fqe_steps: int = 20_000, fqe_bootstrap: int | None = None, fqe_config: dict | None = None,
-             state_shift: bool | shift.ShiftCheck = False) -> Evaluation:
+             state_shift: bool | shift.ShiftCheck = False, model_fallback: Dataset | None = None) -> Evaluation:
     """Each method's Estimate for each policy (an OPE Policy, or a run — tether.engine.Run or a
     run folder — for every seed of it); the behaviour model and FQE are fitted once.
     state_shift=True also runs tether.ope.shift's check for each policy (a dynamics model fitted
     once, or the one given: a ShiftCheck from shift.prepare_check on this dataset): a flagged
-    policy's fqe, dr, wdr and model estimates carry its warning."""
+    policy's fqe, dr, wdr and model estimates carry its warning. model_fallback: a dataset whose
+    counts the model estimator uses for the state-action pairs this one never shows
+    (tether.ope.model; fit passes its training part)."""
     bootstrap, confidence, seed, fqe_steps, fqe_bootstrap = arguments(
         bootstrap=bootstrap, confidence=confidence, seed=seed, fqe_steps=fqe_steps,
         fqe_bootstrap=fqe_bootstrap).values()  # gamma: dataset_gamma
@@ -154,7 +156,7 @@ def evaluate(policies: list, dataset: Dataset, methods="all", *, names: list[str
                                               "distinct values for a count-based model")
                 else:
                     out[m] = model.estimate(p, dataset, gamma=g, bootstrap=bootstrap,
-                                            confidence=confidence, seed=seed)
+                                            confidence=confidence, seed=seed, fallback=model_fallback)
         moved = {"checked": False} if check is None else check.report(p, control)
         words = shift.warning(moved)
         for m in NEEDS_Q:

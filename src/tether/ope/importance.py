@@ -126,7 +126,8 @@ def from_inputs(method: str, inp: Inputs, *, bootstrap: int = DEFAULT_BOOTSTRAP,
         t = int(np.argmax(vanished))
         warnings.append(f"from step {t} on every logged episode has weight 0: rewards after it "
                         "count as 0, the data says nothing of the policy beyond")
-    return vet(Estimate(method, value, lo, hi, details, warnings=warnings), value_range(inp.dataset, inp.gamma))
+    return vet(Estimate(method, value, lo, hi, details, warnings=warnings, samples=samples),
+               value_range(inp.dataset, inp.gamma))
 
 
 def estimate(policy: Policy, dataset: Dataset, method: str = "wis", *, gamma: float | None = None,
