@@ -46,12 +46,12 @@ def test_split_is_a_seeded_partition_of_the_episodes():
     parts = fitting.split_episodes(ds, seed=3)
     every = np.concatenate(list(parts.values()))
     assert sorted(every.tolist()) == list(range(101))  # disjoint and complete
-    assert [len(parts[k]) for k in ("train", "select", "test")] == [61, 20, 20]
+    assert [len(parts[k]) for k in ("train", "select", "test")] == [50, 10, 41]
     again = fitting.split_episodes(ds, seed=3)
     assert all(np.array_equal(parts[k], again[k]) for k in parts)
     assert not np.array_equal(parts["test"], fitting.split_episodes(ds, seed=4)["test"])
     sub = ds.select_episodes(parts["test"])
-    assert sub.num_episodes == 20 and np.array_equal(sub.actions, ds.actions[parts["test"]])
+    assert sub.num_episodes == 41 and np.array_equal(sub.actions, ds.actions[parts["test"]])
     assert np.array_equal(sub.behavior_probs, ds.behavior_probs[parts["test"]])
 
 

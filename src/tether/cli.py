@@ -650,8 +650,10 @@ def fit_command(data, mapping, budget, out, resume, seed, method, ray) -> None:
           [result.decision] + (f" ({c['policy']})" if c else ""))
     b = result.behavior
     if c is not None:
+        gain = (f", gain {c['gain']:+.4g} [{c['gain_lower']:+.4g}, {c['gain_upper']:+.4g}]"
+                if c.get("gain") is not None else "")
         print(f"estimate: {c['value']:.4g} [{c['lower']:.4g}, {c['upper']:.4g}] ({result.method}, held-out test "
-              f"episodes; the behaviour's {b['value']:.4g})")
+              f"episodes; the behaviour's {b['value']:.4g}{gain})")
     else:
         print(f"estimate: the behaviour's observed {b['value']:.4g} [{b['lower']:.4g}, {b['upper']:.4g}] "
               "(held-out test episodes)")

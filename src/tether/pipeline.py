@@ -30,7 +30,7 @@ from tether.data.dataset import Dataset, fingerprint
 from tether.errors import ConfigError, DatasetError
 
 DECISIONS = ("deploy", "bc", "behavior")
-SPLIT = (0.6, 0.2, 0.2)  # train, select, test: shares of the episodes
+SPLIT = (0.5, 0.1, 0.4)  # train, select, test: shares of the episodes (the decision needs the most)
 MIN_EPISODES = 30  # below this the evaluation parts are too small to decide anything
 DECISION_FILE, SPLIT_FILE, REPORT_FILE = "decision.json", "split.json", "report.html"
 TRAIN_FILE = "train-part.parquet"
@@ -201,7 +201,8 @@ def train_candidates(train: Dataset, budget: Budget, folder: Path, seed: int, re
 @dataclass
 class TableCandidate:
     """A policy over the log's distinct observations, planned from counts (tabular SPIBB): it acts
-    by sampling probs[state]; an observation the training part never showed gets uniform actions."""
+    by sampling probs[state]; an observation the training part never showed acts as the nearest
+    one it did (squared distance, as the exported policy.npz does in export_loader)."""
 
     name: str
     algo: str
@@ -218,7 +219,12 @@ class TableCandidate:
         return 0
 
     def state_of(self, observations: np.ndarray) -> np.ndarray:
-        return self.states.state_of(observations, missing=self.states.num_states)
+        found = self.states.state_of(observations, missing=-1)
+        gone = np.flatnonzero(found < 0)
+        if len(gone):
+            x, table = np.asarray(observations, np.float32)[gone], self.observations
+            found[gone] = ((x[:, None, :] - table[None]) ** 2).sum(-1).argmin(-1)
+        return found
 
     def action_probs(self, observations: np.ndarray) -> np.ndarray:
         """[B, n] the action probabilities at observations [B, d]."""
@@ -233,9 +239,7 @@ class TableCandidate:
     def ope_policy(self):
         from tether.ope.core import TabularPolicy
 
-        n = self.probs.shape[1]
-        table = np.concatenate([self.probs, np.full((1, n), 1.0 / n)])  # the last row: unseen
-        return TabularPolicy(table, name=self.name, state_of=self.state_of)
+        return TabularPolicy(self.probs, name=self.name, state_of=self.state_of)
 
     def export(self, path: Path) -> None:
         """policy.npz in the table format tether's NumPy loader reads (export_loader: rule "table")."""
@@ -362,12 +366,14 @@ def selection_confidence(candidates: int, confidence: float) -> float:
 
 
 def estimate(policies, names, kinds, part: Dataset, method: str, budget: Budget, seed: int, support=None,
-             confidence: float | None = None, fallback: Dataset | None = None):
+             confidence: float | None = None, fallback: Dataset | None = None, predict_for: int | None = None):
     """Every policy's estimate on one part of the data, with the gate's checks per candidate and
     its paired gain over the behaviour (gain, gain_lower, gain_upper: the estimate minus the
     observed mean, over the same resampled episodes); `support` a whole_log_support function
     (tabular data); `confidence` of the intervals (default: tether.ope.core.DEFAULT_CONFIDENCE);
-    `fallback` the counts the model estimator uses for pairs `part` never shows."""
+    `fallback` the counts the model estimator uses for pairs `part` never shows; `predict_for` a
+    number of test episodes: each row's predicted_lower is then the lower end its gain's 95%
+    interval would have on that many (the half-width scaled by the square root of the ratio)."""
     from tether.ope.core import DEFAULT_CONFIDENCE, paired_gain
     from tether.ope.evaluate import evaluate
     from tether.ope.gate import decide
@@ -384,6 +390,9 @@ def estimate(policies, names, kinds, part: Dataset, method: str, budget: Budget,
         gain = paired_gain(p.estimates[method], ev.behavior, level) if row.get("usable") else None
         if gain is not None:
             row.update(gain=gain[0], gain_lower=gain[1], gain_upper=gain[2])
+            if predict_for:
+                _, lo95, _ = paired_gain(p.estimates[method], ev.behavior, DEFAULT_CONFIDENCE)
+                row["predicted_lower"] = gain[0] - (gain[0] - lo95) * (part.num_episodes / predict_for) ** 0.5
     return ev, rows
 
 
@@ -544,26 +553,43 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
         raise ConfigError("every candidate diverged; nothing is left to evaluate")
     support = whole_log_support(ds, tab)
     chooser = selection_confidence(len(policies), DEFAULT_CONFIDENCE)
-    _, rows = estimate(policies, names, kinds, select, method, spend, seed, support, chooser, fallback=train)
+    _, rows = estimate(policies, names, kinds, select, method, spend, seed, support, chooser, fallback=train,
+                       predict_for=split["test"])
     for row, role, (name, algo, options, _, s) in zip(rows, kinds, sources, strict=True):
         row.update(candidate=name, algo=algo, options=options, seed=s, kind=role, confidence=chooser)
 
-    def best(kind):  # the largest lower bound of the paired gain (else of the estimate) at the chooser's level
+    def best(kind):  # the one likeliest to pass on the test part: the largest predicted lower bound
+        # of its paired gain there (else the largest lower bound of its estimate at the chooser's level)
         usable = [i for i, r in enumerate(rows) if r["kind"] == kind and r.get("usable")]
-        return max(usable, key=lambda i: rows[i].get("gain_lower", rows[i]["lower"]), default=None)
+        return max(usable, key=lambda i: rows[i].get("predicted_lower", rows[i]["lower"]), default=None)
 
     finalists = [i for i in (best("rl"), best("bc")) if i is not None]
     say(f"5/5 deciding on the test part: {', '.join(names[i] for i in finalists) or 'no usable candidate'}")
     test_rows = {}
     behavior_ev = None
-    if finalists:
-        final_policies = [policy_on(sources[i][3], sources[i][4], test) for i in finalists]
+    replanned = {}
+    if finalists:  # a SPIBB finalist is planned again on the training and selection parts together
+        if any(isinstance(sources[i][3], TableCandidate) for i in finalists):
+            both = ds.select_episodes(np.sort(np.concatenate([parts["train"], parts["select"]])),
+                                      origin=f"{ds.origin} (train and select parts)")
+            for i in finalists:
+                if isinstance(sources[i][3], TableCandidate):
+                    grid = [(sources[i][1], sources[i][2])]
+                    again, _ = table_candidates(both, dataclasses.replace(spend, grid={"tabular": grid}), say)
+                    if again:
+                        replanned[i] = again[0]
+        for i, table in replanned.items():  # what is decided on, reported and exported from here on
+            survivors = [(n, a, o, table if n == sources[i][0] else r, ss) for n, a, o, r, ss in survivors]
+        final_policies = [policy_on(replanned.get(i, sources[i][3]), sources[i][4], test) for i in finalists]
         ev, trows = estimate(final_policies, [names[i] for i in finalists], [kinds[i] for i in finalists],
-                             test, method, spend, seed, support, fallback=train)
+                             test, method, spend, seed, support,
+                             fallback=both if replanned else train)
         behavior_ev = ev.behavior
         for i, tr in zip(finalists, trows, strict=True):
             test_rows[kinds[i]] = {**tr, "candidate": rows[i]["candidate"], "algo": rows[i]["algo"],
-                                   "options": rows[i]["options"], "seed": rows[i]["seed"]}
+                                   "options": rows[i]["options"], "seed": rows[i]["seed"], "index": i}
+            if i in replanned:
+                test_rows[kinds[i]]["planned_on"] = "train and select parts"
         if len(finalists) == 2 and test_rows["rl"].get("usable") and test_rows["bc"].get("usable"):
             from tether.ope.core import DEFAULT_CONFIDENCE as level, paired_gain
 
@@ -579,8 +605,12 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
                 "episodes": split["test"]}
     truth = _truth(ds)
     if truth is not None:  # simulator data: the true value beside every estimate, marked as such
-        for r in rows + list(test_rows.values()):
+        for r in rows:
             _, _, _, run, s = next(src for src, n in zip(sources, names, strict=True) if n == r["policy"])
+            r["true_value"] = truth(run)[run.seed_index(s)]
+        for r in test_rows.values():
+            _, _, _, run, s = sources[r["index"]]
+            run = replanned.get(r["index"], run)
             r["true_value"] = truth(run)[run.seed_index(s)]
         behavior["true_value"] = truth(None)
 
@@ -595,7 +625,8 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
         run = next(r for n, _, _, r, _ in survivors if n == chosen["candidate"])
         if isinstance(run, TableCandidate):
             policy = run
-            chosen = {**chosen, "run": None, "planned": "from the training part's counts (no run folder)"}
+            part = "training and selection parts'" if chosen.get("planned_on") else "training part'"
+            chosen = {**chosen, "run": None, "planned": f"from the {part}s counts (no run folder)"}
         else:
             policy = run.policy(chosen["seed"])
             chosen = {**chosen, "run": str(Path("candidates") / chosen["candidate"])}

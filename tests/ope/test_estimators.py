@@ -259,3 +259,24 @@ def test_a_paired_gain_cancels_the_noise_two_estimates_share():
     _, lo, hi = paired_gain(other, base, 0.95)
     assert hi - lo > same.upper - same.lower
     assert paired_gain(same, base.__class__("behavior", None, None, None), 0.95) is None
+
+
+def test_with_gamma_1_a_loop_the_counts_never_leave_earns_its_rewards():
+    from tether.data import Dataset, Discrete
+
+    def loop_data(loop_reward):
+        # every episode: s0 --a0--> s0 (reward loop_reward), then s0 --a1--> end (reward 1)
+        e = 20
+        obs = np.tile(np.asarray([[1.0, 0.0]], np.float32), (2 * e, 1))
+        actions = np.tile([0, 1], e)
+        rewards = np.tile(np.asarray([loop_reward, 1.0], np.float32), e)
+        ends = np.tile([False, True], e)
+        return Dataset.from_transitions(obs, actions, rewards, obs.copy(), ends, np.zeros(2 * e, bool),
+                                        Discrete(2), metadata={"gamma": 1.0}, origin="loop")
+
+    d = loop_data(0.0)
+    assert model.estimate(TabularPolicy(np.array([[0.5, 0.5]])), d, bootstrap=50).value == pytest.approx(1.0)
+    stuck = model.estimate(TabularPolicy(np.array([[1.0, 0.0]])), d, bootstrap=50)
+    assert stuck.value == pytest.approx(0.0) and stuck.lower == stuck.upper == pytest.approx(0.0)
+    # a loop that earns a reward forever has no value with γ = 1
+    assert "singular" in model.estimate(TabularPolicy(np.array([[1.0, 0.0]])), loop_data(0.5)).unsupported

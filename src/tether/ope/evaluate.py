@@ -120,6 +120,10 @@ def evaluate(policies: list, dataset: Dataset, methods="all", *, names: list[str
         shift.prepare_check(dataset, g, seed=seed) if state_shift else None)
     control = check.control() if check is not None else None
     allowed = value_range(dataset, g)
+    counted = None  # the count model's estimates: every resample's model counted once for all policies
+    if "model" in methods and discrete and tab is not None:
+        counted = model.estimate_many(policies, dataset, gamma=g, bootstrap=bootstrap, confidence=confidence,
+                                      seed=seed, fallback=model_fallback)
     results = []
     for i, p in enumerate(policies):
         inp = prepare(p, dataset, gamma=g, behavior=b, seed=seed)
@@ -155,8 +159,7 @@ def evaluate(policies: list, dataset: Dataset, methods="all", *, names: list[str
                     out[m] = Estimate.refused("model", "not tabular data: the observations take too many "
                                               "distinct values for a count-based model")
                 else:
-                    out[m] = model.estimate(p, dataset, gamma=g, bootstrap=bootstrap,
-                                            confidence=confidence, seed=seed, fallback=model_fallback)
+                    out[m] = counted[i]
         moved = {"checked": False} if check is None else check.report(p, control)
         words = shift.warning(moved)
         for m in NEEDS_Q:

@@ -13,8 +13,10 @@ alone decides every pair it shows; the details say how much of the policy's path
 fallback's counts (`fallback_visits`: the expected, discounted visits per episode to pairs counted
 from the fallback). The interval resamples the episodes of both.
 
-The counts are kept as the distinct (s, a, s') triples the data holds, so a bootstrap resample
-costs a few bincounts and one [S, S] solve rather than an [S, A, S] table.
+The counts are kept as the distinct (s, a, s') triples the data holds, and each bootstrap
+resample's model is counted once for all the policies estimated together (estimate_many); a
+policy's value is then one dense solve over the states it reaches (on ICU-Sepsis about 700: 7 ms;
+SuperLU's sparse solve took 44, the sum over steps longer still where a loop leaks slowly).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 from tether.data.dataset import Dataset
 from tether.ope.behavior import MAX_TABULAR_STATES, TabularStates, tabular_states
@@ -40,7 +43,9 @@ from tether.ope.core import (
     vet,
 )
 
-FALLBACK_SEED = 104_729  # added to the seed for the resamples of the fallback's episodes
+FALLBACK_SEED = 104_729
+LEFT_OVER = 1e-10  # the share of the initial mass still in the chain at which the sum stops
+MAX_STEPS = 20_000  # steps summed before a slow leak is solved densely instead  # added to the seed for the resamples of the fallback's episodes
 
 
 @dataclass
@@ -73,6 +78,20 @@ class _Counts:
         return n_sa, r_sum, np.bincount(self.row_triple, weights=w, minlength=len(self.triple_pair))
 
 
+@dataclass
+class _Fitted:
+    """One count MDP (of the data, or of one resample): P as triples, R, which pairs it knows."""
+
+    used: np.ndarray  # [S, A] the pairs some count shows
+    from_fallback: np.ndarray  # [S, A] those counted from the fallback
+    R: np.ndarray  # [S, A]
+    state: np.ndarray  # [K'] s of each triple that stays in the chain
+    pair: np.ndarray  # [K'] s·A + a
+    next: np.ndarray  # [K'] s'
+    prob: np.ndarray  # [K'] P̂(s'|s, a)
+    mu: np.ndarray  # [S] the initial states' distribution
+
+
 class _Model:
     """The count MDP of the evaluated data, with the fallback's counts for the pairs it lacks."""
 
@@ -83,65 +102,77 @@ class _Model:
         self.data_full = data.tally(np.ones(len(data.starts)), pairs)
         self.fallback_full = None if fallback is None else fallback.tally(np.ones(len(fallback.starts)), pairs)
 
-    def solve(self, pi: np.ndarray, gamma: float, weight: np.ndarray, fallback_weight: np.ndarray | None,
-              visits: bool = False):
-        """(value, the pairs the policy reaches that no count shows [S, A], expected visits per
-        episode to pairs counted from the fallback, where `visits`), or value None where the solve
-        is singular.
-        Each pair is counted from the first of: this resample of the data, the whole data, this
-        resample of the fallback, the whole fallback, that shows it (a rare pair a resample happens
-        to miss keeps the full data's estimate rather than making the resample undefined)."""
+    def fit(self, weight: np.ndarray, fallback_weight: np.ndarray | None) -> _Fitted:
+        """The model with the data's episodes counted `weight` times (the fallback's
+        `fallback_weight`). Each pair is counted from the first of: this resample of the data,
+        the whole data, this resample of the fallback, the whole fallback, that shows it (a rare
+        pair a resample happens to miss keeps the full data's estimate rather than making the
+        resample undefined)."""
         s_n, n_a = self.s_n, self.n_a
         pairs = s_n * n_a
         layers = [(self.data, *self.data.tally(weight, pairs)), (self.data, *self.data_full)]
         if self.fallback is not None:
-            layers += [(self.fallback, *self.fallback.tally(fallback_weight, pairs)), (self.fallback, *self.fallback_full)]
-        used = np.zeros(pairs, bool)
+            layers += [(self.fallback, *self.fallback.tally(fallback_weight, pairs)),
+                       (self.fallback, *self.fallback_full)]
+        used, from_fallback = np.zeros(pairs, bool), np.zeros(pairs, bool)
         n_sa, r_sum = np.zeros(pairs), np.zeros(pairs)
-        from_fallback = np.zeros(pairs, bool)
-        p_flat = pi.reshape(-1)
-        p_pi = np.zeros(s_n * s_n)
+        pair, nxt, prob = [], [], []
         for i, (counts, pair_n, pair_r, triple_n) in enumerate(layers):
             mine = ~used & (pair_n > 0)
             n_sa[mine], r_sum[mine] = pair_n[mine], pair_r[mine]
             used |= mine
             if i >= 2:
                 from_fallback |= mine
-            k = mine[counts.triple_pair] & (counts.triple_next < s_n)
+            k = mine[counts.triple_pair] & (counts.triple_next < s_n) & (triple_n > 0)
             tp = counts.triple_pair[k]
-            p_pi += np.bincount((tp // n_a) * s_n + counts.triple_next[k], weights=p_flat[tp] * triple_n[k] / pair_n[tp],
-                                minlength=s_n * s_n)
+            pair.append(tp)
+            nxt.append(counts.triple_next[k])
+            prob.append(triple_n[k] / pair_n[tp])
         R = np.divide(r_sum, n_sa, out=np.zeros(pairs), where=used).reshape(s_n, n_a)
-        p_pi = p_pi.reshape(s_n, s_n)
+        pair = np.concatenate(pair)
         mu = np.bincount(self.data.starts, weights=weight, minlength=s_n) / weight.sum()
-        reach = _reachable(p_pi > 0, mu > 0)
-        unseen = reach[:, None] & (pi > 0) & ~used.reshape(s_n, n_a)
-        if unseen.any():
-            return None, unseen, 0.0
-        live = np.flatnonzero(reach)  # closed under the policy's transitions: the rest cannot matter
-        p_live, r_live, mu_live = p_pi[np.ix_(live, live)], np.sum(pi * R, axis=1)[live], mu[live]
-        if gamma >= 1:  # states that can never end keep their mass forever: with no reward there it
-            # earns nothing (a pair whose few transitions all return to its state); with one, no value
-            ends = _reachable(p_live.T > 0, p_live.sum(axis=1) < 1 - 1e-12)
-            if np.any(r_live[~ends] != 0):
-                return None, unseen, 0.0
-            p_live, r_live, mu_live = p_live[np.ix_(ends, ends)], r_live[ends], mu_live[ends]
-            live = live[ends]
-        a = np.eye(len(live)) - gamma * p_live
-        try:
-            v = np.linalg.solve(a, r_live)
-            on_fallback = 0.0
-            if visits and from_fallback.any():
-                on_fallback = float(np.linalg.solve(a.T, mu_live) @ np.sum(pi * from_fallback.reshape(s_n, n_a), axis=1)[live])
-        except np.linalg.LinAlgError:
-            return None, unseen, 0.0
-        return float(mu_live @ v), unseen, on_fallback
+        return _Fitted(used.reshape(s_n, n_a), from_fallback.reshape(s_n, n_a), R, pair // n_a, pair,
+                       np.concatenate(nxt), np.concatenate(prob), mu)
 
 
-def _reachable(step: np.ndarray, start: np.ndarray) -> np.ndarray:
+def _value(f: _Fitted, pi: np.ndarray, gamma: float, visits: bool = False):
+    """(the policy's value in the model, the pairs it reaches that no count shows [S, A], its
+    expected discounted visits per episode to pairs counted from the fallback where `visits`);
+    value None where there is none. With γ = 1, states from which the counted transitions never
+    end hold their mass forever: with no reward there it earns nothing (a pair whose few logged
+    transitions all return to its state); with one, the value is undefined."""
+    s_n = len(f.mu)
+    P = sp.csr_matrix((pi.reshape(-1)[f.pair] * f.prob, (f.state, f.next)), shape=(s_n, s_n))
+    reach = _reachable(P.T, f.mu > 0)
+    unseen = reach[:, None] & (pi > 0) & ~f.used
+    if unseen.any():
+        return None, unseen, 0.0
+    r = np.sum(pi * f.R, axis=1)
+    keep = reach
+    if gamma >= 1:
+        leaves = np.asarray(P.sum(axis=1)).reshape(-1) < 1 - 1e-12
+        ends = _reachable(P, leaves)
+        if np.any(r[reach & ~ends] != 0):
+            return None, unseen, 0.0
+        keep = reach & ends
+    idx = np.flatnonzero(keep)
+    a = np.eye(len(idx)) - gamma * P[idx][:, idx].toarray()
+    try:
+        value = float(f.mu[idx] @ np.linalg.solve(a, r[idx]))
+        on_fallback = 0.0
+        if visits and f.from_fallback.any():
+            on_fallback = float(np.linalg.solve(a.T, f.mu[idx]) @ np.sum(pi * f.from_fallback, axis=1)[idx])
+    except np.linalg.LinAlgError:
+        return None, unseen, 0.0
+    return value, unseen, on_fallback
+
+
+def _reachable(step, start: np.ndarray) -> np.ndarray:
+    """The states reached from `start` along step's non-zeros, step[j, i] > 0 for i -> j
+    (a sparse matrix: the transposed transitions for forward reach, the transitions for backward)."""
     reach = start.copy()
     while True:
-        new = reach | (reach @ step)
+        new = reach | (step @ reach.astype(np.float64) > 0)
         if (new == reach).all():
             return reach
         reach = new
@@ -170,67 +201,70 @@ def _shared_states(dataset: Dataset, fallback: Dataset | None, max_states: int):
     return obs, mapped(tab, mine), mapped(other, theirs)
 
 
-_PREPARED: list = []  # the last (dataset, fallback, max_states, prepared): evaluate asks once per policy
 
-
-def _prepare(dataset: Dataset, fallback: Dataset | None, max_states: int):
-    """(observations, _Model) of the data and its fallback, or None where either is not tabular;
-    the last one is kept, so the policies of one evaluation share it."""
-    if _PREPARED and _PREPARED[0][0] is dataset and _PREPARED[0][1] is fallback and _PREPARED[0][2] == max_states:
-        return _PREPARED[0][3]
-    shared = _shared_states(dataset, fallback, max_states)
-    prepared = None
-    if shared is not None:
-        obs, (states, nexts), other = shared
-        data = _Counts.of(dataset, states, nexts, len(obs))
-        fb = None if other is None else _Counts.of(fallback, *other, len(obs))
-        prepared = obs, _Model(data, fb, len(obs), dataset.action_space.n)
-    _PREPARED[:] = [(dataset, fallback, max_states, prepared)]
-    return prepared
-
-
-def estimate(policy: Policy, dataset: Dataset, *, gamma: float | None = None,
-             bootstrap: int = DEFAULT_BOOTSTRAP, confidence: float = DEFAULT_CONFIDENCE, seed: int = 0,
-             max_states: int = MAX_TABULAR_STATES, fallback: Dataset | None = None) -> Estimate:
-    """The count-based model's value of the policy, and a percentile bootstrap over episodes (of
-    `fallback` too, where given: its counts stand in for the pairs `dataset` never shows)."""
-    check_policy(policy, dataset)
+def estimate_many(policies: list[Policy], dataset: Dataset, *, gamma: float | None = None,
+                  bootstrap: int = DEFAULT_BOOTSTRAP, confidence: float = DEFAULT_CONFIDENCE, seed: int = 0,
+                  max_states: int = MAX_TABULAR_STATES, fallback: Dataset | None = None) -> list[Estimate]:
+    """The count-based model's value of each policy, and a percentile bootstrap over episodes (of
+    `fallback` too, where given: its counts stand in for the pairs `dataset` never shows). Every
+    resample's model is counted once for all the policies."""
+    for policy in policies:
+        check_policy(policy, dataset)
     g = dataset_gamma(dataset, gamma)
-    prepared = _prepare(dataset, fallback, max_states)
-    if prepared is None:
+    shared = _shared_states(dataset, fallback, max_states)
+    if shared is None:
         which = dataset.origin if tabular_states(dataset, max_states) is None else fallback.origin
         raise OPEError(f"the model estimator needs tabular data: {which} has more than "
                        f"{max_states} distinct observations (or hardly any repeat)")
-    obs, m = prepared
-    data, fb = m.data, m.fallback
-    s_n, n_a = len(obs), dataset.action_space.n
-    pi = policy_probs(policy, obs, dataset.origin)
+    obs, (states, nexts), other = shared
+    s_n = len(obs)
+    data = _Counts.of(dataset, states, nexts, s_n)
+    fb = None if other is None else _Counts.of(fallback, *other, s_n)
+    m = _Model(data, fb, s_n, dataset.action_space.n)
+    pis = [policy_probs(p, obs, dataset.origin) for p in policies]
     e = dataset.num_episodes
-    fb_ones = None if fb is None else np.ones(fallback.num_episodes)
-    value, unseen, on_fallback = m.solve(pi, g, np.ones(e), fb_ones, visits=True)
-    seen = np.bincount(data.row_pair, minlength=s_n * n_a) > 0
-    details = {"states": s_n, "pairs_logged": int(seen.sum()), "bootstrap": bootstrap, "confidence": confidence,
-               "interval": f"percentile bootstrap over episodes, {bootstrap} resamples, the model refitted on each"}
-    if fb is not None:
-        details.update(fallback=fallback.origin, fallback_visits=on_fallback,
-                       interval=details["interval"] + " (the fallback's episodes resampled too)")
-    if unseen.any():
-        pairs = [(int(s), int(a)) for s, a in zip(*np.nonzero(unseen), strict=True)]
-        shown = ", ".join(f"(observation {obs[s].tolist()}, action {a})" for s, a in pairs[:3])
-        where = "the data never shows" if fb is None else "neither the data nor its fallback shows"
-        return Estimate.refused("model", f"the policy reaches {len(pairs)} state-action pairs {where}: "
-                                f"{shown}{' ...' if len(pairs) > 3 else ''}", **details, unseen_pairs=pairs)
-    if value is None:
-        return Estimate.refused("model", f"the model's policy evaluation is singular on {dataset.origin} (γ = 1 "
-                                "and a loop of the counted transitions that never ends but earns rewards)",
-                                **details)
-    counts = resample_counts(e, bootstrap, seed)
-    fb_counts = None if fb is None else resample_counts(fallback.num_episodes, bootstrap, seed + FALLBACK_SEED)
-    samples = np.full(bootstrap, np.nan)
-    for b, c in enumerate(counts):
-        v, _, _ = m.solve(pi, g, c, None if fb is None else fb_counts[b])
-        if v is not None:  # None: the resample lacks a pair the policy needs, or loops: left out
-            samples[b] = v
-    lo, hi = percentile_interval(samples, confidence)
-    details["undefined_resamples"] = int(np.isnan(samples).sum())
-    return vet(Estimate("model", value, lo, hi, details, samples=samples), value_range(dataset, g))
+    whole = m.fit(np.ones(e), None if fb is None else np.ones(fallback.num_episodes))
+    details = {"states": s_n, "pairs_logged": int((m.data_full[0] > 0).sum()), "bootstrap": bootstrap,
+               "confidence": confidence,
+               "interval": f"percentile bootstrap over episodes, {bootstrap} resamples, the model refitted on each"
+                           + ("" if fb is None else " (the fallback's episodes resampled too)")}
+    out, points = [], []
+    for pi in pis:
+        value, unseen, on_fallback = _value(whole, pi, g, visits=True)
+        mine = dict(details) if fb is None else {**details, "fallback": fallback.origin, "fallback_visits": on_fallback}
+        if unseen.any():
+            pairs = [(int(s), int(a)) for s, a in zip(*np.nonzero(unseen), strict=True)]
+            shown = ", ".join(f"(observation {obs[s].tolist()}, action {a})" for s, a in pairs[:3])
+            where = "the data never shows" if fb is None else "neither the data nor its fallback shows"
+            out.append(Estimate.refused("model", f"the policy reaches {len(pairs)} state-action pairs {where}: "
+                                        f"{shown}{' ...' if len(pairs) > 3 else ''}", **mine, unseen_pairs=pairs))
+        elif value is None:
+            out.append(Estimate.refused("model", f"the model's policy evaluation is singular on {dataset.origin} "
+                                        "(γ = 1 and a loop of the counted transitions that never ends but "
+                                        "earns rewards)", **mine))
+        else:
+            out.append(None)
+        points.append((value, mine))
+    live = [i for i, est in enumerate(out) if est is None]
+    samples = np.full((len(pis), bootstrap), np.nan)
+    if live:
+        counts = resample_counts(e, bootstrap, seed)
+        fb_counts = None if fb is None else resample_counts(fallback.num_episodes, bootstrap, seed + FALLBACK_SEED)
+        for b, c in enumerate(counts):
+            fitted = m.fit(c, None if fb is None else fb_counts[b])
+            for i in live:  # None: the resample lacks a pair the policy needs, or loops: left out
+                v, _, _ = _value(fitted, pis[i], g)
+                if v is not None:
+                    samples[i, b] = v
+    allowed = value_range(dataset, g)
+    for i in live:
+        value, mine = points[i]
+        lo, hi = percentile_interval(samples[i], confidence)
+        mine["undefined_resamples"] = int(np.isnan(samples[i]).sum())
+        out[i] = vet(Estimate("model", value, lo, hi, mine, samples=samples[i]), allowed)
+    return out
+
+
+def estimate(policy: Policy, dataset: Dataset, **kwargs) -> Estimate:
+    """One policy's estimate_many."""
+    return estimate_many([policy], dataset, **kwargs)[0]
