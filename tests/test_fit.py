@@ -188,3 +188,17 @@ def test_selection_intervals_are_wider_for_more_candidates():
     assert fitting.selection_confidence(1, 0.95) == pytest.approx(0.95)
     assert fitting.selection_confidence(20, 0.95) == pytest.approx(0.9975)
     assert fitting.selection_confidence(500, 0.95) == 0.999  # the domain's most
+
+
+def test_a_spibb_finalist_is_planned_again_on_the_training_and_selection_parts(tmp_path, known_coverage):
+    ds = bandit(150)
+    budget = fitting.Budget(steps=200, seeds=1, grid={"discrete": [("bc", {})], "tabular": [("spibb", {"n_wedge": 5})]},
+                            fqe_steps=100, bootstrap=100, batch_size=32, hidden=(16, 16))
+    result = fitting.fit(ds, budget=budget, out=tmp_path / "fit", progress=False, quiet=True)
+    assert result.decision == "deploy" and result.chosen["candidate"] == "spibb-n_wedge5"
+    assert result.chosen["planned_on"] == "train and select parts"
+    assert "training and selection parts" in result.chosen["planned"]
+    # the exported table is the re-planned one: its counts are those of the two parts' episodes
+    assert len(result.policy.states.states) == result.split["train"] + result.split["select"]
+    (selected,) = [r for r in result.candidates if r.get("candidate") == "spibb-n_wedge5"]
+    assert selected["gain_lower_95"] >= selected["gain_lower"]  # the chooser's level is the wider

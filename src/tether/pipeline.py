@@ -366,14 +366,15 @@ def selection_confidence(candidates: int, confidence: float) -> float:
 
 
 def estimate(policies, names, kinds, part: Dataset, method: str, budget: Budget, seed: int, support=None,
-             confidence: float | None = None, fallback: Dataset | None = None, predict_for: int | None = None):
+             confidence: float | None = None, fallback: Dataset | None = None, choosing: bool = False):
     """Every policy's estimate on one part of the data, with the gate's checks per candidate and
     its paired gain over the behaviour (gain, gain_lower, gain_upper: the estimate minus the
     observed mean, over the same resampled episodes); `support` a whole_log_support function
     (tabular data); `confidence` of the intervals (default: tether.ope.core.DEFAULT_CONFIDENCE);
-    `fallback` the counts the model estimator uses for pairs `part` never shows; `predict_for` a
-    number of test episodes: each row's predicted_lower is then the lower end its gain's 95%
-    interval would have on that many (the half-width scaled by the square root of the ratio)."""
+    `fallback` the counts the model estimator uses for pairs `part` never shows (a pair neither
+    shows counts as the worst value the rewards allow, within model.MAX_UNSEEN_VISITS);
+    `choosing`: each row also gets gain_lower_95, its gain's lower end at 95 %, which the
+    finalists are chosen by."""
     from tether.ope.core import DEFAULT_CONFIDENCE, paired_gain
     from tether.ope.evaluate import evaluate
     from tether.ope.gate import decide
@@ -383,16 +384,15 @@ def estimate(policies, names, kinds, part: Dataset, method: str, budget: Budget,
     ev = evaluate(policies, part, methods, names=names, bootstrap=budget.bootstrap, seed=seed,
                   fqe_steps=budget.fqe_steps, fqe_bootstrap=None if method == "fqe" else 0,
                   behavior="auto" if support is None else support(part), confidence=level,
-                  model_fallback=fallback)
+                  model_fallback=fallback, model_unseen="worst")
     gate = decide(ev, method=method, kinds=kinds, calibrated_only=False)  # fit chose a calibrated method
     rows = [_row(p, method, g) for p, g in zip(ev.policies, gate.candidates, strict=True)]
     for p, row in zip(ev.policies, rows, strict=True):
         gain = paired_gain(p.estimates[method], ev.behavior, level) if row.get("usable") else None
         if gain is not None:
             row.update(gain=gain[0], gain_lower=gain[1], gain_upper=gain[2])
-            if predict_for:
-                _, lo95, _ = paired_gain(p.estimates[method], ev.behavior, DEFAULT_CONFIDENCE)
-                row["predicted_lower"] = gain[0] - (gain[0] - lo95) * (part.num_episodes / predict_for) ** 0.5
+            if choosing:
+                row["gain_lower_95"] = paired_gain(p.estimates[method], ev.behavior, DEFAULT_CONFIDENCE)[1]
     return ev, rows
 
 
@@ -554,14 +554,14 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
     support = whole_log_support(ds, tab)
     chooser = selection_confidence(len(policies), DEFAULT_CONFIDENCE)
     _, rows = estimate(policies, names, kinds, select, method, spend, seed, support, chooser, fallback=train,
-                       predict_for=split["test"])
+                       choosing=True)
     for row, role, (name, algo, options, _, s) in zip(rows, kinds, sources, strict=True):
         row.update(candidate=name, algo=algo, options=options, seed=s, kind=role, confidence=chooser)
 
-    def best(kind):  # the one likeliest to pass on the test part: the largest predicted lower bound
-        # of its paired gain there (else the largest lower bound of its estimate at the chooser's level)
+    def best(kind):  # the surest gain: the largest lower end of its paired gain's 95% interval on the
+        # selection part (else the largest lower bound of its estimate at the chooser's level)
         usable = [i for i, r in enumerate(rows) if r["kind"] == kind and r.get("usable")]
-        return max(usable, key=lambda i: rows[i].get("predicted_lower", rows[i]["lower"]), default=None)
+        return max(usable, key=lambda i: rows[i].get("gain_lower_95", rows[i]["lower"]), default=None)
 
     finalists = [i for i in (best("rl"), best("bc")) if i is not None]
     say(f"5/5 deciding on the test part: {', '.join(names[i] for i in finalists) or 'no usable candidate'}")
@@ -614,6 +614,8 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
             r["true_value"] = truth(run)[run.seed_index(s)]
         behavior["true_value"] = truth(None)
 
+    for r in test_rows.values():
+        r.pop("index")  # internal: which source row
     decision, reason = decision_of(test_rows.get("rl"), test_rows.get("bc"), behavior, DEFAULT_CONFIDENCE)
     if uncalibrated:
         decision, reason = "behavior", (f"Keep the behaviour policy: no estimator's interval has been shown "

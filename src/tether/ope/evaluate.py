@@ -85,14 +85,16 @@ def evaluate(policies: list, dataset: Dataset, methods="all", *, names: list[str
              gamma: float | None = None, behavior: str | Behavior = "auto",
              bootstrap: int = DEFAULT_BOOTSTRAP, confidence: float = DEFAULT_CONFIDENCE, seed: int = 0,
              fqe_steps: int = 20_000, fqe_bootstrap: int | None = None, fqe_config: dict | None = None,
-             state_shift: bool | shift.ShiftCheck = False, model_fallback: Dataset | None = None) -> Evaluation:
+             state_shift: bool | shift.ShiftCheck = False, model_fallback: Dataset | None = None,
+             model_unseen: str = "refuse") -> Evaluation:
     """Each method's Estimate for each policy (an OPE Policy, or a run — tether.engine.Run or a
     run folder — for every seed of it); the behaviour model and FQE are fitted once.
     state_shift=True also runs tether.ope.shift's check for each policy (a dynamics model fitted
     once, or the one given: a ShiftCheck from shift.prepare_check on this dataset): a flagged
     policy's fqe, dr, wdr and model estimates carry its warning. model_fallback: a dataset whose
     counts the model estimator uses for the state-action pairs this one never shows
-    (tether.ope.model; fit passes its training part)."""
+    (tether.ope.model; fit passes its training part), and model_unseen what it does with a pair
+    neither shows (model.estimate_many's `unseen`)."""
     bootstrap, confidence, seed, fqe_steps, fqe_bootstrap = arguments(
         bootstrap=bootstrap, confidence=confidence, seed=seed, fqe_steps=fqe_steps,
         fqe_bootstrap=fqe_bootstrap).values()  # gamma: dataset_gamma
@@ -123,7 +125,7 @@ def evaluate(policies: list, dataset: Dataset, methods="all", *, names: list[str
     counted = None  # the count model's estimates: every resample's model counted once for all policies
     if "model" in methods and discrete and tab is not None:
         counted = model.estimate_many(policies, dataset, gamma=g, bootstrap=bootstrap, confidence=confidence,
-                                      seed=seed, fallback=model_fallback)
+                                      seed=seed, fallback=model_fallback, unseen=model_unseen)
     results = []
     for i, p in enumerate(policies):
         inp = prepare(p, dataset, gamma=g, behavior=b, seed=seed)

@@ -43,9 +43,8 @@ from tether.ope.core import (
     vet,
 )
 
-FALLBACK_SEED = 104_729
-LEFT_OVER = 1e-10  # the share of the initial mass still in the chain at which the sum stops
-MAX_STEPS = 20_000  # steps summed before a slow leak is solved densely instead  # added to the seed for the resamples of the fallback's episodes
+FALLBACK_SEED = 104_729  # added to the seed for the resamples of the fallback's episodes
+MAX_UNSEEN_VISITS = 0.01  # expected visits per episode to unshown pairs a pessimistic fill may carry
 
 
 @dataclass
@@ -135,19 +134,22 @@ class _Model:
                        np.concatenate(nxt), np.concatenate(prob), mu)
 
 
-def _value(f: _Fitted, pi: np.ndarray, gamma: float, visits: bool = False):
+def _value(f: _Fitted, pi: np.ndarray, gamma: float, visits: bool = False, worst: float | None = None):
     """(the policy's value in the model, the pairs it reaches that no count shows [S, A], its
     expected discounted visits per episode to pairs counted from the fallback where `visits`);
-    value None where there is none. With γ = 1, states from which the counted transitions never
+    value None where there is none. `worst` (a value): a pair no count shows ends the episode
+    with that return instead of making the value undefined; the visits are then those to such
+    pairs. With γ = 1, states from which the counted transitions never
     end hold their mass forever: with no reward there it earns nothing (a pair whose few logged
     transitions all return to its state); with one, the value is undefined."""
     s_n = len(f.mu)
     P = sp.csr_matrix((pi.reshape(-1)[f.pair] * f.prob, (f.state, f.next)), shape=(s_n, s_n))
     reach = _reachable(P.T, f.mu > 0)
     unseen = reach[:, None] & (pi > 0) & ~f.used
-    if unseen.any():
+    if unseen.any() and worst is None:
         return None, unseen, 0.0
-    r = np.sum(pi * f.R, axis=1)
+    r = np.sum(pi * np.where(unseen, worst if worst is not None else 0.0, f.R), axis=1)
+    counted = unseen if worst is not None else f.from_fallback
     keep = reach
     if gamma >= 1:
         leaves = np.asarray(P.sum(axis=1)).reshape(-1) < 1 - 1e-12
@@ -160,8 +162,8 @@ def _value(f: _Fitted, pi: np.ndarray, gamma: float, visits: bool = False):
     try:
         value = float(f.mu[idx] @ np.linalg.solve(a, r[idx]))
         on_fallback = 0.0
-        if visits and f.from_fallback.any():
-            on_fallback = float(np.linalg.solve(a.T, f.mu[idx]) @ np.sum(pi * f.from_fallback, axis=1)[idx])
+        if visits and counted.any():
+            on_fallback = float(np.linalg.solve(a.T, f.mu[idx]) @ np.sum(pi * counted, axis=1)[idx])
     except np.linalg.LinAlgError:
         return None, unseen, 0.0
     return value, unseen, on_fallback
@@ -204,10 +206,17 @@ def _shared_states(dataset: Dataset, fallback: Dataset | None, max_states: int):
 
 def estimate_many(policies: list[Policy], dataset: Dataset, *, gamma: float | None = None,
                   bootstrap: int = DEFAULT_BOOTSTRAP, confidence: float = DEFAULT_CONFIDENCE, seed: int = 0,
-                  max_states: int = MAX_TABULAR_STATES, fallback: Dataset | None = None) -> list[Estimate]:
+                  max_states: int = MAX_TABULAR_STATES, fallback: Dataset | None = None,
+                  unseen: str = "refuse") -> list[Estimate]:
     """The count-based model's value of each policy, and a percentile bootstrap over episodes (of
     `fallback` too, where given: its counts stand in for the pairs `dataset` never shows). Every
-    resample's model is counted once for all the policies."""
+    resample's model is counted once for all the policies. unseen="worst": a pair neither shows
+    ends its episode with the lowest value the rewards allow (a pessimistic estimate, its
+    interval too), as long as the policy's expected visits to such pairs stay at most
+    MAX_UNSEEN_VISITS per episode (details["unseen_visits"]); "refuse" (default): any such pair
+    refuses the estimate."""
+    if unseen not in ("refuse", "worst"):
+        raise OPEError(f"unseen must be refuse or worst, got {unseen!r}")
     for policy in policies:
         check_policy(policy, dataset)
     g = dataset_gamma(dataset, gamma)
@@ -228,16 +237,27 @@ def estimate_many(policies: list[Policy], dataset: Dataset, *, gamma: float | No
                "confidence": confidence,
                "interval": f"percentile bootstrap over episodes, {bootstrap} resamples, the model refitted on each"
                            + ("" if fb is None else " (the fallback's episodes resampled too)")}
-    out, points = [], []
+    out, points, worsts = [], [], []
+    lowest = value_range(dataset, g)[0]
     for pi in pis:
-        value, unseen, on_fallback = _value(whole, pi, g, visits=True)
+        value, missing, on_fallback = _value(whole, pi, g, visits=True)
         mine = dict(details) if fb is None else {**details, "fallback": fallback.origin, "fallback_visits": on_fallback}
-        if unseen.any():
-            pairs = [(int(s), int(a)) for s, a in zip(*np.nonzero(unseen), strict=True)]
+        worst = None
+        if missing.any() and unseen == "worst":
+            value, _, visits = _value(whole, pi, g, visits=True, worst=lowest)
+            mine.update(unseen_visits=visits, unseen_value=lowest, unseen_pairs=int(missing.sum()))
+            if visits <= MAX_UNSEEN_VISITS:
+                missing, worst = np.zeros_like(missing), lowest
+        worsts.append(worst)
+        unseen_pairs = missing
+        if unseen_pairs.any():
+            pairs = [(int(s), int(a)) for s, a in zip(*np.nonzero(unseen_pairs), strict=True)]
             shown = ", ".join(f"(observation {obs[s].tolist()}, action {a})" for s, a in pairs[:3])
             where = "the data never shows" if fb is None else "neither the data nor its fallback shows"
-            out.append(Estimate.refused("model", f"the policy reaches {len(pairs)} state-action pairs {where}: "
-                                        f"{shown}{' ...' if len(pairs) > 3 else ''}", **mine, unseen_pairs=pairs))
+            many = (f" ({mine['unseen_visits']:.3g} visits per episode, more than the {MAX_UNSEEN_VISITS:g} "
+                    "a pessimistic fill may carry)") if "unseen_visits" in mine else ""
+            out.append(Estimate.refused("model", f"the policy reaches {len(pairs)} state-action pairs {where}{many}: "
+                                        f"{shown}{' ...' if len(pairs) > 3 else ''}", **{**mine, "unseen_pairs": pairs}))
         elif value is None:
             out.append(Estimate.refused("model", f"the model's policy evaluation is singular on {dataset.origin} "
                                         "(γ = 1 and a loop of the counted transitions that never ends but "
@@ -253,7 +273,7 @@ def estimate_many(policies: list[Policy], dataset: Dataset, *, gamma: float | No
         for b, c in enumerate(counts):
             fitted = m.fit(c, None if fb is None else fb_counts[b])
             for i in live:  # None: the resample lacks a pair the policy needs, or loops: left out
-                v, _, _ = _value(fitted, pis[i], g)
+                v, _, _ = _value(fitted, pis[i], g, worst=worsts[i])
                 if v is not None:
                     samples[i, b] = v
     allowed = value_range(dataset, g)
