@@ -280,3 +280,15 @@ def test_with_gamma_1_a_loop_the_counts_never_leave_earns_its_rewards():
     assert stuck.value == pytest.approx(0.0) and stuck.lower == stuck.upper == pytest.approx(0.0)
     # a loop that earns a reward forever has no value with γ = 1
     assert "singular" in model.estimate(TabularPolicy(np.array([[1.0, 0.0]])), loop_data(0.5)).unsupported
+
+
+def test_a_pair_no_count_shows_can_count_as_the_worst_value_when_it_is_rarely_reached():
+    rng = np.random.default_rng(2)
+    part = _one_state(np.zeros(60), rng.random(60) < 0.5, "part")  # only action 0 shown, rewards 0 or 1
+    rare = TabularPolicy(np.array([[0.995, 0.005]]))
+    assert "never shows" in model.estimate(rare, part).unsupported  # the default refuses
+    e = model.estimate(rare, part, unseen="worst", bootstrap=100)
+    assert e.value == pytest.approx(0.995 * part.rewards.mean() + 0.005 * 0.0)  # 0: the rewards' lowest value
+    assert e.details["unseen_visits"] == pytest.approx(0.005) and e.details["unseen_value"] == 0.0
+    often = model.estimate(TabularPolicy(np.array([[0.9, 0.1]])), part, unseen="worst")
+    assert "more than the 0.01" in often.unsupported
