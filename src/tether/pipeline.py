@@ -591,10 +591,10 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
             if i in replanned:
                 test_rows[kinds[i]]["planned_on"] = "train and select parts"
         if len(finalists) == 2 and test_rows["rl"].get("usable") and test_rows["bc"].get("usable"):
-            from tether.ope.core import DEFAULT_CONFIDENCE as level, paired_gain
+            from tether.ope.core import paired_gain
 
             rl_e, bc_e = (p.estimates[method] for p in ev.policies)
-            over = paired_gain(rl_e, bc_e, level)
+            over = paired_gain(rl_e, bc_e, DEFAULT_CONFIDENCE)
             if over is not None:
                 test_rows["rl"].update(over_bc=over[0], over_bc_lower=over[1], over_bc_upper=over[2])
     else:
