@@ -197,7 +197,7 @@ def test_a_spibb_finalist_is_planned_again_on_the_training_and_selection_parts(t
     result = fitting.fit(ds, budget=budget, out=tmp_path / "fit", progress=False, quiet=True)
     assert result.decision == "deploy" and result.chosen["candidate"] == "spibb-n_wedge5"
     assert result.chosen["planned_on"] == "train and select parts"
-    assert "training and selection parts" in result.chosen["planned"]
+    assert "from the training and selection parts' counts" in result.chosen["planned"]
     # the exported table is the re-planned one: its counts are those of the two parts' episodes
     assert len(result.policy.states.states) == result.split["train"] + result.split["select"]
     (selected,) = [r for r in result.candidates if r.get("candidate") == "spibb-n_wedge5"]

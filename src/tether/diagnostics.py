@@ -42,10 +42,8 @@ from tether.data.audit import (
     NEIGHBOURS,
     RARE_SHARE,
     dataset_gamma,
-    nearest,
     neighbour_action_shares,
-    reference_rows,
-    standardize,
+    neighbours,
     value_range,
 )
 from tether.data.dataset import Dataset
@@ -121,9 +119,7 @@ def make_monitor(algorithm: Algorithm, cfg, spec: Spec, ds: Dataset, size: int =
     if ds.discrete:
         support = neighbour_action_shares(ds, rows, k).astype(np.float32)
     else:
-        ref = reference_rows(ds.num_steps)  # only the rows the search needs are scaled (no copy of the data)
-        support = ds.actions[ref[nearest(standardize(ds.observations[rows], ds.observations),
-                                         standardize(ds.observations[ref], ds.observations), k)]].astype(np.float32)
+        support = ds.actions[neighbours(ds, rows, k)].astype(np.float32)
     probe = Probe(jnp.asarray(ds.observations[rows]),
                   jnp.asarray(ds.actions[rows].astype(np.int32 if ds.discrete else np.float32)),
                   jnp.asarray(returns[rows].astype(np.float32)),

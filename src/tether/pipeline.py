@@ -33,12 +33,12 @@ DECISIONS = ("deploy", "bc", "behavior")
 SPLIT = (0.5, 0.1, 0.4)  # train, select, test: shares of the episodes (the decision needs the most)
 MIN_EPISODES = 30  # below this the evaluation parts are too small to decide anything
 DECISION_FILE, SPLIT_FILE, REPORT_FILE = "decision.json", "split.json", "report.html"
-TRAIN_FILE = "train-part.parquet"
+TRAIN_FILE = "train-part.parquet"  # the training part as a file, for candidates trained on Ray
 # On tabular data fit decides with the count model, its training part's counts standing in for the
 # pairs a held-out part never shows (tether.ope.model): importance weights of policies that act
-# greedily over many steps are too thin there (on ICU-Sepsis WDR's 95% intervals of SPIBB policies
-# span 0.2 to 0.4 on 4,000 episodes, the count model's about 0.04)
-FIT_PREFERENCE = {"tabular": "model"}  # the training part as a file, for candidates trained on Ray
+# greedily over many steps are too thin there (on ICU-Sepsis's 4,000 test episodes of log seed 0,
+# WDR's 95% intervals of the SPIBB policies were 0.10 to 0.21 wide, the count model's 0.04 to 0.08)
+FIT_PREFERENCE = {"tabular": "model"}
 
 
 @dataclass(frozen=True)
@@ -587,7 +587,7 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
         behavior_ev = ev.behavior
         for i, tr in zip(finalists, trows, strict=True):
             test_rows[kinds[i]] = {**tr, "candidate": rows[i]["candidate"], "algo": rows[i]["algo"],
-                                   "options": rows[i]["options"], "seed": rows[i]["seed"], "index": i}
+                                   "options": rows[i]["options"], "seed": rows[i]["seed"]}
             if i in replanned:
                 test_rows[kinds[i]]["planned_on"] = "train and select parts"
         if len(finalists) == 2 and test_rows["rl"].get("usable") and test_rows["bc"].get("usable"):
@@ -605,17 +605,13 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
                 "episodes": split["test"]}
     truth = _truth(ds)
     if truth is not None:  # simulator data: the true value beside every estimate, marked as such
-        for r in rows:
-            _, _, _, run, s = next(src for src, n in zip(sources, names, strict=True) if n == r["policy"])
+        for r, (_, _, _, run, s) in zip(rows, sources, strict=True):  # rows are the sources' estimates
             r["true_value"] = truth(run)[run.seed_index(s)]
-        for r in test_rows.values():
-            _, _, _, run, s = sources[r["index"]]
-            run = replanned.get(r["index"], run)
-            r["true_value"] = truth(run)[run.seed_index(s)]
+        for i in finalists:  # what the test part decided on: a SPIBB finalist as planned again
+            run, s = replanned.get(i, sources[i][3]), sources[i][4]
+            test_rows[kinds[i]]["true_value"] = truth(run)[run.seed_index(s)]
         behavior["true_value"] = truth(None)
 
-    for r in test_rows.values():
-        r.pop("index")  # internal: which source row
     decision, reason = decision_of(test_rows.get("rl"), test_rows.get("bc"), behavior, DEFAULT_CONFIDENCE)
     if uncalibrated:
         decision, reason = "behavior", (f"Keep the behaviour policy: no estimator's interval has been shown "
@@ -627,8 +623,8 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
         run = next(r for n, _, _, r, _ in survivors if n == chosen["candidate"])
         if isinstance(run, TableCandidate):
             policy = run
-            part = "training and selection parts'" if chosen.get("planned_on") else "training part'"
-            chosen = {**chosen, "run": None, "planned": f"from the {part}s counts (no run folder)"}
+            part = "training and selection parts'" if chosen.get("planned_on") else "training part's"
+            chosen = {**chosen, "run": None, "planned": f"from the {part} counts (no run folder)"}
         else:
             policy = run.policy(chosen["seed"])
             chosen = {**chosen, "run": str(Path("candidates") / chosen["candidate"])}

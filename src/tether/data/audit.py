@@ -36,6 +36,14 @@ def standardize(obs: np.ndarray, reference: np.ndarray) -> np.ndarray:
     return ((obs - mean) / np.where(std > 0, std, 1.0)).astype(np.float32)
 
 
+def neighbours(ds: Dataset, rows: np.ndarray, k: int) -> np.ndarray:
+    """[len(rows), k] the logged steps nearest each queried step, among reference_rows, in
+    observations standardized by every logged step's statistics (the step itself counts)."""
+    ref = reference_rows(ds.num_steps)
+    scaled = standardize(np.concatenate([ds.observations[rows], ds.observations[ref]]), ds.observations)
+    return ref[nearest(scaled[:len(rows)], scaled[len(rows):], k)]
+
+
 def nearest(queries: np.ndarray, points: np.ndarray, k: int) -> np.ndarray:
     """Indices [Q, k] of each query's k nearest points (Euclidean), nearest first, by blocks of
     points so memory stays at Q × _BLOCK distances; the top-k runs compiled."""
@@ -82,9 +90,7 @@ _merge_jit = None
 def neighbour_action_shares(ds: Dataset, rows: np.ndarray, k: int = NEIGHBOURS) -> np.ndarray:
     """[len(rows), n]: per queried step, the share of each action among its k nearest logged steps
     (standardized observations; the step itself counts as one of them). Discrete only."""
-    ref = reference_rows(ds.num_steps)
-    idx = ref[nearest(standardize(ds.observations[rows], ds.observations),
-                      standardize(ds.observations[ref], ds.observations), k)]
+    idx = neighbours(ds, rows, k)
     n = ds.action_space.n
     counts = np.zeros((len(rows), n))
     np.add.at(counts, (np.repeat(np.arange(len(rows)), idx.shape[1]), ds.actions[idx].ravel()), 1.0)
@@ -190,9 +196,7 @@ def _continuous_coverage(ds: Dataset, rows: np.ndarray, k: int, out: dict, warn:
         "min": a.min(axis=0).tolist(), "max": a.max(axis=0).tolist(),
         "mean": a.mean(axis=0).tolist(), "std": a.std(axis=0).tolist(),
     }
-    ref = reference_rows(ds.num_steps)
-    idx = ref[nearest(standardize(ds.observations[rows], ds.observations),
-                      standardize(ds.observations[ref], ds.observations), k)]
+    idx = neighbours(ds, rows, k)
     local_std = a[idx].std(axis=1)  # [rows, dims]: spread of the neighbours' actions
     out["local_action_std"] = local_std.mean(axis=0).tolist()
     out["local_action_std_of_range"] = (local_std.mean(axis=0) / width).tolist()

@@ -15,8 +15,8 @@ from the fallback). The interval resamples the episodes of both.
 
 The counts are kept as the distinct (s, a, s') triples the data holds, and each bootstrap
 resample's model is counted once for all the policies estimated together (estimate_many); a
-policy's value is then one dense solve over the states it reaches (on ICU-Sepsis about 700: 7 ms;
-SuperLU's sparse solve took 44, the sum over steps longer still where a loop leaks slowly).
+policy's value is then one dense solve over the states it reaches (on ICU-Sepsis about 700 states,
+7 ms).
 """
 
 from __future__ import annotations
@@ -134,39 +134,40 @@ class _Model:
                        np.concatenate(nxt), np.concatenate(prob), mu)
 
 
-def _value(f: _Fitted, pi: np.ndarray, gamma: float, visits: bool = False, worst: float | None = None):
-    """(the policy's value in the model, the pairs it reaches that no count shows [S, A], its
-    expected discounted visits per episode to pairs counted from the fallback where `visits`);
-    value None where there is none. `worst` (a value): a pair no count shows ends the episode
-    with that return instead of making the value undefined; the visits are then those to such
-    pairs. With γ = 1, states from which the counted transitions never
-    end hold their mass forever: with no reward there it earns nothing (a pair whose few logged
-    transitions all return to its state); with one, the value is undefined."""
+def _value(f: _Fitted, pi: np.ndarray, gamma: float, worst: float | None = None, visits: bool = False):
+    """(the policy's value in the model, the pairs it reaches that no count shows [S, A], and
+    where `visits` its expected discounted visits per episode to pairs counted from the fallback
+    and to pairs no count shows, {"fallback": .., "unseen": ..}); value None where there is none.
+    `worst` (a value): a pair no count shows ends the episode with that return instead of making
+    the value undefined. With γ = 1, states from which the counted transitions never end hold
+    their mass forever: with no reward there it earns nothing (a pair whose few logged transitions
+    all return to its state); with one, the value is undefined."""
     s_n = len(f.mu)
     P = sp.csr_matrix((pi.reshape(-1)[f.pair] * f.prob, (f.state, f.next)), shape=(s_n, s_n))
     reach = _reachable(P.T, f.mu > 0)
     unseen = reach[:, None] & (pi > 0) & ~f.used
     if unseen.any() and worst is None:
-        return None, unseen, 0.0
-    r = np.sum(pi * np.where(unseen, worst if worst is not None else 0.0, f.R), axis=1)
-    counted = unseen if worst is not None else f.from_fallback
+        return None, unseen, {}
+    r = np.sum(pi * np.where(unseen, 0.0 if worst is None else worst, f.R), axis=1)
     keep = reach
     if gamma >= 1:
         leaves = np.asarray(P.sum(axis=1)).reshape(-1) < 1 - 1e-12
         ends = _reachable(P, leaves)
         if np.any(r[reach & ~ends] != 0):
-            return None, unseen, 0.0
+            return None, unseen, {}
         keep = reach & ends
     idx = np.flatnonzero(keep)
     a = np.eye(len(idx)) - gamma * P[idx][:, idx].toarray()
     try:
         value = float(f.mu[idx] @ np.linalg.solve(a, r[idx]))
-        on_fallback = 0.0
-        if visits and counted.any():
-            on_fallback = float(np.linalg.solve(a.T, f.mu[idx]) @ np.sum(pi * counted, axis=1)[idx])
+        seen = {}
+        if visits:
+            d = np.linalg.solve(a.T, f.mu[idx])
+            seen = {k: float(d @ np.sum(pi * which, axis=1)[idx])
+                    for k, which in (("fallback", f.from_fallback), ("unseen", unseen))}
     except np.linalg.LinAlgError:
-        return None, unseen, 0.0
-    return value, unseen, on_fallback
+        return None, unseen, {}
+    return value, unseen, seen
 
 
 def _reachable(step, start: np.ndarray) -> np.ndarray:
@@ -201,7 +202,6 @@ def _shared_states(dataset: Dataset, fallback: Dataset | None, max_states: int):
         return to[t.states], np.where(t.next_states >= 0, to[np.maximum(t.next_states, 0)], -1)
 
     return obs, mapped(tab, mine), mapped(other, theirs)
-
 
 
 def estimate_many(policies: list[Policy], dataset: Dataset, *, gamma: float | None = None,
@@ -240,18 +240,18 @@ def estimate_many(policies: list[Policy], dataset: Dataset, *, gamma: float | No
     out, points, worsts = [], [], []
     lowest = value_range(dataset, g)[0]
     for pi in pis:
-        value, missing, on_fallback = _value(whole, pi, g, visits=True)
-        mine = dict(details) if fb is None else {**details, "fallback": fallback.origin, "fallback_visits": on_fallback}
-        worst = None
-        if missing.any() and unseen == "worst":
-            value, _, visits = _value(whole, pi, g, visits=True, worst=lowest)
-            mine.update(unseen_visits=visits, unseen_value=lowest, unseen_pairs=int(missing.sum()))
-            if visits <= MAX_UNSEEN_VISITS:
-                missing, worst = np.zeros_like(missing), lowest
-        worsts.append(worst)
-        unseen_pairs = missing
-        if unseen_pairs.any():
-            pairs = [(int(s), int(a)) for s, a in zip(*np.nonzero(unseen_pairs), strict=True)]
+        worst = lowest if unseen == "worst" else None
+        value, missing, seen = _value(whole, pi, g, worst=worst, visits=True)
+        mine = dict(details)
+        if fb is not None and "fallback" in seen:
+            mine.update(fallback=fallback.origin, fallback_visits=seen["fallback"])
+        if missing.any() and worst is not None:
+            mine.update(unseen_visits=seen["unseen"], unseen_value=lowest, unseen_pairs=int(missing.sum()))
+            if seen["unseen"] <= MAX_UNSEEN_VISITS:  # priced at the worst: nothing left to refuse
+                missing = np.zeros_like(missing)
+        worsts.append(worst)  # every resample knows the same pairs as the whole (model.fit's layers)
+        if missing.any():
+            pairs = [(int(s), int(a)) for s, a in zip(*np.nonzero(missing), strict=True)]
             shown = ", ".join(f"(observation {obs[s].tolist()}, action {a})" for s, a in pairs[:3])
             where = "the data never shows" if fb is None else "neither the data nor its fallback shows"
             many = (f" ({mine['unseen_visits']:.3g} visits per episode, more than the {MAX_UNSEEN_VISITS:g} "
