@@ -40,8 +40,9 @@ LAYERS: list[tuple[str, tuple[str, ...], str]] = [
      "off-policy estimates of runs on a Dataset; model selection may roll policies out"),
     ("outputs", ("tether.report.*",),
      "what leaves tether for people: figures and the HTML report"),
-    ("pipeline", ("tether.pipeline", "tether.trials", "tether.sweep"),
-     "tether fit: a log to a decision, composing the engine, OPE and the report; trials and sweeps, here or on Ray"),
+    ("pipeline", ("tether.pipeline", "tether.finetune", "tether.trials", "tether.sweep"),
+     "tether fit: a log to a decision, composing the engine, OPE and the report; finetune: that decision "
+     "continued online in gated stages; trials and sweeps, here or on Ray"),
     ("lesson", ("tether.lesson",),
      "the lesson composes every layer below into one demonstration and its report"),
     ("face", ("tether", "tether.cli", "tether.__main__"),

@@ -190,6 +190,7 @@ VALID = {
     "ope": lambda d: [d / "run", "--dataset", d / "discrete.parquet"],
     "recommend": lambda d: [d / "run", "--dataset", d / "discrete.parquet"],
     "fit": lambda d: [d / "discrete.parquet", "--out", d / "fit"],
+    "finetune": lambda d: [d / "fit", "--env", "CartPole-v1", "--budget", 40, "--out", d / "finetune"],
 }
 CLI_CASES = [(path, p.opts[0], v) for path, p in NUMERIC for v in outside(p.type)]
 

@@ -45,6 +45,7 @@ _LAZY = {
     "evaluate": ("tether.rollouts", "evaluate"),
     "recommend": ("tether.ope.commands", "run_recommend"),
     "fit": ("tether.pipeline", "fit"),
+    "finetune": ("tether.finetune", "finetune"),
 }
 _MODULES = ("algos", "ope")  # subpackages reachable as tether.algos, tether.ope
 
@@ -77,6 +78,7 @@ __all__ = [
     "__version__",
     "algos",
     "evaluate",
+    "finetune",
     "fit",
     "load",
     "load_run",

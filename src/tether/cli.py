@@ -635,7 +635,7 @@ def fit_command(data, mapping, budget, out, resume, seed, method, ray) -> None:
     """From a log to a decision: deploy an offline-RL policy, use BC, or keep the behaviour.
 
     DATA is a dataset file or name, or an event-log table with --mapping. The episodes are split
-    (train 60 %, select 20 %, test 20 %), BC and the offline-RL candidates are trained on the
+    (train 50 %, select 10 %, test 40 %), BC and the offline-RL candidates are trained on the
     first part, chosen among on the second and decided on the third. OUT gets decision.json,
     report.html, the candidates' run folders and the chosen policy (policy.npz, policy.onnx)."""
     from tether.pipeline import fit
@@ -657,6 +657,48 @@ def fit_command(data, mapping, budget, out, resume, seed, method, ray) -> None:
     else:
         print(f"estimate: the behaviour's observed {b['value']:.4g} [{b['lower']:.4g}, {b['upper']:.4g}] "
               "(held-out test episodes)")
+    print(f"report: {result.report}")
+
+
+@cli.command("finetune")
+@click.argument("fit_dir", metavar="FIT_DIR", type=click.Path(file_okay=False))
+@click.option("--env", "env_id", required=True,
+              help="The gymnasium environment to act in (its spaces must be the log's), e.g. "
+                   "tether.envs.sepsis_env:tether/ICUSepsis-v0.")
+@click.option("--budget", type=_range("budget_episodes"), required=True, help="Online episodes in all.")
+@click.option("--stages", type=_range("stages"), default=4, show_default=True,
+              help="Stages the budget is released in; each after the first opens with a gate.")
+@click.option("--blocks", type=_range("blocks"), default=5, show_default=True,
+              help="Blocks per stage: the realised return is checked against the rollback rule after each.")
+@click.option("--margin", type=_range("rollback_margin"), default=None,
+              help="Roll a new policy back when its realised mean falls below the previous policy's lower "
+                   "bound by more than this (units of return) [default: 5% of the log's range of returns].")
+@click.option("--n-wedge", "n_wedge", type=_range("n_wedge"), default=None,
+              help="N∧ of the stages' SPIBB re-planning [default: the fit's SPIBB table's, else 10].")
+@click.option("--data", default=None, help="The log the fit was given [default: what its decision.json names].")
+@click.option("--scratch/--no-scratch", default=True, show_default=True,
+              help="Also spend the budget learning from scratch (no log), for the regret against it.")
+@click.option("--out", type=click.Path(file_okay=False), help="The folder to write (default: finetune-FIT).")
+@click.option("--resume", is_flag=True, help="Continue a finetune in --out: every collected episode is kept.")
+@click.option("--seed", type=SEED, default=0, show_default=True, help="Seeds the stages' splits and episodes.")
+def finetune_command(fit_dir, env_id, budget, stages, blocks, margin, n_wedge, data, scratch, out, resume,
+                     seed) -> None:
+    """Continue a tether fit online in gated stages (tabular data: SPIBB re-planned from counts).
+
+    Stage 1 deploys the fit's recommendation; each later stage deploys a policy re-planned on the
+    episodes gathered so far only if its paired gain over the deployed one clears 0 on held-out
+    episodes, and a new policy whose realised return falls too low is rolled back. OUT gets
+    finetune.json, report.html and every online episode (episodes/*.parquet)."""
+    from tether.finetune import finetune
+
+    result = finetune(fit_dir, env_id, budget, stages=stages, blocks=blocks, margin=margin, n_wedge=n_wedge,
+                      data=data, scratch=scratch, out=out, resume=resume, seed=seed)
+    s = result.summary
+    print(f"stages: {len(result.stages)}, {s['deployed']} new policies deployed, {s['rollbacks']} rolled back, "
+          f"{s['episodes']:,} online episodes")
+    true = "" if s.get("final_true_value") is None else f" (true value {s['final_true_value']:.4g})"
+    print(f"final: {s['final']}{true}; regret against the start {s['regret_vs_start']:+.4g}"
+          + ("" if s.get("regret_vs_scratch") is None else f", against scratch {s['regret_vs_scratch']:+.4g}"))
     print(f"report: {result.report}")
 
 

@@ -209,6 +209,12 @@ ARGUMENTS: dict[str, Domain] = {
     "smoothing": Maybe(Real(0.0, 10.0)),  # σ in unit actions; none: the default
     "margin": Real(),
     "ray": Maybe(RayAddress()),  # none: in this process
+    "budget_episodes": COUNT,  # tether finetune's online budget
+    "stages": COUNT,
+    "blocks": COUNT,  # checks of a stage's realised return
+    "rollback_margin": Maybe(Real(0.0)),  # in units of return; none: a share of the log's range
+    "n_wedge": Maybe(Real(0.0)),  # SPIBB's N∧: 0 bootstraps nothing; none: the fit's
+    "gate_bootstrap": Int(20),  # resamples behind a gate's interval: fewer give no 95% tail
 }
 
 

@@ -104,9 +104,10 @@ class Fit:
     warnings: list[str] = field(default_factory=list)
     method: str = "wdr"  # the estimator the decision rests on (calibrated for the data's kind)
     data_kind: str = "features"  # tether.ope.calibration.KINDS
+    data: str | None = None  # what fit was given, where it can be read again: a name or a file's path
 
     def to_dict(self) -> dict:
-        return {"decision": self.decision, "reason": self.reason, "method": self.method,
+        return {"decision": self.decision, "reason": self.reason, "method": self.method, "data": self.data,
                 "data_kind": self.data_kind, "chosen": self.chosen,
                 "behavior": self.behavior, "bc": self.bc, "candidates": self.candidates,
                 "split": self.split, "warnings": self.warnings,
@@ -254,17 +255,17 @@ class TableCandidate:
         atomic_write(path, buf.getvalue())
 
 
-def table_candidates(train: Dataset, budget: Budget, say) -> tuple[list[TableCandidate], list[dict]]:
-    """Π_b-SPIBB at each N∧ of the grid, planned in the count MDP of the training part, when its
-    observations are tabular (tether.algos.spibb); (candidates, rows of those that failed)."""
+def count_plan(train: Dataset):
+    """The count MDP of a tabular dataset for planning: (its TabularStates, the TabularMDP of its
+    counts, n(s, a), and π_b with mass only on the actions logged in each state), or None where
+    its observations are not tabular."""
     from tether.algos import spibb, tabular
     from tether.ope.behavior import tabular_states
     from tether.ope.core import dataset_gamma
 
-    grid = budget.grid.get("tabular", [])
-    tab = tabular_states(train) if train.discrete and grid else None
+    tab = tabular_states(train) if train.discrete else None
     if tab is None:
-        return [], []
+        return None
     s_n, n_a = tab.num_states, train.action_space.n
     P, R, n_sa = tabular.count_model(tab.states, train.actions, train.rewards, tab.next_states, s_n, n_a)
     mdp = tabular.TabularMDP(P, R, dataset_gamma(train, None))
@@ -274,6 +275,19 @@ def table_candidates(train: Dataset, budget: Budget, say) -> tuple[list[TableCan
     seen = n_sa > 0
     pi_b = np.where(seen.any(axis=1, keepdims=True), np.where(seen, pi_b, 0.0), pi_b)
     pi_b /= pi_b.sum(axis=1, keepdims=True)
+    return tab, mdp, n_sa, pi_b
+
+
+def table_candidates(train: Dataset, budget: Budget, say) -> tuple[list[TableCandidate], list[dict]]:
+    """Π_b-SPIBB at each N∧ of the grid, planned in the count MDP of the training part, when its
+    observations are tabular (tether.algos.spibb); (candidates, rows of those that failed)."""
+    from tether.algos import spibb
+
+    grid = budget.grid.get("tabular", [])
+    found = count_plan(train) if grid else None
+    if found is None:
+        return [], []
+    tab, mdp, n_sa, pi_b = found
     out, failed = [], []
     for algo, options in grid:
         name = candidate_name(algo, options)
@@ -284,7 +298,7 @@ def table_candidates(train: Dataset, budget: Budget, say) -> tuple[list[TableCan
                            "why": f"out: planning in the count model failed ({e})"})
             continue
         out.append(TableCandidate(name, algo, options, tab, solved.pi))
-        say(f"candidate {name}: planned in the count model of {s_n} states ({solved.iterations} evaluations)")
+        say(f"candidate {name}: planned in the count model of {tab.num_states} states ({solved.iterations} evaluations)")
     return out, failed
 
 
@@ -477,6 +491,7 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
     spend = budget if isinstance(budget, Budget) else BUDGETS[budget]
     budget = budget if isinstance(budget, str) else "custom"
     ds = data if isinstance(data, Dataset) else load_any(data)
+    given = None if isinstance(data, Dataset) else str(Path(data).resolve() if Path(data).is_file() else data)
     folder = Path(out) if out is not None else Path(f"fit-{Path(str(ds.origin)).stem}")
     if folder.exists() and not folder.is_dir():
         raise ConfigError(f"--out {folder} is a file, not a folder")
@@ -630,7 +645,7 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
             chosen = {**chosen, "run": str(Path("candidates") / chosen["candidate"])}
 
     result = Fit(decision, reason, policy, chosen, behavior, test_rows.get("bc"), rows + out_rows,
-                 folder, split=split, warnings=warnings, method=method, data_kind=kind)
+                 folder, split=split, warnings=warnings, method=method, data_kind=kind, data=given)
     if policy is not None:
         result.exported = _export(policy, folder, say)
     result.report = _write_report(result, ds, budget, method, truth is not None)
