@@ -176,3 +176,6 @@ def test_the_command_says_what_it_did(fits, tmp_path):
     assert lines[1].startswith("final: spibb-stage2") and lines[2] == f"report: {tmp_path / 'ft' / 'report.html'}"
     with pytest.raises(ConfigError, match="holds no decision.json"):
         finetune(tmp_path, "tether-test/Bandit-v0", 60, data=data)
+    with pytest.raises(ConfigError, match="not the data the fit"):  # its held-out part would be unknown
+        finetune(fit.out, "tether-test/Bandit-v0", 60, data=bandit(41), out=tmp_path / "other")
+    assert not (tmp_path / "other").exists()

@@ -1,12 +1,14 @@
 """`tether finetune`: a fit's recommendation continued online, the online budget released in
 gated stages, on tabular data (policies planned from counts; engine runs are not fine-tuned here).
 
-Stage 1 deploys what the fit recommended. Before each later stage, Π_b-SPIBB (tether.algos.spibb)
-is planned again, with the deployed policy as its baseline, on a share (PLAN_SHARE) of every
-episode gathered so far, the log's and the online ones; it replaces the deployed policy only when
-its paired gain over that policy, on the episodes held out of the planning, has an interval above
-0 (the count model of tether.ope.model, the planning share's counts standing in for pairs the
-held-out episodes lack). A stage acts in blocks of episodes; after each block, if a policy new in
+Stage 1 deploys what the fit recommended. The episodes are kept in two pools that never mix: the
+planning pool (the fit's training and selection parts, and PLAN_SHARE of each stage's online
+episodes) and the held-out pool (the fit's test part and the rest of the online ones), on which
+no deployed policy was ever planned. Before each later stage, Π_b-SPIBB (tether.algos.spibb) is
+planned again on the planning pool, with the deployed policy as its baseline; it replaces the
+deployed policy only when its paired gain over that policy, on the held-out pool, has an interval
+above 0 (the count model of tether.ope.model, the planning pool's counts standing in for pairs the
+held-out one lacks). A stage acts in blocks of episodes; after each block, if a policy new in
 this stage realises a mean return below the previous policy's lower bound by more than the
 margin, the stage stops it and restores the previous policy for the rest of its episodes.
 
@@ -33,7 +35,7 @@ from tether.data.dataset import Dataset, fingerprint, load_file
 from tether.errors import ConfigError
 
 STATE_FILE, REPORT_FILE = "finetune.json", "report.html"
-PLAN_SHARE = 0.6  # of the episodes gathered so far: planned on; the rest decide the stage's gate
+PLAN_SHARE = 0.6  # of each stage's online episodes: to the planning pool; the rest to the held-out one
 MARGIN_SHARE = 0.05  # the default margin: this share of the range of the log's returns
 DEFAULT_N_WEDGE = 10.0  # N∧ of the re-planning where the fit deployed no SPIBB table to take it from
 START = "the fit's recommendation"
@@ -146,18 +148,14 @@ def plan(data: Dataset, baseline, n_wedge: float, name: str):
     return TableCandidate(name, "spibb", {"n_wedge": n_wedge}, tab, solved.pi)
 
 
-def gate(data: Dataset, deployed, n_wedge: float, name: str, *, bootstrap: int, confidence: float,
-         seed: int) -> tuple[object | None, dict]:
-    """Plan a candidate on PLAN_SHARE of data's episodes (shuffled by seed) and weigh it against
-    the deployed policy on the rest: (the candidate where its paired gain's interval lies above 0,
-    else None; the record of the gate)."""
+def gate(part: Dataset, held: Dataset, deployed, n_wedge: float, name: str, *, bootstrap: int,
+         confidence: float, seed: int) -> tuple[object | None, dict]:
+    """Plan a candidate on `part` and weigh it against the deployed policy on `held`, which
+    neither was planned on: (the candidate where its paired gain's interval lies above 0, else
+    None; the record of the gate)."""
     from tether.ope.core import OPEError, paired_gain
     from tether.ope.model import estimate_many
 
-    order = np.random.default_rng(seed).permutation(data.num_episodes)
-    n_plan = int(round(PLAN_SHARE * len(order)))
-    part = data.select_episodes(np.sort(order[:n_plan]), origin=f"{data.origin} (planning part)")
-    held = data.select_episodes(np.sort(order[n_plan:]), origin=f"{data.origin} (held-out part)")
     record = {"planned_on": part.num_episodes, "decided_on": held.num_episodes, "candidate": name}
     candidate = plan(part, deployed, n_wedge, name)
     if candidate is None:
@@ -265,6 +263,7 @@ def finetune(fit_dir, env: str, budget: int, *, stages: int = 4, blocks: int = 5
                               "mapped table): pass --data")
     log = data if isinstance(data, Dataset) else load_any(data)
     start, said = start_policy(fit_dir, log)
+    held_out = fit_pools(fit_dir, log)
     check_env(env, log)
     gamma = dataset_gamma(log, None)
     returns = log.discounted_returns(gamma)
@@ -313,7 +312,8 @@ def finetune(fit_dir, env: str, budget: int, *, stages: int = 4, blocks: int = 5
     for track in tracks:
         rows = record["tracks"].setdefault(track, [])
         deployed = start if track == "tether" else uniform_policy(log)
-        gathered = log if track == "tether" else None
+        # tether: (planning pool, held-out pool); scratch: (every online episode, None)
+        pools = held_out if track == "tether" else (None, None)
         previous, previous_lower = None, None
         env_seed = seed_of(f"tether finetune {track} {seed}")
         for k, n_stage in enumerate(_sizes(budget, stages), start=1):
@@ -330,10 +330,10 @@ def finetune(fit_dir, env: str, budget: int, *, stages: int = 4, blocks: int = 5
                 name = f"spibb-stage{k}" + ("-scratch" if track == "scratch" else "")
                 if "gate" not in row:
                     if track == "tether":
-                        found, row["gate"] = gate(gathered, deployed, n_wedge, name, bootstrap=bootstrap,
+                        found, row["gate"] = gate(*pools, deployed, n_wedge, name, bootstrap=bootstrap,
                                                   confidence=confidence, seed=seed * 1_000 + k)
                     else:  # from scratch: plan on everything gathered, nothing to protect
-                        found = plan(gathered, deployed, n_wedge, name)
+                        found = plan(pools[0], deployed, n_wedge, name)
                         row["gate"] = {"decision": "deploy" if found is not None else "keep",
                                        "why": "from scratch: planned on every online episode, no gate"}
                     if found is not None:
@@ -370,9 +370,8 @@ def finetune(fit_dir, env: str, budget: int, *, stages: int = 4, blocks: int = 5
                        rolled_back_after=stop, deployed_after=acting.name,
                        true_value_after=true_of(acting))
             deployed = acting
-            gathered = Dataset.concatenate([p for p in ([gathered] if gathered is not None else []) + parts],
-                                           metadata=log.metadata, origin=f"{log.origin} and online episodes"
-                                           if track == "tether" else "online episodes")
+            pools = grow(pools, Dataset.concatenate(parts, metadata=log.metadata, origin="online episodes"),
+                         split=track == "tether", seed=seed * 1_000 + k)
             save()
             say(f"{track} stage {k}/{stages}: {len(stage_returns)} episodes of {row['policy']}, realised "
                 f"{mean:.4g} [{lo:.4g}, {hi:.4g}]" + (f", rolled back after {stop}" if stop else ""))
@@ -381,6 +380,37 @@ def finetune(fit_dir, env: str, budget: int, *, stages: int = 4, blocks: int = 5
     result = Finetune(record["tracks"], record["summary"], folder)
     result.report = write_report(result, record, log)
     return result
+
+
+def fit_pools(fit_dir: Path, log: Dataset) -> tuple[Dataset, Dataset]:
+    """The log's episodes the fit planned on (its training and selection parts) and those it held
+    out (its test part), from its split.json; the log must be the data that fit was given."""
+    from tether.pipeline import SPLIT_FILE
+
+    path = fit_dir / SPLIT_FILE
+    if not path.is_file():
+        raise ConfigError(f"{fit_dir} holds no {SPLIT_FILE}: finetune continues a finished `tether fit`")
+    split = json.loads(path.read_text())
+    if split.get("dataset_sha256") != fingerprint(log):
+        raise ConfigError(f"{log.origin} is not the data the fit in {fit_dir} was given (its {SPLIT_FILE} "
+                          "names another dataset's digest)")
+    planned = np.sort(np.concatenate([split["train"], split["select"]])).astype(np.int64)
+    return (log.select_episodes(planned, origin=f"{log.origin} (the fit's training and selection parts)"),
+            log.select_episodes(np.asarray(split["test"], np.int64), origin=f"{log.origin} (the fit's test part)"))
+
+
+def grow(pools: tuple, online: Dataset, *, split: bool, seed: int) -> tuple:
+    """The pools with a stage's online episodes: PLAN_SHARE of them (shuffled by seed) to the
+    planning pool and the rest to the held-out one, or (split False) all to the first."""
+    def add(pool, extra):
+        return extra if pool is None else Dataset.concatenate([pool, extra], metadata=pool.metadata,
+                                                                origin=pool.origin)
+    if not split:
+        return add(pools[0], online), pools[1]
+    order = np.random.default_rng(seed).permutation(online.num_episodes)
+    n = int(round(PLAN_SHARE * len(order)))
+    return (add(pools[0], online.select_episodes(np.sort(order[:n]))),
+            add(pools[1], online.select_episodes(np.sort(order[n:]))))
 
 
 def start_behaviour(log: Dataset):
@@ -445,9 +475,10 @@ def write_report(result: Finetune, record: dict, log: Dataset) -> Path:
     doc.bullets(lines)
     st = record["settings"]
     doc.para(f"Seed {st['seed']}; {st['stages']} stages of {st['blocks']} blocks; margin {st['margin']:.4g}; "
-             f"re-planned with Π_b-SPIBB N∧ = {st['n_wedge']:g} on {100 * PLAN_SHARE:g}% of the episodes "
-             f"gathered so far, gated on the rest at {100 * st['confidence']:g}% (count model, "
-             f"{st['bootstrap']} resamples).")
+             f"re-planned with Π_b-SPIBB N∧ = {st['n_wedge']:g} on the planning pool (the fit's training and "
+             f"selection parts, {100 * PLAN_SHARE:g}% of each stage's online episodes), gated on the held-out "
+             f"pool (the fit's test part, the other online episodes) at {100 * st['confidence']:g}% (count "
+             f"model, {st['bootstrap']} resamples).")
     for track, rows in result.tracks.items():
         doc.heading("Stages" if track == "tether" else "From scratch, the same budget")
         header = ["stage", "gate", "policy", "episodes", "realised [95%]", "rolled back after"] + (
