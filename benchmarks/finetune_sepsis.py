@@ -55,7 +55,6 @@ def one(seed: int, budget: str, stages: int, patients: int, blocks: int) -> dict
                         "policy": r["policy"], "true": r["true_value"], "realised": r["realised"],
                         "rolled_back_after": r["rolled_back_after"], "true_after": r["true_value_after"]} for r in rows],
             "scratch_true": [r["true_value"] for r in result.tracks["scratch"]],
-            "stages_below_behaviour": int(sum(min(r["true_value"], r["true_value_after"]) < behaviour for r in rows)),
             "final_true": s["final_true_value"], "scratch_final_true": s["scratch_final_true_value"],
             "best_deployed_true": max(deployed_true), "behaviour_true": behaviour,
             "rollbacks": s["rollbacks"], "deployed": s["deployed"], "dip": s["dip"], "true_dip": s["true_dip"],
@@ -63,10 +62,17 @@ def one(seed: int, budget: str, stages: int, patients: int, blocks: int) -> dict
             "fit_minutes": fit_minutes, "finetune_minutes": (time.perf_counter() - t1) / 60}
 
 
+def below(r: dict) -> int:
+    """Stages that put a new policy in place (a gate's deploy, or stage 1 after a fit that
+    deployed) whose true value is below the clinicians'."""
+    new = [x for x in r["stages"] if x["gate"] == "deploy" or (x["gate"] == "start" and r["fit"] != "behavior")]
+    return sum(x["true"] < r["behaviour_true"] for x in new)
+
+
 def summarise(rows: list[dict]) -> dict:
     final = np.asarray([r["final_true"] for r in rows])
     start = np.asarray([r["start_true"] for r in rows])
-    return {"seeds": len(rows), "stages_below_behaviour": int(sum(r["stages_below_behaviour"] for r in rows)),
+    return {"seeds": len(rows), "stages_below_behaviour": int(sum(below(r) for r in rows)),
             "mean_start_true": float(start.mean()), "mean_final_true": float(final.mean()),
             "mean_scratch_final_true": float(np.mean([r["scratch_final_true"] for r in rows])),
             "share_of_the_way_to_optimal": float(np.mean((final - start) / (0.8754 - start))),

@@ -439,7 +439,7 @@ def summarise(record: dict, said: dict, start_true: float | None) -> dict:
         trues = [r["true_value"] for r in rows] + [r["true_value_after"] for r in rows]
         out["true_dip"] = max(0.0, start_true - min(trues))
         behaviour = record["start"]["behavior_true"]
-        out["stages_below_behaviour"] = sum(min(r["true_value"], r["true_value_after"]) < behaviour for r in rows)
+        out["stages_below_behaviour"] = sum(r["true_value"] < behaviour for r in rows if deployed_new(r, said))
     scratch = record["tracks"].get("scratch")
     if scratch:
         s_n = np.array([r["episodes"] for r in scratch], np.float64)
@@ -448,6 +448,12 @@ def summarise(record: dict, said: dict, start_true: float | None) -> dict:
         out["scratch_final_true_value"] = scratch[-1].get("true_value_after")
         out["regret_vs_scratch"] = float((s_r * s_n).sum() - (realised * n).sum())
     return out
+
+
+def deployed_new(row: dict, said: dict) -> bool:
+    """Whether a stage put a policy in place that was not acting before it: a gate's deploy, or
+    stage 1 of a fit that deployed (not one that kept the behaviour)."""
+    return row["gate"]["decision"] == "deploy" or (row["gate"]["decision"] == "start" and said["decision"] != "behavior")
 
 
 def write_report(result: Finetune, record: dict, log: Dataset) -> Path:
