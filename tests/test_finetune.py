@@ -108,6 +108,7 @@ def test_a_stage_deploys_a_replanned_policy_only_on_evidence(fits, tmp_path):
     saved = json.loads((tmp_path / "ft" / "finetune.json").read_text())
     assert saved["summary"] == s and saved["tracks"]["tether"] == result.stages
     assert "spibb-stage2" in (tmp_path / "ft" / "report.html").read_text()
+    assert (tmp_path / "ft" / "report_files" / "stages.png").is_file()  # the markdown twin's figure
     # a second run into the folder is refused; with resume nothing is collected again
     with pytest.raises(ConfigError, match="already holds files"):
         run(fits, 40, tmp_path / "ft", scratch=True)

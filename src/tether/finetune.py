@@ -493,6 +493,31 @@ def write_report(result: Finetune, record: dict, log: Dataset) -> Path:
                   f"{fmt(r['realised'])} [{fmt(r['realised_lower'])}, {fmt(r['realised_upper'])}]",
                   r["rolled_back_after"] or "—"] + ([fmt(r["true_value"])] if simulator else []) for r in rows]
         doc.table(header, table)
+    doc.figure("stages.png", _stages_figure(result.tracks, simulator),
+               "realised mean return per stage with its 95% interval" + (" (solid) and the true value of the "
+                                                                          "policy deployed (dashed)" if simulator else ""))
     path = result.out / REPORT_FILE
     doc.write(path)
     return path
+
+
+def _stages_figure(tracks: dict, simulator: bool):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    for (track, rows), color in zip(tracks.items(), ("#1f77b4", "#ff7f0e"), strict=False):
+        x = [r["stage"] for r in rows]
+        y = np.array([r["realised"] for r in rows])
+        err = np.array([[r["realised"] - r["realised_lower"] for r in rows],
+                        [r["realised_upper"] - r["realised"] for r in rows]])
+        ax.errorbar(x, y, yerr=np.nan_to_num(err), color=color, marker="o", capsize=3, label=f"{track}: realised")
+        if simulator:
+            ax.plot(x, [r["true_value"] for r in rows], color=color, ls="--", label=f"{track}: true value")
+    ax.set_xlabel("stage")
+    ax.set_ylabel("return")
+    ax.set_xticks([r["stage"] for r in tracks["tether"]])
+    ax.legend(fontsize=7)
+    return fig
