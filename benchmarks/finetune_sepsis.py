@@ -18,16 +18,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
-import platform
-import subprocess
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from fit_sepsis import log
+from fit_sepsis import log, record
 from tether.atomic import atomic_write
 
 
@@ -82,19 +79,11 @@ def summarise(rows: list[dict]) -> dict:
 
 
 def write(a, rows: list[dict]) -> None:
-    rows.sort(key=lambda r: r["seed"])
-    summary = summarise(rows)
-    print(json.dumps(summary), flush=True)
-    if not a.out:
+    doc = record(a.out, f"benchmarks/finetune_sepsis.py --seeds {a.seeds} --first-seed {a.first_seed} --budget "
+                        f"{a.budget} --stages {a.stages} --patients {a.patients} --blocks {a.blocks}", rows, summarise)
+    if doc is None:
         return
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    doc = {"command": f"benchmarks/finetune_sepsis.py --seeds {a.seeds} --first-seed {a.first_seed} --budget "
-                      f"{a.budget} --stages {a.stages} --patients {a.patients} --blocks {a.blocks}",
-           "commit": commit, "date": time.strftime("%Y-%m-%d"),
-           "machine": f"{platform.machine()}, {os.cpu_count()} cores", "summary": summary, "rows": rows}
-    atomic_write(out / "results.json", json.dumps(doc, indent=1).encode())
+    out, commit, summary = Path(a.out), doc["commit"], doc["summary"]
     lines = [f"# tether finetune on ICU-Sepsis ({a.stages} stages of {a.patients:,} patients)", "",
              f"`{doc['command']}` at {commit}, {doc['date']}, {doc['machine']}. True survival of the policy "
              "each stage deployed (exact, from the MDP); the clinicians' is "

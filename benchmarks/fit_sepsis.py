@@ -98,22 +98,31 @@ def summarise(rows: list[dict]) -> dict:
             "seeds": len(rows)}
 
 
-def write(a, rows: list[dict]) -> None:
-    """Print the summary and, with --out, rewrite the results (after every seed: a long run that
-    stops keeps what it measured)."""
+def record(out: str | None, command: str, rows: list[dict], summarise) -> dict | None:
+    """Sort the rows by seed, print their summary and, with `out`, write results.json there (the
+    command, commit, date, machine, summary and rows); the document, or None without `out`."""
     rows.sort(key=lambda r: r["seed"])
     summary = summarise(rows)
     print(json.dumps(summary), flush=True)
-    if not a.out:
-        return
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
+    if not out:
+        return None
+    Path(out).mkdir(parents=True, exist_ok=True)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    doc = {"command": f"benchmarks/fit_sepsis.py --seeds {a.seeds} --first-seed {a.first_seed} "
-                      f"--budget {a.budget} --level {a.level}" + (f" --patients {a.patients}" if a.patients else ""),
-           "commit": commit, "date": time.strftime("%Y-%m-%d"),
+    doc = {"command": command, "commit": commit, "date": time.strftime("%Y-%m-%d"),
            "machine": f"{platform.machine()}, {os.cpu_count()} cores", "summary": summary, "rows": rows}
-    atomic_write(out / "results.json", json.dumps(doc, indent=1).encode())
+    atomic_write(Path(out) / "results.json", json.dumps(doc, indent=1).encode())
+    return doc
+
+
+def write(a, rows: list[dict]) -> None:
+    """Print the summary and, with --out, rewrite the results (after every seed: a long run that
+    stops keeps what it measured)."""
+    doc = record(a.out, f"benchmarks/fit_sepsis.py --seeds {a.seeds} --first-seed {a.first_seed} --budget "
+                        f"{a.budget} --level {a.level}" + (f" --patients {a.patients}" if a.patients else ""),
+                 rows, summarise)
+    if doc is None:
+        return
+    out, commit, summary = Path(a.out), doc["commit"], doc["summary"]
     lines = [f"# tether fit on ICU-Sepsis ({a.level} log, {a.budget} budget)", "",
              f"`{doc['command']}` at {commit}, {doc['date']}, {doc['machine']}; rows of other runs keep "
              "their own `commit` in results.json.", "",
