@@ -1,6 +1,6 @@
-"""Trials on a real local Ray cluster (ray.init on this machine, two CPUs): the same parameters
-as in this process for the same seeds; a trial whose worker is killed with SIGKILL is retried from
-its checkpoint and ends bit-identical to an uninterrupted run; a driver killed midway is resumed
+"""Trials on a real local Ray cluster (ray.init on this machine, two CPUs): a trial whose worker
+is killed with SIGKILL is retried from its checkpoint and ends bit-identical (parameters and
+metrics) to the same run trained uninterrupted in this process; a driver killed midway is resumed
 without training its finished trials again; tether fit --ray decides as tether fit does."""
 
 import os
@@ -62,15 +62,6 @@ def trial(data_file, folder, name="cql", steps=400, **kw):
                         checkpoint_every=kw.pop("checkpoint_every", 200), diagnostics=False, **kw)
 
 
-def test_a_trial_on_ray_equals_the_same_trial_here(cluster, data_file, tmp_path):
-    t = trial(data_file, tmp_path / "ray" / "cql")
-    trials.run([t], ray="auto", storage=tmp_path / "ray")
-    here = trials.run_trial(trial(data_file, tmp_path / "here" / "cql"))
-    on_ray = Run.load(t.folder)
-    assert on_ray.step == here.step == 400 and same_parameters(on_ray, here)
-    assert on_ray.metrics == here.metrics  # chunk by chunk, seed by seed
-
-
 def test_a_killed_worker_is_retried_from_its_checkpoint(cluster, data_file, tmp_path):
     steps = 3000
     t = trial(data_file, tmp_path / "runs" / "cql", steps=steps, chunk_size=100, checkpoint_every=500)
@@ -100,6 +91,7 @@ def test_a_killed_worker_is_retried_from_its_checkpoint(cluster, data_file, tmp_
     assert same_parameters(run, whole)
     steps_logged = [m["step"] for m in run.metrics if m["seed"] == 3]
     assert steps_logged == list(range(100, steps + 1, 100))  # no chunk lost or repeated
+    assert run.metrics == whole.metrics  # chunk by chunk, seed by seed, as the same run here
 
 
 def _load(path):
