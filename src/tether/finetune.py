@@ -193,6 +193,28 @@ def collect(env_id: str, policy, episodes: int, seed: int) -> Dataset:
     return rollouts(env_id, act, episodes=episodes, seed=seed, progress=False)
 
 
+def act_stage(files: list[Path], sizes: list[int], env_id: str, policy, seed: int, gamma: float,
+              floor: float | None, restore) -> tuple[list[Dataset], object, int | None]:
+    """A stage's blocks of episodes (sizes[j] each, env seeds from `seed` on), each read from
+    files[j] where a run stopped after writing it, else collected and written there. After each
+    block, if `floor` is given and the stage's realised mean has fallen below it, restore() is
+    the policy for the rest: (the blocks, the policy acting at the end, the episodes before the
+    rollback or None)."""
+    parts, acting, stop = [], policy, None
+    for file, n in zip(files, sizes, strict=True):
+        if file.is_file():  # collected before a stop: kept, never collected again
+            block = load_file(file)
+        else:
+            block = collect(env_id, acting, n, seed)
+            block.save(file)
+        seed += n
+        parts.append(block)
+        so_far = np.concatenate([b.discounted_returns(gamma) for b in parts])
+        if floor is not None and stop is None and so_far.mean() < floor:
+            stop, acting = len(so_far), restore()
+    return parts, acting, stop
+
+
 def check_env(env_id: str, log: Dataset) -> None:
     """Refuse an environment whose spaces are not the log's, before any episode."""
     import gymnasium as gym
@@ -347,24 +369,17 @@ def finetune(fit_dir, env: str, budget: int, *, stages: int = 4, blocks: int = 5
                 say(f"{track} stage {k}/{stages}: {row['gate']['decision']} ({row['gate']['why']})")
             row["policy"] = deployed.name
             row["true_value"] = true_of(deployed)
-            parts, acting, stop = [], deployed, None
-            for j, n_block in enumerate(_sizes(n_stage, blocks), start=1):
-                file = folder / "episodes" / f"{track}-stage{k:02d}-block{j:02d}.parquet"
-                if file.is_file():  # collected before a stop: kept, never collected again
-                    block = load_file(file)
-                else:
-                    block = collect(env, acting, n_block, env_seed)
-                    block.save(file)
-                env_seed += n_block
-                parts.append(block)
-                so_far = np.concatenate([b.discounted_returns(gamma) for b in parts])
-                if new and stop is None and previous_lower is not None and so_far.mean() < previous_lower - margin:
-                    stop = len(so_far)
-                    acting = previous if previous is not None else start_behaviour(log)
-                    say(f"{track} stage {k}: realised {so_far.mean():.4g} after {stop} episodes is below the "
-                        f"previous policy's lower bound {previous_lower:.4g} by more than {margin:.4g}: "
-                        f"{acting.name} restored")
+            floor = previous_lower - margin if new and previous_lower is not None else None
+            files = [folder / "episodes" / f"{track}-stage{k:02d}-block{j:02d}.parquet"
+                     for j in range(1, blocks + 1)]
+            parts, acting, stop = act_stage(files, _sizes(n_stage, blocks), env, deployed, env_seed, gamma, floor,
+                                            lambda prev=previous: prev if prev is not None else start_behaviour(log))
+            env_seed += n_stage
             stage_returns = np.concatenate([b.discounted_returns(gamma) for b in parts])
+            if stop is not None:
+                say(f"{track} stage {k}: realised {stage_returns[:stop].mean():.4g} after {stop} episodes fell below "
+                    f"the previous policy's lower bound {previous_lower:.4g} by more than {margin:.4g}: "
+                    f"{acting.name} restored")
             mean, lo, hi = _interval(stage_returns)
             row.update(episodes=int(len(stage_returns)), realised=mean, realised_lower=lo, realised_upper=hi,
                        rolled_back_after=stop, deployed_after=acting.name,
