@@ -17,6 +17,11 @@ import json
 import numpy as np
 
 
+def nearest(x, table):
+    """The row of `table` [S, d] nearest each row of x [B, d] (squared distance)."""
+    return ((x[:, None, :] - table[None]) ** 2).sum(-1).argmin(-1)
+
+
 class Policy:
     def __init__(self, path):
         with np.load(path, allow_pickle=False) as f:
@@ -42,9 +47,7 @@ class Policy:
         if self.meta["rule"] == "table":
             # a tabular policy (tether fit's SPIBB): the probabilities of the nearest listed
             # observation; it acts by sampling them, so there is no single greedy action
-            table = self.arrays["table.observations"]
-            nearest = ((x[:, None, :] - table[None]) ** 2).sum(-1).argmin(-1)
-            out = {"probabilities": self.arrays["table.probabilities"][nearest]}
+            out = {"probabilities": self.arrays["table.probabilities"][nearest(x, self.arrays["table.observations"])]}
             return {k: v[0] for k, v in out.items()} if single else out
         if "obs_mean" in self.arrays:  # the normalisation the policy was trained with
             x = (x - self.arrays["obs_mean"]) / self.arrays["obs_std"]

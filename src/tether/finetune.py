@@ -323,9 +323,9 @@ def finetune(fit_dir, env: str, budget: int, *, stages: int = 4, blocks: int = 5
         atomic_write(state_path, json.dumps(record, indent=1).encode())
 
     from tether.envs.collect import seed_of
-    from tether.pipeline import _truth
+    from tether.pipeline import simulator_truth
 
-    truth = _truth(log)
+    truth = simulator_truth(log)
     true_of = (lambda p: float(truth(p)[0])) if truth is not None else (lambda p: None)
     if truth is not None:
         record["start"]["behavior_true"] = truth(None)

@@ -223,8 +223,9 @@ class TableCandidate:
         found = self.states.state_of(observations, missing=-1)
         gone = np.flatnonzero(found < 0)
         if len(gone):
-            x, table = np.asarray(observations, np.float32)[gone], self.observations
-            found[gone] = ((x[:, None, :] - table[None]) ** 2).sum(-1).argmin(-1)
+            from tether.export_loader import nearest
+
+            found[gone] = nearest(np.asarray(observations, np.float32)[gone], self.observations)
         return found
 
     def action_probs(self, observations: np.ndarray) -> np.ndarray:
@@ -406,7 +407,8 @@ def estimate(policies, names, kinds, part: Dataset, method: str, budget: Budget,
         if gain is not None:
             row.update(gain=gain[0], gain_lower=gain[1], gain_upper=gain[2])
             if choosing:
-                row["gain_lower_95"] = paired_gain(p.estimates[method], ev.behavior, DEFAULT_CONFIDENCE)[1]
+                row["gain_lower_95"] = (gain[1] if level == DEFAULT_CONFIDENCE else
+                                        paired_gain(p.estimates[method], ev.behavior, DEFAULT_CONFIDENCE)[1])
     return ev, rows
 
 
@@ -618,7 +620,7 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
         behavior_ev = behavior_value(test, dataset_gamma(test, None), bootstrap=spend.bootstrap, seed=seed)
     behavior = {"value": behavior_ev.value, "lower": behavior_ev.lower, "upper": behavior_ev.upper,
                 "episodes": split["test"]}
-    truth = _truth(ds)
+    truth = simulator_truth(ds)
     if truth is not None:  # simulator data: the true value beside every estimate, marked as such
         for r, (_, _, _, run, s) in zip(rows, sources, strict=True):  # rows are the sources' estimates
             r["true_value"] = truth(run)[run.seed_index(s)]
@@ -654,7 +656,7 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
     return result
 
 
-def _truth(ds: Dataset):
+def simulator_truth(ds: Dataset):
     """For simulator data whose true values tether can compute exactly, a function run -> each
     seed's true value (run None: the behaviour's); None for everything else."""
     if ds.metadata.get("simulator") != "icu-sepsis":

@@ -237,10 +237,11 @@ def estimate_many(policies: list[Policy], dataset: Dataset, *, gamma: float | No
                "confidence": confidence,
                "interval": f"percentile bootstrap over episodes, {bootstrap} resamples, the model refitted on each"
                            + ("" if fb is None else " (the fallback's episodes resampled too)")}
-    out, points, worsts = [], [], []
-    lowest = value_range(dataset, g)[0]
+    out, points = [], []
+    allowed = value_range(dataset, g)
+    lowest = allowed[0]
+    worst = lowest if unseen == "worst" else None  # every resample knows the same pairs as the whole (fit's layers)
     for pi in pis:
-        worst = lowest if unseen == "worst" else None
         value, missing, seen = _value(whole, pi, g, worst=worst, visits=True)
         mine = dict(details)
         if fb is not None and "fallback" in seen:
@@ -249,7 +250,6 @@ def estimate_many(policies: list[Policy], dataset: Dataset, *, gamma: float | No
             mine.update(unseen_visits=seen["unseen"], unseen_value=lowest, unseen_pairs=int(missing.sum()))
             if seen["unseen"] <= MAX_UNSEEN_VISITS:  # priced at the worst: nothing left to refuse
                 missing = np.zeros_like(missing)
-        worsts.append(worst)  # every resample knows the same pairs as the whole (model.fit's layers)
         if missing.any():
             pairs = [(int(s), int(a)) for s, a in zip(*np.nonzero(missing), strict=True)]
             shown = ", ".join(f"(observation {obs[s].tolist()}, action {a})" for s, a in pairs[:3])
@@ -273,10 +273,9 @@ def estimate_many(policies: list[Policy], dataset: Dataset, *, gamma: float | No
         for b, c in enumerate(counts):
             fitted = m.fit(c, None if fb is None else fb_counts[b])
             for i in live:  # None: the resample lacks a pair the policy needs, or loops: left out
-                v, _, _ = _value(fitted, pis[i], g, worst=worsts[i])
+                v, _, _ = _value(fitted, pis[i], g, worst=worst)
                 if v is not None:
                     samples[i, b] = v
-    allowed = value_range(dataset, g)
     for i in live:
         value, mine = points[i]
         lo, hi = percentile_interval(samples[i], confidence)
