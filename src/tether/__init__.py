@@ -15,6 +15,7 @@ import importlib
 
 from tether._version import __version__
 from tether.data import Box, Dataset, DatasetError, Discrete, registry
+from tether.domains import STREAM_BLOCK_ROWS, STREAM_WINDOW_ROWS
 from tether.errors import ConfigError, TetherError
 
 
@@ -33,6 +34,15 @@ def load(name_or_path):
     """A dataset file (.parquet, .npz, D4RL .hdf5), validated, or a benchmark dataset by name
     (`tether dataset list`), generated on first use and cached."""
     return registry.load_any(name_or_path)
+
+
+def stream(path, window: int = STREAM_WINDOW_ROWS, block: int = STREAM_BLOCK_ROWS):
+    """A dataset larger than memory: a folder of tether Parquet files (or one large file), read a
+    row group at a time; `tether.train` takes it like a Dataset, keeping `window` steps of it on
+    the device and replacing `block` of them after every chunk (docs/streaming.md)."""
+    from tether.data.stream import open_stream
+
+    return open_stream(path, window, block)
 
 
 # name → (module, attribute): the face's functions, each imported where it lives on first use
@@ -84,5 +94,6 @@ __all__ = [
     "load_run",
     "ope",
     "recommend",
+    "stream",
     "train",
 ]

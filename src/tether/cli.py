@@ -79,6 +79,30 @@ def _output(path: str | None, name: str) -> None:
         check_writable(path, name)
 
 
+def stream_options(command):
+    """--stream, --window and --block: a dataset read a row group at a time (tether.data.stream)."""
+    from tether.domains import STREAM_BLOCK_ROWS, STREAM_WINDOW_ROWS
+
+    command = click.option("--block", default=STREAM_BLOCK_ROWS, show_default=True, type=_range("stream_block"),
+                           help="Streamed: steps of the window replaced after each chunk.")(command)
+    command = click.option("--window", default=STREAM_WINDOW_ROWS, show_default=True, type=_range("stream_window"),
+                           help="Streamed: steps resident in memory, in whole blocks.")(command)
+    return click.option("--stream", is_flag=True,
+                        help="Read the dataset a row group at a time, never whole (a folder of Parquet "
+                             "files always is).")(command)
+
+
+def _open(path: str, stream: bool = False, window: int | None = None, block: int | None = None):
+    """The dataset at PATH: streamed where asked or where PATH is a folder of Parquet files, else
+    tether.load (a file or a benchmark name)."""
+    from tether import load
+    from tether.data import stream as streamed
+
+    if stream or (Path(path).is_dir() and any(p.suffix.lower() == ".parquet" for p in Path(path).iterdir())):
+        return streamed.open_stream(path, window or streamed.WINDOW_ROWS, block or streamed.BLOCK_ROWS)
+    return load(path)
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="tether")
 def cli() -> None:
@@ -148,12 +172,16 @@ def list_() -> None:
 @dataset.command()
 @click.argument("path", metavar="PATH|NAME", type=click.Path())
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
-def info(path: str, as_json: bool) -> None:
+@click.option("--stream", is_flag=True, help="Read it a row group at a time, never whole (a folder of "
+              "Parquet files always is).")
+def info(path: str, as_json: bool, stream: bool) -> None:
     """Steps, episodes, returns, episode lengths and actions of a dataset."""
-    from tether import load
     from tether.data.summary import describe, render
 
-    summary = describe(load(path))
+    ds = _open(path, stream)
+    summary = describe(ds)
+    if getattr(ds, "streamed", False):
+        summary["stream"] = ds.describe_stream()
     if as_json:
         click.echo(json.dumps(summary, indent=2))
     else:
@@ -162,15 +190,17 @@ def info(path: str, as_json: bool) -> None:
 
 @dataset.command()
 @click.argument("path", metavar="PATH|NAME", type=click.Path())
-def validate(path: str) -> None:
-    """Check a dataset file; exit 2 with the first problem found. Logged behaviour probabilities
-    on tabular data are checked against the action counts: impossible ones are the problem, a clear
-    disagreement a warning."""
-    from tether import load
+@click.option("--stream", is_flag=True, help="Read it a row group at a time, never whole (a folder of "
+              "Parquet files always is).")
+def validate(path: str, stream: bool) -> None:
+    """Check a dataset file (or a folder of Parquet files); exit 2 with the first problem found.
+    Logged behaviour probabilities on tabular data in memory are checked against the action
+    counts: impossible ones are the problem, a clear disagreement a warning."""
     from tether.data.audit import require_behavior_probs
 
-    ds = load(path)
-    _warn(require_behavior_probs(ds))
+    ds = _open(path, stream)
+    if not getattr(ds, "streamed", False):
+        _warn(require_behavior_probs(ds))
     console.print(f"{Path(path).name}: valid ({ds.num_steps} steps, {ds.num_episodes} episodes)")
 
 
@@ -271,16 +301,17 @@ def export_minari(src: str, out: str | None, dataset_id: str | None) -> None:
               help="Also write the audit as JSON here ('-' prints JSON instead of the table).")
 @click.option("--neighbours", default=50, show_default=True, type=click.IntRange(2),
               help="k of the k-nearest-neighbour coverage estimates.")
-def audit(path: str, json_path: str | None, neighbours: int) -> None:
+@click.option("--stream", is_flag=True, help="Read it a row group at a time, never whole (a folder of "
+              "Parquet files always is); coverage is measured on a sample of whole episodes.")
+def audit(path: str, json_path: str | None, neighbours: int, stream: bool) -> None:
     """Coverage of a dataset before training: returns, lengths, rewards, ends, actions overall and
     near similar states, behaviour entropy, and warnings in plain words."""
-    from tether import load
     from tether.atomic import atomic_write
     from tether.data.audit import audit as run_audit
     from tether.data.audit import render
 
     _output(json_path, "--json")
-    report = run_audit(load(path), k=neighbours)
+    report = run_audit(_open(path, stream), k=neighbours)
     if json_path == "-":
         click.echo(json.dumps(report, indent=2))
         return
@@ -344,7 +375,8 @@ def _value(raw: str):
 @cli.command()
 @click.option("--algo", required=True, help="Algorithm name (see `tether algos`).")
 @click.option("--dataset", "dataset_path", required=True, type=click.Path(),
-              help="Dataset file, or a benchmark name (see `tether dataset list`).")
+              help="Dataset file, a folder of Parquet files (streamed), or a benchmark name (see "
+                   "`tether dataset list`).")
 @click.option("--steps", required=True, type=_range("steps"), help="Updates per seed.")
 @click.option("--seeds", default=1, show_default=True, type=_range("seeds"), help="Independent seeds (vmapped).")
 @click.option("--seed", default=0, show_default=True, type=SEED, help="First seed.")
@@ -360,9 +392,10 @@ def _value(raw: str):
 @click.option("--stop-on-divergence", is_flag=True,
               help="Stop when a seed's divergence alarm fires; keep the last healthy parameters.")
 @click.option("--no-diagnostics", is_flag=True, help="Skip the extrapolation monitors (and the alarm).")
+@stream_options
 @runconfig.option
 def train(algo, dataset_path, steps, seeds, seed, out, resume, batch_size, chunk_size,
-          checkpoint_every, overrides, stop_on_divergence, no_diagnostics) -> None:
+          checkpoint_every, overrides, stop_on_divergence, no_diagnostics, stream, window, block) -> None:
     """Train an algorithm on a dataset into a run folder.
 
     After every chunk each seed is measured on a fixed probe of dataset states: Q-values outside
@@ -375,19 +408,18 @@ def train(algo, dataset_path, steps, seeds, seed, out, resume, batch_size, chunk
     if stop_on_divergence and no_diagnostics:
         raise click.UsageError("--stop-on-divergence needs the diagnostics; drop --no-diagnostics")
     from tether import algos as registry
-    from tether import load
     from tether.engine import train as run_training
 
     registry.get(algo)  # an unknown name fails before the dataset is read
     options = {**runconfig.algo_options(algo), **_parse_set(overrides)}
     registry.check_options(algo, options)  # so do an unknown option and a value out of its domain
-    ds = load(dataset_path)
+    ds = _open(dataset_path, stream, window, block)
     runconfig.check_dataset(ds)
     run = run_training(ds, algo, options, steps=steps, seeds=seeds, seed=seed,
                        batch_size=batch_size, chunk_size=chunk_size,
                        checkpoint_every=checkpoint_every, out=out, resume=resume,
                        dataset_path=str(Path(dataset_path).resolve())
-                       if Path(dataset_path).is_file() else dataset_path,
+                       if Path(dataset_path).exists() else dataset_path,
                        diagnostics=not no_diagnostics, stop_on_divergence=stop_on_divergence)
     last = {m["seed"]: m for m in run.metrics}
     keys = [k for k in ("loss", "q_data", "q_ood", "td_error", "accuracy", "ood_gap", "q_above_bound",

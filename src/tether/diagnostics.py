@@ -110,10 +110,16 @@ def bound_scale(bound) -> float:
 
 
 def make_monitor(algorithm: Algorithm, cfg, spec: Spec, ds: Dataset, size: int = PROBE_STATES,
-                 k: int = NEIGHBOURS) -> Monitor:
+                 k: int = NEIGHBOURS, whole=None) -> Monitor:
+    """The monitor of a run on `ds`; `whole`: the streamed dataset `ds` is a sample of, whose
+    rewards and episode lengths set the value bound."""
     gamma = float(getattr(cfg, "gamma", dataset_gamma(ds)))
-    bound = value_range(float(ds.rewards.min()), float(ds.rewards.max()), gamma,
-                        horizon=int(ds.episode_lengths.max()))
+    if whole is not None:
+        r_min, r_max = float(whole.stats.rewards.min), float(whole.stats.rewards.max)
+        horizon = int(whole.episode_lengths.max())
+    else:
+        r_min, r_max, horizon = float(ds.rewards.min()), float(ds.rewards.max()), int(ds.episode_lengths.max())
+    bound = value_range(r_min, r_max, gamma, horizon=horizon)
     rows = _probe_rows(ds.num_steps, size)
     returns, known = discounted_returns(ds, gamma)
     if ds.discrete:

@@ -188,6 +188,11 @@ WIDTHS = Widths()
 # numpy and gymnasium refuse negative seeds, JAX's keys take up to 63 bits: 32 leave room for seeds
 SEED = Int(0, 2**32 - 1)
 
+# A streamed dataset's defaults (tether.data.stream): steps resident on the device, and steps of
+# them replaced after every chunk: 16 blocks, each from a random place in the data
+STREAM_WINDOW_ROWS = 262_144
+STREAM_BLOCK_ROWS = 16_384
+
 # The numeric arguments of the public functions, by name: one name means one thing everywhere
 # (tether.train's seed and tether.evaluate's seed are both SEED). The engine's Settings check
 # theirs here too, so a run record read back is held to the same rule.
@@ -215,6 +220,8 @@ ARGUMENTS: dict[str, Domain] = {
     "rollback_margin": Maybe(Real(0.0)),  # in units of return; none: a share of the log's range
     "n_wedge": Maybe(Real(0.0)),  # SPIBB's N∧: 0 bootstraps nothing; none: the fit's
     "gate_bootstrap": Int(20),  # resamples behind a gate's interval: fewer give no 95% tail
+    "stream_window": COUNT,  # steps of a streamed dataset resident on the device
+    "stream_block": COUNT,  # steps of it replaced after each chunk
 }
 
 

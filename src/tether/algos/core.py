@@ -103,6 +103,8 @@ def observation_stats(observations) -> tuple[tuple[float, ...], tuple[float, ...
     """The per-dimension mean and std (+ OBS_STD_EPS) of a dataset's observations, for Spec."""
     import numpy as np
 
+    if hasattr(observations, "m2"):  # a streamed dataset's, gathered block by block (data.summary.Moments)
+        return tuple(observations.mean.tolist()), tuple((observations.std + OBS_STD_EPS).tolist())
     obs = np.asarray(observations, np.float64)
     return tuple(obs.mean(0).tolist()), tuple((obs.std(0) + OBS_STD_EPS).tolist())
 

@@ -12,7 +12,7 @@ from dataclasses import field as _field
 import numpy as np
 
 from tether.data.dataset import Dataset, metadata_gamma
-from tether.data.summary import describe
+from tether.data.summary import Stats, describe, stats_of
 from tether.errors import DatasetError
 
 NEIGHBOURS = 50  # k of the k-nearest-neighbour coverage: enough to estimate a share of 2%
@@ -110,13 +110,16 @@ def audit_rows(num_steps: int, size: int = AUDIT_STATES) -> np.ndarray:
     return np.unique(np.linspace(0, num_steps - 1, min(size, num_steps)).round().astype(np.int64))
 
 
-def audit(ds: Dataset, k: int = NEIGHBOURS) -> dict:
-    """Everything `tether audit` reports, in plain Python types; `warnings` in plain words."""
-    info = describe(ds)
+def audit(ds, k: int = NEIGHBOURS) -> dict:
+    """Everything `tether audit` reports, in plain Python types; `warnings` in plain words. A
+    streamed dataset (tether.data.stream) is counted whole, and its coverage near similar states is
+    measured on its sample of whole episodes (StreamedDataset.sample)."""
+    stats = stats_of(ds)
+    info = describe(ds, stats)
     gamma = dataset_gamma(ds)
     r_min, r_max = info["reward"]["min"], info["reward"]["max"]
-    low, high = value_range(r_min, r_max, gamma, horizon=int(ds.episode_lengths.max()))
-    returns = ds.episode_returns
+    lengths, returns = stats.episode_lengths, stats.episode_returns
+    low, high = value_range(r_min, r_max, gamma, horizon=int(lengths.max()))
     out = {
         "steps": info["steps"],
         "episodes": info["episodes"],
@@ -124,40 +127,44 @@ def audit(ds: Dataset, k: int = NEIGHBOURS) -> dict:
         "action_space": info["action_space"],
         "return": {**info["return"], **{f"p{q}": float(np.percentile(returns, q)) for q in (10, 50, 90)}},
         "episode_length": {**info["episode_length"],
-                           "p50": float(np.percentile(ds.episode_lengths, 50))},
-        "reward": {**info["reward"], "mean": float(ds.rewards.mean()),
-                   "distinct": int(min(len(np.unique(ds.rewards)), 1_000_000))},
+                           "p50": float(np.percentile(lengths, 50))},
+        "reward": {**info["reward"], "mean": float(stats.rewards.mean),
+                   "distinct": int(min(len(stats.distinct), Stats.MAX_DISTINCT))},
         "gamma": gamma,
         "value_bound": [low, high],
         "terminals": info["terminals"],
         "timeouts": info["timeouts"],
         "unfinished_last_episode": info["unfinished_last_episode"],
         "behavior_probs": info["behavior_probs"],
-        "neighbours": min(k, ds.num_steps),
         "warnings": [],
     }
-    rows = audit_rows(ds.num_steps)
+    near = ds.sample() if hasattr(ds, "sample") else ds  # the steps coverage is measured among
+    out["neighbours"] = min(k, near.num_steps)
+    if near is not ds:
+        out["coverage_sample"] = {"steps": near.num_steps, "episodes": near.num_episodes}
+    rows = audit_rows(near.num_steps)
     out["coverage_states"] = int(len(rows))
     warn = out["warnings"]
     if ds.discrete:
-        _discrete_coverage(ds, rows, k, out, warn)
+        _discrete_coverage(near, stats, rows, k, out, warn)
     else:
-        _continuous_coverage(ds, rows, k, out, warn)
+        _continuous_coverage(near, info, rows, k, out, warn)
     if info["terminals"] == 0 and info["timeouts"] > 0:
         warn.append("no step is terminal: every episode was cut by a time limit, so values "
                     "bootstrap everywhere and only the discount keeps them bounded")
-    if ds.num_episodes < 10:
-        warn.append(f"only {ds.num_episodes} episodes: returns and coverage estimates are rough")
+    if info["episodes"] < 10:
+        warn.append(f"only {info['episodes']} episodes: returns and coverage estimates are rough")
     if r_min == r_max:
         warn.append(f"every reward is {r_min:g}: rewards alone cannot tell good actions from bad ones; "
                     "only terminations can")
     return out
 
 
-def _discrete_coverage(ds: Dataset, rows: np.ndarray, k: int, out: dict, warn: list[str]) -> None:
+def _discrete_coverage(ds: Dataset, stats: Stats, rows: np.ndarray, k: int, out: dict,
+                       warn: list[str]) -> None:
     n = ds.action_space.n
-    counts = np.bincount(ds.actions, minlength=n)
-    freq = counts / ds.num_steps
+    counts = stats.action_counts
+    freq = counts / stats.steps
     out["action_counts"] = counts.tolist()
     out["action_freq"] = freq.tolist()
     out["action_entropy"] = _entropy(freq)
@@ -165,9 +172,9 @@ def _discrete_coverage(ds: Dataset, rows: np.ndarray, k: int, out: dict, warn: l
     # behaviour entropy estimated per state from its neighbours' actions (a k-NN policy estimate)
     out["behavior_entropy"] = float(np.mean([_entropy(s) for s in shares]))
     out["behavior_entropy_max"] = float(np.log(n))
-    if ds.behavior_probs is not None:
+    if stats.behavior_rows:
         # logged probabilities give an unbiased estimate of the entropy: E[−log π(a|s)]
-        out["behavior_entropy_logged"] = float(-np.log(ds.behavior_probs).mean())
+        out["behavior_entropy_logged"] = stats.behavior_neglog / stats.behavior_rows
     rare = shares < RARE_SHARE
     out["rare_share"] = RARE_SHARE
     out["rare_at_states"] = rare.mean(axis=0).tolist()  # per action: share of states where it is rare
@@ -188,24 +195,21 @@ def _discrete_coverage(ds: Dataset, rows: np.ndarray, k: int, out: dict, warn: l
                     f"there is a guess")
 
 
-def _continuous_coverage(ds: Dataset, rows: np.ndarray, k: int, out: dict, warn: list[str]) -> None:
-    a = ds.actions.astype(np.float64)
+def _continuous_coverage(ds: Dataset, info: dict, rows: np.ndarray, k: int, out: dict,
+                         warn: list[str]) -> None:
     space = ds.action_space
     width = np.asarray(space.high, dtype=np.float64) - np.asarray(space.low, dtype=np.float64)
-    out["action_stats"] = {
-        "min": a.min(axis=0).tolist(), "max": a.max(axis=0).tolist(),
-        "mean": a.mean(axis=0).tolist(), "std": a.std(axis=0).tolist(),
-    }
+    out["action_stats"] = stats = info["action_stats"]
     idx = neighbours(ds, rows, k)
-    local_std = a[idx].std(axis=1)  # [rows, dims]: spread of the neighbours' actions
+    local_std = ds.actions[idx].astype(np.float64).std(axis=1)  # [rows, dims]: the neighbours' spread
     out["local_action_std"] = local_std.mean(axis=0).tolist()
     out["local_action_std_of_range"] = (local_std.mean(axis=0) / width).tolist()
     # differential entropy of a diagonal Gaussian fitted to each state's neighbours' actions
     var = np.maximum(local_std ** 2, 1e-12)
     out["behavior_entropy"] = float(np.mean(0.5 * np.log(2 * np.pi * np.e * var).sum(axis=1)))
-    used = (a.max(axis=0) - a.min(axis=0)) / width
+    used = (np.asarray(stats["max"]) - np.asarray(stats["min"])) / width
     out["range_used"] = used.tolist()
-    for d in range(a.shape[1]):
+    for d in range(space.dim):
         if out["local_action_std_of_range"][d] < 0.02:
             warn.append(f"action dimension {d}: at similar states the logged actions spread over under "
                         f"2% of its range: actions away from them are extrapolation")

@@ -257,9 +257,13 @@ class Dataset:
 
     # ------------------------------------------------------------------ validation
 
-    def validate(self) -> Dataset:
-        """Raise DatasetError naming the field and first bad row; return self when sound."""
+    def validate(self, first_row: int = 0, first_episode: int = 0) -> Dataset:
+        """Raise DatasetError naming the field and first bad row; return self when sound.
+
+        `first_row`, `first_episode`: where these rows start in a larger log, for the numbers an
+        error gives (a streamed dataset validates block by block, tether.data.stream)."""
         where = self.origin
+        row0, ep0 = int(first_row), int(first_episode)
         n = len(self.observations) if hasattr(self.observations, "__len__") else 0
 
         def fail(msg: str):
@@ -287,10 +291,10 @@ class Dataset:
         else:
             fail(f"action_space must be Discrete or Box, not {type(space).__name__}")
 
-        _check_finite(self.observations, "observations", fail)
-        _check_finite(self.rewards, "rewards", fail)
+        _check_finite(self.observations, "observations", fail, row0)
+        _check_finite(self.rewards, "rewards", fail, row0)
         if isinstance(space, Box):
-            _check_finite(self.actions, "actions", fail)
+            _check_finite(self.actions, "actions", fail, row0)
             low = np.asarray(space.low, dtype=np.float32)
             high = np.asarray(space.high, dtype=np.float32)
             bad = np.flatnonzero(np.any((self.actions < low) | (self.actions > high), axis=1))
@@ -298,7 +302,7 @@ class Dataset:
                 r = int(bad[0])
                 fail(
                     f"actions has {len(bad)} rows outside the action space bounds "
-                    f"(first at row {r}: {self.actions[r].tolist()}, low {list(space.low)}, "
+                    f"(first at row {r + row0}: {self.actions[r].tolist()}, low {list(space.low)}, "
                     f"high {list(space.high)})"
                 )
         else:
@@ -307,20 +311,20 @@ class Dataset:
                 r = int(bad[0])
                 fail(
                     f"actions has {len(bad)} values outside 0..{space.n - 1} "
-                    f"(first at row {r}: {int(self.actions[r])})"
+                    f"(first at row {r + row0}: {int(self.actions[r])})"
                 )
 
         if self.behavior_probs is not None:
             bp = self.behavior_probs
             _check_dtype(bp, np.float32, 1, "behavior_probs", fail)
-            _check_finite(bp, "behavior_probs", fail)
+            _check_finite(bp, "behavior_probs", fail, row0)
             bad = np.flatnonzero((bp <= 0) | (bp > 1)) if isinstance(space, Discrete) else np.flatnonzero(bp <= 0)
             if len(bad):
                 r = int(bad[0])
                 bound = "in (0, 1]" if isinstance(space, Discrete) else "positive"
                 fail(
                     f"behavior_probs has {len(bad)} values not {bound} "
-                    f"(first at row {r}: {float(bp[r])}); a logged action cannot have probability 0"
+                    f"(first at row {r + row0}: {float(bp[r])}); a logged action cannot have probability 0"
                 )
 
         starts = self.episode_starts
@@ -343,7 +347,7 @@ class Dataset:
                 f"({e_count}, {self.observations.shape[1]}): one row per episode"
             )
         _check_dtype(self.final_observations, np.float32, 2, "final_observations", fail)
-        _check_finite(self.final_observations, "final_observations", fail)
+        _check_finite(self.final_observations, "final_observations", fail, ep0)
 
         ends = starts + lengths - 1
         is_end = np.zeros(n, dtype=bool)
@@ -353,12 +357,12 @@ class Dataset:
             if len(mid):
                 r = int(mid[0])
                 e = int(np.searchsorted(starts, r, side="right") - 1)
-                fail(f"{name}[{r}] is set but episode {e} continues to row {int(ends[e])}")
+                fail(f"{name}[{r + row0}] is set but episode {e + ep0} continues to row {int(ends[e]) + row0}")
         open_ = np.flatnonzero(~(self.terminals[ends[:-1]] | self.timeouts[ends[:-1]]))
         if len(open_):
             e = int(open_[0])
             fail(
-                f"episode {e} ends at row {int(ends[e])} with neither terminal nor timeout set, "
+                f"episode {e + ep0} ends at row {int(ends[e]) + row0} with neither terminal nor timeout set, "
                 f"and it is not the last episode of the log"
             )
         if not isinstance(self.metadata, dict):
@@ -388,6 +392,8 @@ def fingerprint(ds: Dataset) -> str:
     """SHA-256 of the arrays that training reads (not behavior_probs, metadata or origin): the
     run record keeps it so a resume cannot silently switch data, the benchmark suite checks its
     sets against it."""
+    if getattr(ds, "streamed", False):  # tether.data.stream: the digest of its files, taken on opening
+        return ds.sha256
     h = hashlib.sha256()
     for arr in (ds.observations, ds.actions, ds.rewards, ds.terminals, ds.timeouts,
                 ds.episode_starts, ds.final_observations):
@@ -420,9 +426,9 @@ def _check_dtype(arr, dtype, ndim, name, fail, why=""):
         fail(f"{name} must have {ndim} dimension(s), got shape {tuple(arr.shape)}")
 
 
-def _check_finite(arr: np.ndarray, name: str, fail) -> None:
+def _check_finite(arr: np.ndarray, name: str, fail, first: int = 0) -> None:
     flat = arr.reshape(len(arr), -1)
     for kind, bad in (("NaN", np.isnan(flat).any(axis=1)), ("infinite", np.isinf(flat).any(axis=1))):
         rows = np.flatnonzero(bad)
         if len(rows):
-            fail(f"{name} has {len(rows)} rows with {kind} values (first at row {int(rows[0])})")
+            fail(f"{name} has {len(rows)} rows with {kind} values (first at row {int(rows[0]) + first})")

@@ -66,4 +66,6 @@ def _folder_hint(path: Path) -> str:
         return " (it looks like a run folder: give the dataset it was trained on)"
     if (path / "metadata.json").is_file() or (path / "data" / "metadata.json").is_file():
         return " (it looks like a Minari dataset: `tether dataset import-minari` reads it)"
+    if any(p.suffix.lower() == ".parquet" for p in path.iterdir()):
+        return " (a folder of Parquet files is a streamed dataset: tether.stream(PATH) reads it)"
     return ""

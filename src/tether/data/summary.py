@@ -14,15 +14,126 @@ from tether.data.dataset import Dataset
 MAX_ACTIONS_SHOWN = 20  # beyond this the histogram stops being readable in a terminal
 
 
-def describe(ds: Dataset) -> dict:
-    """Counts and statistics of a (valid, non-empty) dataset, in plain Python types."""
-    returns = ds.episode_returns
-    lengths = ds.episode_lengths
+class Moments:
+    """Count, mean, spread, min and max of each column of rows added block by block, in float64
+    (blocks merged as Chan, Golub and LeVeque's pairwise update): one block gives NumPy's own
+    mean and std."""
+
+    def __init__(self, dim: int | None):
+        shape = () if dim is None else (dim,)
+        self.n, self.mean, self.m2 = 0, np.zeros(shape), np.zeros(shape)
+        self.min, self.max = np.full(shape, np.inf), np.full(shape, -np.inf)
+
+    def add(self, x: np.ndarray) -> None:
+        if not len(x):
+            return
+        x = x.astype(np.float64)
+        nb, mb = len(x), x.mean(axis=0)
+        m2b = np.square(x - mb).sum(axis=0)
+        delta, total = mb - self.mean, self.n + nb
+        self.mean = self.mean + delta * (nb / total)
+        self.m2 = self.m2 + m2b + np.square(delta) * (self.n * nb / total)
+        self.n = total
+        self.min, self.max = np.minimum(self.min, x.min(axis=0)), np.maximum(self.max, x.max(axis=0))
+
+    @property
+    def std(self) -> np.ndarray:
+        return np.sqrt(self.m2 / max(self.n, 1))
+
+
+class Stats:
+    """What `describe` and `audit` report of a dataset, gathered from its rows block by block: a
+    Dataset in memory is one block (Stats.of), a streamed one (tether.data.stream) as many as it
+    has row groups, in bounded memory. Episodes are numbered across blocks; an episode a block
+    cuts continues in the next."""
+
+    MAX_DISTINCT = 1_000_000  # distinct rewards are counted up to this many
+
+    def __init__(self, action_space, obs_dim: int, observations: bool = False):
+        self.action_space, self.obs_dim = action_space, obs_dim
+        self.discrete = action_space.kind == "discrete"
+        self.steps = self.terminals = self.timeouts = 0
+        self.last_ended = False
+        self.rewards = Moments(None)
+        self.distinct = np.zeros(0, np.float32)
+        self.action_counts = np.zeros(action_space.n, np.int64) if self.discrete else None
+        self.actions = None if self.discrete else Moments(action_space.dim)
+        self.observations = Moments(obs_dim) if observations else None  # what normalisation needs
+        self.behavior_rows, self.behavior_neglog = 0, 0.0
+        self._lengths: list[np.ndarray] = []
+        self._returns: list[np.ndarray] = []
+        self._open: tuple[int, int, float] | None = None  # (episode, length, return) a block cut
+
+    @classmethod
+    def of(cls, ds: Dataset) -> Stats:
+        stats = cls(ds.action_space, ds.obs_dim)
+        stats.add(ds.episode_index, ds.actions, ds.rewards, ds.terminals, ds.timeouts, ds.behavior_probs)
+        return stats.close()
+
+    def add(self, episode, actions, rewards, terminals, timeouts, behavior_probs=None,
+            observations=None) -> None:
+        """Rows in log order; `episode` their episode numbers, non-decreasing, the first one the
+        episode the previous block ended in or the next."""
+        n = len(rewards)
+        if not n:
+            return
+        self.steps += n
+        self.terminals += int(terminals.sum())
+        self.timeouts += int(timeouts.sum())
+        self.last_ended = bool(terminals[-1] or timeouts[-1])
+        self.rewards.add(rewards)
+        if len(self.distinct) <= self.MAX_DISTINCT:
+            self.distinct = np.union1d(self.distinct, np.unique(rewards))
+        if self.discrete:
+            self.action_counts += np.bincount(actions, minlength=self.action_space.n)
+        else:
+            self.actions.add(actions)
+        if self.observations is not None:
+            self.observations.add(observations)
+        if behavior_probs is not None:
+            self.behavior_rows += n
+            self.behavior_neglog += float(-np.log(behavior_probs.astype(np.float64)).sum())
+        starts = np.concatenate([[0], np.flatnonzero(np.diff(episode)) + 1])
+        lengths = np.diff(np.append(starts, n))
+        returns = np.add.reduceat(rewards.astype(np.float64), starts)
+        if self._open is not None:
+            ep, length, ret = self._open
+            if int(episode[0]) == ep:  # the episode the last block cut goes on here
+                lengths[0] += length
+                returns[0] += ret
+            else:
+                self._lengths.append(np.array([length]))
+                self._returns.append(np.array([ret]))
+        self._lengths.append(lengths[:-1])
+        self._returns.append(returns[:-1])
+        self._open = (int(episode[-1]), int(lengths[-1]), float(returns[-1]))
+
+    def close(self) -> Stats:
+        if self._open is not None:
+            _, length, ret = self._open
+            self._lengths.append(np.array([length]))
+            self._returns.append(np.array([ret]))
+            self._open = None
+        self.episode_lengths = np.concatenate(self._lengths).astype(np.int64)
+        self.episode_returns = np.concatenate(self._returns)
+        return self
+
+
+def stats_of(ds) -> Stats:
+    """A Dataset's Stats, or a streamed dataset's, gathered when it was opened."""
+    return ds.stats if hasattr(ds, "stats") else Stats.of(ds)
+
+
+def describe(ds, stats: Stats | None = None) -> dict:
+    """Counts and statistics of a (valid, non-empty) dataset, in plain Python types: a Dataset, or
+    a streamed dataset; `stats`: its Stats where the caller has them."""
+    stats = stats or stats_of(ds)
+    returns, lengths = stats.episode_returns, stats.episode_lengths
     info = {
-        "steps": ds.num_steps,
-        "episodes": ds.num_episodes,
-        "obs_dim": ds.obs_dim,
-        "action_space": ds.action_space.to_dict(),
+        "steps": stats.steps,
+        "episodes": int(len(lengths)),
+        "obs_dim": stats.obs_dim,
+        "action_space": stats.action_space.to_dict(),
         "return": {
             "mean": float(returns.mean()),
             "std": float(returns.std()),
@@ -34,23 +145,23 @@ def describe(ds: Dataset) -> dict:
             "min": int(lengths.min()),
             "max": int(lengths.max()),
         },
-        "reward": {"min": float(ds.rewards.min()), "max": float(ds.rewards.max())},
-        "terminals": int(ds.terminals.sum()),
-        "timeouts": int(ds.timeouts.sum()),
-        "unfinished_last_episode": not bool(ds.terminals[-1] or ds.timeouts[-1]),
-        "behavior_probs": ds.behavior_probs is not None,
+        "reward": {"min": float(stats.rewards.min), "max": float(stats.rewards.max)},
+        "terminals": stats.terminals,
+        "timeouts": stats.timeouts,
+        "unfinished_last_episode": not stats.last_ended,
+        "behavior_probs": stats.behavior_rows > 0,
     }
-    if ds.discrete:
-        counts = np.bincount(ds.actions, minlength=ds.action_space.n)
+    if stats.discrete:
+        counts = stats.action_counts
         info["action_counts"] = counts.tolist()
-        info["action_freq"] = (counts / ds.num_steps).tolist()
+        info["action_freq"] = (counts / stats.steps).tolist()
     else:
-        a = ds.actions.astype(np.float64)
+        a = stats.actions
         info["action_stats"] = {
-            "min": a.min(axis=0).tolist(),
-            "max": a.max(axis=0).tolist(),
-            "mean": a.mean(axis=0).tolist(),
-            "std": a.std(axis=0).tolist(),
+            "min": a.min.tolist(),
+            "max": a.max.tolist(),
+            "mean": a.mean.tolist(),
+            "std": a.std.tolist(),
         }
     info["metadata"] = dict(ds.metadata)
     return info

@@ -311,6 +311,9 @@ class RunFolder:
             raise ConfigError(f"cannot resume {self.path}: its engine settings differ from this command's")
         if (saved.get("dataset") or {}).get("sha256") != new["dataset"]["sha256"]:
             raise ConfigError(f"cannot resume {self.path}: it was trained on a different dataset")
+        if (saved.get("dataset") or {}).get("stream") != new["dataset"].get("stream"):
+            raise ConfigError(f"cannot resume {self.path}: it streamed its dataset with another window "
+                              f"or block (config.json's dataset.stream)")
         found = self.newest_state(carry, params=False)
         if found is None:
             return None

@@ -52,10 +52,15 @@ class DatasetRef:
     reward_max: float | None = None
     behavior_return: float | None = None
     behavior_return_std: float | None = None
+    stream: dict | None = None  # how a streamed dataset was read: files, row groups, window, block
 
     @classmethod
     def of(cls, ds: Dataset, path: str | None = None) -> DatasetRef:
         returns = ds.episode_returns
+        if getattr(ds, "streamed", False):  # tether.data.stream: its digest is its files'
+            return cls(ds.origin, ds.num_steps, ds.num_episodes, ds.sha256, path, ds.metadata,
+                       float(ds.stats.rewards.min), float(ds.stats.rewards.max), float(returns.mean()),
+                       float(returns.std()), ds.describe_stream())
         return cls(ds.origin, ds.num_steps, ds.num_episodes, fingerprint(ds), path, ds.metadata,
                    float(ds.rewards.min()), float(ds.rewards.max()), float(returns.mean()),
                    float(returns.std()))
@@ -64,13 +69,15 @@ class DatasetRef:
         return {"path": self.path, "origin": self.origin, "steps": self.steps, "episodes": self.episodes,
                 "sha256": self.sha256, "metadata": self.metadata, "reward_min": self.reward_min,
                 "reward_max": self.reward_max, "behavior_return": self.behavior_return,
-                "behavior_return_std": self.behavior_return_std}
+                "behavior_return_std": self.behavior_return_std,
+                **({"stream": self.stream} if self.stream else {})}
 
     @classmethod
     def from_dict(cls, d: dict) -> DatasetRef:
         return cls(d.get("origin", "?"), int(d.get("steps", 0)), int(d.get("episodes", 0)),
                    d.get("sha256", ""), d.get("path"), d.get("metadata") or {}, d.get("reward_min"),
-                   d.get("reward_max"), d.get("behavior_return"), d.get("behavior_return_std"))
+                   d.get("reward_max"), d.get("behavior_return"), d.get("behavior_return_std"),
+                   d.get("stream"))
 
 
 @dataclass(frozen=True)

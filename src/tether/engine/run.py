@@ -27,6 +27,7 @@ from tether.engine.device import (
 )
 from tether.engine.folder import RunFolder
 from tether.engine.record import DatasetRef, RunConfig, Settings
+from tether.engine.window import Feed
 from tether.errors import ConfigError
 from tether.progress import Progress
 
@@ -196,8 +197,10 @@ def train(
     the checkpoint written for it (None when none was), once the folder holds them: the hook a
     scheduler (tether.trials on Ray Tune) reports progress and checkpoints through.
     """
-    if not isinstance(dataset, Dataset):
-        raise ConfigError(f"train takes a tether Dataset (tether.load(PATH)), got {type(dataset).__name__}")
+    streamed = getattr(dataset, "streamed", False)  # tether.data.stream, read a block at a time
+    if not isinstance(dataset, Dataset) and not streamed:
+        raise ConfigError(f"train takes a tether Dataset (tether.load(PATH)) or a streamed one "
+                          f"(tether.stream(PATH)), got {type(dataset).__name__}")
     algorithm, cfg, chosen = algos.configure(algo, config, dataset.action_space.kind, dataset.origin)
     settings = Settings(steps, seeds, seed, batch_size, chunk_size, checkpoint_every)  # each in its domain
     hint = metadata_gamma(dataset.metadata, dataset.origin)
@@ -205,7 +208,8 @@ def train(
         cfg = dataclasses.replace(cfg, gamma=hint)  # the dataset's own discount
     spec = Spec(dataset.obs_dim, dataset.action_space)
     if getattr(cfg, "normalize_observations", False):  # statistics of the data, kept in the run
-        spec = Spec(dataset.obs_dim, dataset.action_space, *observation_stats(dataset.observations))
+        spec = Spec(dataset.obs_dim, dataset.action_space,
+                    *observation_stats(dataset.stats.observations if streamed else dataset.observations))
     if getattr(cfg, "normalize_rewards", False):  # the factor is kept in the run like the statistics
         spec = dataclasses.replace(spec, reward_scale=reward_scale(dataset))
     record = RunConfig(algorithm, cfg, settings, spec, DatasetRef.of(dataset, dataset_path),
@@ -219,9 +223,15 @@ def train(
         if folder is not None:
             done, carry, metrics = folder.start(record, carry, resume)
 
-        data = DeviceData.from_dataset(dataset)
+        feed = Feed(dataset, settings.seed) if streamed else None
+        data = feed.window_at(done // settings.chunk_size) if streamed else DeviceData.from_dataset(dataset)
+        if streamed:  # the opening pass and the window's first blocks left freed heap behind
+            jax.block_until_ready(data)
+            release_freed_heap()
         chunk_fn = chunk_runner(algorithm, cfg, spec, settings.batch_size)
-        monitor = diag.make_monitor(algorithm, cfg, spec, dataset) if diagnostics else None
+        # a streamed dataset's probe is drawn from its sample of whole episodes, under its own bound
+        monitor = (diag.make_monitor(algorithm, cfg, spec, dataset.sample() if streamed else dataset,
+                                     whole=dataset if streamed else None) if diagnostics else None)
         alarm = diag.Alarm(monitor.scale) if monitor else None
         for line in metrics if alarm else ():  # a resumed run's alarm, rebuilt from its metrics
             alarm.observe(line)
@@ -233,6 +243,9 @@ def train(
                 length = min(settings.chunk_size - done % settings.chunk_size, settings.steps - done)
                 healthy = jax.tree.map(np.array, carry) if stop_on_divergence else None  # a host copy
                 carry, chunk_metrics = chunk_fn(carry, data, length)
+                if feed is not None and done + length < settings.steps:
+                    # read while the chunk runs; the window's update waits for the chunk
+                    data = feed.advance(data, done // settings.chunk_size)
                 if not trimmed:  # the first chunk compiled its programs: the compiler's memory is free
                     jax.block_until_ready(carry)
                     release_freed_heap()

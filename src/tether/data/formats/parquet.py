@@ -50,7 +50,7 @@ def _vectors(x: np.ndarray, null: np.ndarray | None = None) -> pa.FixedSizeListA
     return pa.FixedSizeListArray.from_arrays(_arrow(x.reshape(-1)), x.shape[1], mask=mask)
 
 
-def write(ds, file: BinaryIO) -> None:
+def write(ds, file: BinaryIO, row_group_rows: int = BATCH_ROWS) -> None:
     last = ds.episode_ends - 1
     is_last = np.zeros(ds.num_steps, dtype=bool)
     is_last[last] = True
@@ -76,7 +76,10 @@ def write(ds, file: BinaryIO) -> None:
     # 1M x 17 observation column 4x slower. Page checksums turn a flipped byte into an error on
     # read instead of a wrong number.
     dictionary = ["episode", "step", "action"] if ds.discrete else ["episode", "step"]
-    pq.write_table(table, file, use_dictionary=dictionary, write_page_checksum=True)
+    # Row groups of BATCH_ROWS steps: a streamed dataset (tether.data.stream) reads one at a time,
+    # so they bound its memory (pyarrow's default of 1 Mi rows held 170 MB of a 17-dim set).
+    pq.write_table(table, file, use_dictionary=dictionary, write_page_checksum=True,
+                   row_group_size=row_group_rows)
 
 
 def read(path: Path) -> dict:
