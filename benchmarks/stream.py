@@ -23,6 +23,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+from tether.domains import STREAM_BLOCK_ROWS, STREAM_WINDOW_ROWS  # noqa: E402
 PART = 1_000_000  # steps per file
 EPISODE = 1_000
 
@@ -122,8 +124,8 @@ def main() -> None:
     p.add_argument("--subset", type=int, default=2, help="parts (of 1M steps) the in-memory run loads")
     p.add_argument("--updates", type=int, default=6_000)
     p.add_argument("--chunk", type=int, default=1_000)
-    p.add_argument("--window", type=int, default=1_048_576)
-    p.add_argument("--block", type=int, default=65_536)
+    p.add_argument("--window", type=int, default=STREAM_WINDOW_ROWS)
+    p.add_argument("--block", type=int, default=STREAM_BLOCK_ROWS)
     p.add_argument("--diagnostics", action="store_true", help="train with the monitors on (off by default)")
     p.add_argument("--out", type=Path)
     a = p.parse_args()

@@ -170,6 +170,10 @@ def test_the_commands_read_a_folder_as_a_stream(folder, tmp_path):
     trained = run_cli("train", "--algo", "bc", "--dataset", path, "--steps", "200", "--chunk-size", "100",
                       "--window", "400", "--block", "100", "--out", tmp_path / "run", "--no-diagnostics")
     assert trained.returncode == 0, trained.stderr
+    again = run_cli("train", "--config", tmp_path / "run" / "config.json", "--out", tmp_path / "again")
+    assert again.returncode == 0, again.stderr
+    assert (json.loads((tmp_path / "again" / "config.json").read_text())["dataset"]["stream"]
+            == json.loads((tmp_path / "run" / "config.json").read_text())["dataset"]["stream"])
     streamed_file = run_cli("dataset", "info", path / "part-00001.parquet", "--stream", "--json")
     assert json.loads(streamed_file.stdout)["stream"]["files"] == 1
 

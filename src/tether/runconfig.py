@@ -95,6 +95,8 @@ def _from_run_record(path: Path, record: dict) -> tuple[dict, str | None]:
                "no_diagnostics": not run.diagnostics, "stop_on_divergence": run.stop_on_divergence}
     if run.dataset is not None and run.dataset.path is not None:
         options["dataset"] = run.dataset.path
+    if run.dataset is not None and run.dataset.stream:  # streamed: read it the same way again
+        options.update(stream=True, window=run.dataset.stream["window"], block=run.dataset.stream["block"])
     return options, None if run.dataset is None else run.dataset.sha256 or None
 
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -96,7 +95,7 @@ class StreamedDataset:
         self._pieces: list[list] = []  # each file's row groups, as fragments
         self._names = [f.name for f in files]
         self._scan()
-        self._cache: OrderedDict = OrderedDict()
+        self._cache: dict[int, dict] = {}
         self._orders: dict = {}
         self._sample: Dataset | None = None
 
@@ -302,7 +301,6 @@ class StreamedDataset:
         """Row group g with each row's next observation and next action written out: the
         window holds both (it is a small part of the data; the in-memory path indexes instead)."""
         if g in self._cache:
-            self._cache.move_to_end(g)
             return self._cache[g]
         group = self.groups[g]
         cols = self._read(self._pieces[group.file][group.index], self._names[group.file], 0)
@@ -323,9 +321,11 @@ class StreamedDataset:
                nxt_act.astype(np.int32) if self.discrete else nxt_act, "rewards": cols["reward"],
                "terminals": cols["terminal"].astype(np.float32), "has_next_action": (~last).astype(np.float32),
                "rows": np.arange(group.first, group.first + n, dtype=np.int64)}
+        # one at a time: the stream goes through a row group's rows in order and never returns
+        # to one within a pass (a block that joins two reads the first's tail, then the second)
+        self._cache.clear()
         self._cache[g] = out
-        while len(self._cache) > 2:  # a block spans at most two row groups at a time
-            self._cache.popitem(last=False)
+        pa.default_memory_pool().release_unused()
         return out
 
     def _order(self, seed: int, p: int) -> tuple[np.ndarray, np.ndarray]:
