@@ -25,6 +25,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 from tether.domains import STREAM_BLOCK_ROWS, STREAM_WINDOW_ROWS  # noqa: E402
+
 PART = 1_000_000  # steps per file
 EPISODE = 1_000
 
@@ -160,7 +161,9 @@ def main() -> None:
         return
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                             cwd=ROOT).stdout.strip()
-    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores"
+    model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                  if line.startswith("model name")), platform.processor() or platform.machine())
+    machine = f"{model}, {os.cpu_count()} cores"
     command = (f"benchmarks/stream.py --steps {a.steps} --subset {a.subset} --updates {a.updates} --chunk {a.chunk} "
                f"--window {a.window} --block {a.block}" + (" --diagnostics" if a.diagnostics else ""))
     doc = {"command": command, "commit": commit, "date": time.strftime("%Y-%m-%d"), "machine": machine,
@@ -185,7 +188,8 @@ def main() -> None:
         f"| streamed, opening and `audit` only | all | {s['open_audit_peak_rss_mb']:,.0f} | "
         f"{100 * s['open_audit_peak_rss_mb'] / full_mb:.1f} % | — | {s['open_s']} (audit {s['audit_s']}) |", "",
         f"Streamed speed: {100 * s['stream_speed_ratio']:.1f} % of the in-memory path's (target ≥ 70 %); "
-        f"peak RSS {100 * s['stream_peak_share_of_dataset']:.1f} % of the set in memory (target ≤ 25 %).", ""]
+        f"peak RSS {100 * s['stream_peak_share_of_dataset']:.1f} % of the set in memory (target ≤ 25 %). The "
+        "in-memory run loads its parts one by one and concatenates them, so its peak holds the subset twice.", ""]
     (a.out / f"{name}.md").write_text("\n".join(lines))
 
 

@@ -62,6 +62,9 @@ chunk_size = 40
 checkpoint_every = 40
 stop_on_divergence = true
 no_diagnostics = false
+stream = false        # a file in memory; window and block apply to a streamed dataset only
+window = 262144
+block = 16384
 
 [set]
 hidden = [8, 8]
