@@ -127,12 +127,19 @@ def test_action_dist_is_the_actor_that_act_takes_the_mode_of(name):
     assert loc.shape == scale.shape == (8, 2) and np.all(np.asarray(scale) > 0)
     mode = np.tanh(loc) if algo.squash == "tanh" else np.clip(loc, -1.0, 1.0)
     np.testing.assert_allclose(to_unit(algo.greedy(state, obs, cfg, SPEC), BOX), mode, atol=1e-5)
-    if algo.explores:  # SAC's online sampler draws from exactly this distribution
+    if algo.explores:  # the online sampler (SAC, IQL) draws from exactly this distribution
         keys = jax.random.split(jax.random.PRNGKey(2), 4000)
-        draws = jax.vmap(lambda k: algo.sample(state, obs[:1], k, cfg, SPEC))(keys)[:, 0]
-        u = np.arctanh(np.clip(np.asarray(to_unit(draws, BOX)), -1 + 1e-6, 1 - 1e-6))
-        np.testing.assert_allclose(u.mean(0), loc[0], atol=4 * float(scale[0].max()) / np.sqrt(4000))
-        np.testing.assert_allclose(u.std(0), scale[0], rtol=0.06)
+        draws = np.asarray(to_unit(jax.vmap(lambda k: algo.sample(state, obs[:1], k, cfg, SPEC))(keys)[:, 0], BOX))
+        if algo.squash == "tanh":
+            u = np.arctanh(np.clip(draws, -1 + 1e-6, 1 - 1e-6))
+            np.testing.assert_allclose(u.mean(0), loc[0], atol=4 * float(scale[0].max()) / np.sqrt(4000))
+            np.testing.assert_allclose(u.std(0), scale[0], rtol=0.06)
+        else:  # clip(loc + scale·ε): against the same law drawn by NumPy
+            law = np.clip(np.asarray(loc[0]) + np.asarray(scale[0]) * np.random.default_rng(0).normal(
+                size=(200_000, 2)), -1.0, 1.0)
+            np.testing.assert_allclose(draws.mean(0), law.mean(0), atol=4 * law.std(0).max() / np.sqrt(4000))
+            np.testing.assert_allclose(draws.std(0), law.std(0), rtol=0.06)
+            assert np.all(np.abs(draws) <= 1.0)
     if name == "bc":  # the deterministic choice has scale 0: no density to weigh by
         det = algo.make_config(tiny_config(name))
         _, zero = algo.distribution(algo.init(jax.random.PRNGKey(1), SPEC, det), obs, det, SPEC)

@@ -56,3 +56,73 @@ def test_online_sac_on_pendulum():
     assert [m["episode_return"] for m in run.metrics if m["episode_return"] is not None]
     again = train_online("Pendulum-v1", "sac", **kw)
     assert again.metrics == run.metrics  # seeded: the same run twice
+
+
+def _pendulum_log(steps: int = 1000) -> "tether.Dataset":
+    """Uniformly random torques on Pendulum-v1, episodes cut by its 200-step limit."""
+    import gymnasium as gym
+
+    import tether
+
+    env, rng = gym.make("Pendulum-v1"), np.random.default_rng(0)
+    rows = {k: [] for k in ("obs", "act", "rew", "nxt", "term", "tout")}
+    obs, _ = env.reset(seed=0)
+    for _ in range(steps):
+        a = rng.uniform(-2, 2, 1).astype(np.float32)
+        nxt, r, term, trunc, _ = env.step(a)
+        for k, v in zip(rows, (obs, a, r, nxt, term, trunc), strict=True):
+            rows[k].append(v)
+        obs = env.reset()[0] if term or trunc else nxt
+    env.close()
+    return tether.Dataset.from_transitions(*(np.array(rows[k]) for k in rows), tether.Box([-2.0], [2.0]))
+
+
+def test_mixed_replay_draws_its_share_from_the_log():
+    import jax
+    import jax.numpy as jnp
+
+    import tether
+    from tether.engine import DeviceData
+    from tether.online import Filled, Mixed, Replay
+
+    log = tether.Dataset.from_transitions(np.full((50, 2), 7.0), np.zeros(50, np.int64), np.ones(50),
+                                          np.full((50, 2), 7.0), np.r_[np.zeros(49), 1], np.zeros(50),
+                                          tether.Discrete(2))
+    online = Replay(jnp.full((10, 2), -3.0), jnp.ones(10, jnp.int32), jnp.zeros(10), jnp.full((10, 2), -3.0),
+                    jnp.zeros(10))
+    for rows in (0, 5, 16):
+        batch = Mixed(DeviceData.from_dataset(log), Filled(online, jnp.int32(10)), rows).sample(
+            jax.random.PRNGKey(0), 16)
+        from_log = np.asarray(batch.observations[:, 0]) == 7.0
+        assert from_log.sum() == rows and np.all(np.asarray(batch.rewards)[from_log] == 1.0)
+        assert np.all(np.asarray(batch.has_next_action)[~from_log] == 0.0)  # no logged next action online
+
+
+def test_an_offline_run_goes_on_online_from_its_own_parameters():
+    import jax
+
+    import tether
+    from tether.online import finetune_online
+
+    log = _pendulum_log()
+    offline = tether.train(log, "iql", {"hidden": (32, 32)}, steps=200, seeds=2, chunk_size=100,
+                           progress=False, diagnostics=False)
+    before = [np.asarray(x).copy() for x in jax.tree.leaves(offline.state)]
+    kw = dict(steps=750, chunk_size=250, batch_size=64, progress=False)
+    tuned = finetune_online(offline, "Pendulum-v1", offline=log, **kw)
+    # the offline run keeps its parameters; the fine-tuned one moved from them
+    for a, b in zip(before, jax.tree.leaves(offline.state), strict=True):
+        np.testing.assert_array_equal(a, np.asarray(b))
+    assert tuned.seeds == offline.seeds and tuned.spec == offline.spec
+    assert not np.array_equal(np.asarray(jax.tree.leaves(tuned.state)[0]), before[0])
+    first, last = tuned.metrics[0], tuned.metrics[-1]
+    assert len(tuned.metrics) == 2 * 3 and np.isfinite(first["q_data"]) and np.isfinite(last["q_data"])
+    assert first["episode_return"] is not None  # 250 steps: at least one 200-step episode per seed
+    # the log's share changes what is learned; the same call twice is the same run
+    alone = finetune_online(offline, "Pendulum-v1", offline=log, offline_share=0.0, **kw)
+    assert alone.metrics[-1]["loss"] != last["loss"]
+    assert finetune_online(offline, "Pendulum-v1", offline=log, **kw).metrics == tuned.metrics
+    with pytest.raises(ConfigError, match="CartPole-v1 does not match the run"):
+        finetune_online(offline, "CartPole-v1", **kw)
+    with pytest.raises(ConfigError, match="offline_share must be"):
+        finetune_online(offline, "Pendulum-v1", offline=log, offline_share=1.5, **kw)

@@ -1,8 +1,9 @@
 """Online training on the engine: an environment loop around the same algorithm update.
 
 It shows the lesson's "off-policy is not offline" (the very DQN that diverges on a fixed dataset
-stays bounded when its own ε-greedy exploration keeps correcting it), and it trains the benchmark
-suite's continuous behaviour policies with SAC. Each chunk acts for
+stays bounded when its own ε-greedy exploration keeps correcting it), it trains the benchmark
+suite's continuous behaviour policies with SAC, and it continues an offline run online
+(`finetune_online`), with the logged data kept in a mixed replay. Each chunk acts for
 `chunk_size` steps in one vectorised environment per seed, then runs `chunk_size` updates in one
 `lax.scan` on a replay buffer that lives on the device.
 """
@@ -10,6 +11,8 @@ suite's continuous behaviour policies with SAC. Each chunk acts for
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -18,8 +21,11 @@ import numpy as np
 
 from tether import algos
 from tether.algos.core import Batch, Spec
+from tether.data.dataset import Dataset
 from tether.data.spaces import Discrete, space_from_gymnasium
+from tether.domains import argument
 from tether.engine import (
+    DeviceData,
     Run,
     RunConfig,
     Settings,
@@ -55,6 +61,26 @@ class Filled(NamedTuple):
         return Batch(*(x[idx] for x in self.buffer))
 
 
+@partial(jax.tree_util.register_dataclass, data_fields=["offline", "online"], meta_fields=["offline_rows"])
+@dataclass(frozen=True)
+class Mixed:
+    """The mixed replay of fine-tuning: `offline_rows` of each batch from the logged data (shared
+    by the seeds), the rest from the seed's own online replay (Ball et al. 2023, RLPD: half and
+    half). An online row has no logged next action (has_next_action 0)."""
+
+    offline: DeviceData
+    online: Filled
+    offline_rows: int
+
+    def sample(self, key: jax.Array, batch_size: int) -> Batch:
+        k_off, k_on = jax.random.split(key)
+        a = self.offline.sample(k_off, self.offline_rows)
+        b = self.online.sample(k_on, batch_size - self.offline_rows)
+        both = [jnp.concatenate([x, y]) for x, y in zip(a[:5], b[:5], strict=True)]
+        return Batch(*both, next_actions=jnp.concatenate([a.next_actions, b.actions]),
+                     has_next_action=jnp.concatenate([a.has_next_action, jnp.zeros_like(b.rewards)]))
+
+
 def _insert(buffer: Replay, rows: Replay, at: jax.Array) -> Replay:
     return jax.tree.map(
         lambda b, r: jax.lax.dynamic_update_slice_in_dim(b, r, at, axis=0), buffer, rows)
@@ -88,8 +114,16 @@ def train_online(
     epsilon_decay_steps: int = 10_000,
     progress: bool = True,
     on_chunk: Callable[[Chunk], None] | None = None,
+    start: Run | None = None,
+    offline: Dataset | None = None,
+    offline_share: float = 0.5,
 ) -> Run:
     """`steps` environment steps per seed, one update per step once `learning_starts` have passed.
+
+    With `start`, an offline run goes on online: its algorithm, config, spec (normalisation,
+    reward scale) and every seed's parameters, one environment per seed; it acts with its own
+    policy from the first step (no random warm-up), and with `offline` each batch draws
+    `offline_share` of its rows from that dataset (Mixed). `finetune_online` is this, named.
 
     Discrete algorithms act ε-greedily. A continuous algorithm acts with its own `explore`
     sample (SAC's tanh-Gaussian), after `learning_starts` steps of uniformly random actions.
@@ -99,11 +133,22 @@ def train_online(
     """
     if chunk_size < 2:
         raise ConfigError(f"chunk_size must be at least 2 for online training, got {chunk_size}")
+    offline_share = argument("offline_share", offline_share)
+    if start is not None:
+        algo, seeds, seed = start.algo.name, len(start.seeds), start.settings.seed
     env = make_vector_env(env_id, seeds)
     space = space_from_gymnasium(env.single_action_space)
     try:
-        algorithm = algos.get(algo, space.kind)
+        algorithm = start.algo if start is not None else algos.get(algo, space.kind)
+        if start is not None and (space != start.spec.action_space
+                                  or int(np.prod(env.single_observation_space.shape)) != start.spec.obs_dim):
+            raise ConfigError(f"{env_id} does not match the run: its actions {space.to_dict()} and "
+                              f"{int(np.prod(env.single_observation_space.shape))} observation values, the "
+                              f"run's {start.spec.action_space.to_dict()} and {start.spec.obs_dim}")
     except ConfigError:
+        if start is not None:
+            env.close()
+            raise
         env.close()
         kinds = algos.kinds(algo)
         raise ConfigError(f"online training of {algo} needs a {' or '.join(kinds)} environment; "
@@ -115,10 +160,12 @@ def train_online(
                           f"algorithms that have one: "
                           f"{', '.join(n for n in algos.names('continuous') if algos.get(n, 'continuous').explores)}")
     obs_dim = int(np.prod(env.single_observation_space.shape))
-    spec = Spec(obs_dim, space)
-    cfg = algorithm.make_config(config)
+    spec = start.spec if start is not None else Spec(obs_dim, space)
+    cfg = start.config if start is not None else algorithm.make_config(config)
     settings = Settings(int(steps), int(seeds), int(seed), int(batch_size), int(chunk_size))
-    state, key = init_states(algorithm, spec, cfg, settings), init_keys(settings)
+    # a copy: the chunks donate their state, and the offline run keeps its own
+    state = jax.tree.map(jnp.copy, start.state) if start is not None else init_states(algorithm, spec, cfg, settings)
+    key = init_keys(settings)
     capacity = -(-settings.steps // chunk_size) * chunk_size
     act_shape, act_dtype = ((), np.int32) if discrete else ((space.dim,), np.float32)
     buffer = Replay(
@@ -141,7 +188,10 @@ def train_online(
 
         low, high = np.asarray(space.low, np.float32), np.asarray(space.high, np.float32)
     insert = jax.jit(jax.vmap(_insert, in_axes=(0, 0, None)), donate_argnums=0)
-    learn = chunk_runner(algorithm, cfg, spec, batch_size, data_axis=0)
+    logged = DeviceData.from_dataset(offline) if offline is not None else None
+    offline_rows = round(offline_share * batch_size) if logged is not None else 0
+    axis = Mixed(None, 0, offline_rows) if logged is not None else 0  # the log is shared by the seeds
+    learn = chunk_runner(algorithm, cfg, spec, batch_size, data_axis=axis)
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=[seed * 1000 + i for i in range(seeds)])
     just_reset = np.zeros(seeds, dtype=bool)
@@ -159,7 +209,7 @@ def train_online(
                         greedy = np.asarray(policy(run_state[0], jnp.asarray(obs32[:, None])))[:, 0]
                         explore = rng.random(seeds) < eps
                         action = np.where(explore, rng.integers(0, space.n, seeds), greedy)
-                    elif done + t < learning_starts:
+                    elif start is None and done + t < learning_starts:
                         action = rng.uniform(low, high, (seeds, space.dim)).astype(np.float32)
                     else:
                         action = np.asarray(sample(run_state[0], obs32, done + t))
@@ -188,7 +238,8 @@ def train_online(
                 done += chunk_size
                 if done >= learning_starts:
                     filled = Filled(buffer, jnp.full((seeds,), size, jnp.int32))
-                    run_state, m = learn(run_state, filled, chunk_size)
+                    data = Mixed(logged, filled, offline_rows) if logged is not None else filled
+                    run_state, m = learn(run_state, data, chunk_size)
                     lines = metric_lines(m, done, settings)
                 else:
                     lines = [{"step": done, "seed": s} for s in range(seed, seed + seeds)]
@@ -222,3 +273,21 @@ def _fill_invalid(rows: Replay, mask: np.ndarray) -> Replay:
     return Replay(*out)
 
 
+
+
+def finetune_online(run: Run, env_id: str, *, steps: int, offline: Dataset | None = None,
+                    offline_share: float = 0.5, batch_size: int = 256, chunk_size: int = 500,
+                    epsilon: float = 0.0, progress: bool = True,
+                    on_chunk: Callable[[Chunk], None] | None = None) -> Run:
+    """An offline run continued online for `steps` environment steps per seed, every seed in its
+    own environment: it acts with its policy (continuous: its own sampler; discrete: greedy, or
+    ε-greedy with `epsilon`), collects one chunk, then updates once per step on batches that draw
+    `offline_share` of their rows from `offline` (the data it was trained on, a mixed replay as in
+    RLPD) and the rest from its own online episodes. Nothing is written; the result is a Run in
+    memory whose metrics hold each chunk's `episode_return`."""
+    if not isinstance(run, Run):
+        raise ConfigError(f"finetune_online takes a Run (tether.train or tether.load_run), got {type(run).__name__}")
+    return train_online(env_id, steps=steps, batch_size=batch_size, chunk_size=chunk_size,
+                        learning_starts=chunk_size, epsilon_start=epsilon, epsilon_end=epsilon,
+                        epsilon_decay_steps=1, progress=progress, on_chunk=on_chunk, start=run,
+                        offline=offline, offline_share=offline_share)

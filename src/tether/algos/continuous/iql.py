@@ -140,6 +140,13 @@ def action_dist(state: IQLState, x: jax.Array, cfg: IQLConfig, spec: Spec) -> tu
     return mean, jnp.exp(log_std)
 
 
+def explore(state: IQLState, x: jax.Array, key: jax.Array, cfg: IQLConfig, spec: Spec) -> jax.Array:
+    """A draw from the actor, clip(mean + std·ε): how IQL acts while it is fine-tuned online
+    (Kostrikov et al. 2021, Section 5.3)."""
+    mean, log_std = nets(spec, cfg)[2].apply(state.params["pi"], x)
+    return jnp.clip(mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape), -1.0, 1.0)
+
+
 def q_at(state: IQLState, x: jax.Array, actions: jax.Array, cfg: IQLConfig, spec: Spec) -> jax.Array:
     """min_i Q_i(s, a) in the learned units (the spec's reward_scale times the data's)."""
     return nets(spec, cfg)[0].apply(state.params["q"], x, actions).min(0)
@@ -159,5 +166,6 @@ ALGORITHM = Algorithm(
     export_graph=export_graph,
     q_at=q_at,
     action_dist=action_dist,
+    explore=explore,
     summary="implicit Q-learning (expectile V, twin Q, advantage-weighted Gaussian actor)",
 )
