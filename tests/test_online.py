@@ -58,7 +58,7 @@ def test_online_sac_on_pendulum():
     assert again.metrics == run.metrics  # seeded: the same run twice
 
 
-def _pendulum_log(steps: int = 1000) -> "tether.Dataset":
+def _pendulum_log(steps: int = 1000):
     """Uniformly random torques on Pendulum-v1, episodes cut by its 200-step limit."""
     import gymnasium as gym
 
