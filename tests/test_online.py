@@ -126,3 +126,36 @@ def test_an_offline_run_goes_on_online_from_its_own_parameters():
         finetune_online(offline, "CartPole-v1", **kw)
     with pytest.raises(ConfigError, match="offline_share must be"):
         finetune_online(offline, "Pendulum-v1", offline=log, offline_share=1.5, **kw)
+
+
+def test_finetune_continues_a_run_folder_into_a_new_one(tmp_path):
+    import jax
+
+    import tether
+    from helpers import assert_one_line_error, run_cli
+
+    log = _pendulum_log(600)
+    log.save(tmp_path / "log.parquet")
+    trained = run_cli("train", "--algo", "iql", "--dataset", tmp_path / "log.parquet", "--steps", "100",
+                      "--chunk-size", "100", "--set", "hidden=16,16", "--out", tmp_path / "run", "--no-diagnostics")
+    assert trained.returncode == 0, trained.stderr
+    proc = run_cli("finetune", tmp_path / "run", "--env", "Pendulum-v1", "--budget", "500", "--out", tmp_path / "tuned")
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.strip().splitlines()
+    assert len(lines) == 3 and lines[0].startswith("iql: 500 online steps × 1 seeds in Pendulum-v1, 50 %")
+    tuned, offline = tether.load_run(tmp_path / "tuned"), tether.load_run(tmp_path / "run")
+    assert tuned.step == 500 and tuned.spec == offline.spec and tuned.record.dataset.sha256 == tether.data.fingerprint(log)
+    assert not np.array_equal(np.asarray(jax.tree.leaves(tuned.state)[0]), np.asarray(jax.tree.leaves(offline.state)[0]))
+    assert all(m["episode_return"] is not None for m in tuned.metrics)  # 500 steps: two 200-step episodes
+    assert run_cli("evaluate", tmp_path / "tuned", "--env", "Pendulum-v1", "--episodes", "1").returncode == 0
+    # options of the tabular path, a second run into the same folder, another log: one line each
+    assert_one_line_error(run_cli("finetune", tmp_path / "run", "--env", "Pendulum-v1", "--budget", "10",
+                                  "--stages", "2", "--out", tmp_path / "x"), "--stages apply to a fit folder")
+    assert_one_line_error(run_cli("finetune", tmp_path / "run", "--env", "Pendulum-v1", "--budget", "10"),
+                          "give --out")
+    assert_one_line_error(run_cli("finetune", tmp_path / "run", "--env", "Pendulum-v1", "--budget", "10",
+                                  "--out", tmp_path / "tuned"), "already holds a run")
+    _pendulum_log(300).save(tmp_path / "log.parquet")
+    assert_one_line_error(run_cli("finetune", tmp_path / "run", "--env", "Pendulum-v1", "--budget", "10",
+                                  "--out", tmp_path / "y"), "is not the dataset", "SHA-256 differs")
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()

@@ -79,27 +79,34 @@ def _output(path: str | None, name: str) -> None:
         check_writable(path, name)
 
 
+def stream_flag(command):
+    """--stream: a dataset read a row group at a time (tether.data.stream)."""
+    return click.option("--stream", is_flag=True, help="Read the dataset a row group at a time, never "
+                        "whole (a folder of Parquet files always is).")(command)
+
+
 def stream_options(command):
-    """--stream, --window and --block: a dataset read a row group at a time (tether.data.stream)."""
+    """--stream, --window and --block: a streamed dataset, and how training keeps it."""
     from tether.domains import STREAM_BLOCK_ROWS, STREAM_WINDOW_ROWS
 
     command = click.option("--block", default=STREAM_BLOCK_ROWS, show_default=True, type=_range("stream_block"),
                            help="Streamed: steps of the window replaced after each chunk.")(command)
     command = click.option("--window", default=STREAM_WINDOW_ROWS, show_default=True, type=_range("stream_window"),
                            help="Streamed: steps resident in memory, in whole blocks.")(command)
-    return click.option("--stream", is_flag=True,
-                        help="Read the dataset a row group at a time, never whole (a folder of Parquet "
-                             "files always is).")(command)
+    return stream_flag(command)
 
 
 def _open(path: str, stream: bool = False, window: int | None = None, block: int | None = None):
     """The dataset at PATH: streamed where asked or where PATH is a folder of Parquet files, else
     tether.load (a file or a benchmark name)."""
     from tether import load
-    from tether.data import stream as streamed
+    from tether.data.registry import parquet_folder
+    from tether.domains import STREAM_BLOCK_ROWS, STREAM_WINDOW_ROWS
 
-    if stream or (Path(path).is_dir() and any(p.suffix.lower() == ".parquet" for p in Path(path).iterdir())):
-        return streamed.open_stream(path, window or streamed.WINDOW_ROWS, block or streamed.BLOCK_ROWS)
+    if stream or parquet_folder(Path(path)):
+        from tether.data.stream import open_stream
+
+        return open_stream(path, window or STREAM_WINDOW_ROWS, block or STREAM_BLOCK_ROWS)
     return load(path)
 
 
@@ -172,8 +179,7 @@ def list_() -> None:
 @dataset.command()
 @click.argument("path", metavar="PATH|NAME", type=click.Path())
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
-@click.option("--stream", is_flag=True, help="Read it a row group at a time, never whole (a folder of "
-              "Parquet files always is).")
+@stream_flag
 def info(path: str, as_json: bool, stream: bool) -> None:
     """Steps, episodes, returns, episode lengths and actions of a dataset."""
     from tether.data.summary import describe, render
@@ -190,8 +196,7 @@ def info(path: str, as_json: bool, stream: bool) -> None:
 
 @dataset.command()
 @click.argument("path", metavar="PATH|NAME", type=click.Path())
-@click.option("--stream", is_flag=True, help="Read it a row group at a time, never whole (a folder of "
-              "Parquet files always is).")
+@stream_flag
 def validate(path: str, stream: bool) -> None:
     """Check a dataset file (or a folder of Parquet files); exit 2 with the first problem found.
     Logged behaviour probabilities on tabular data in memory are checked against the action
@@ -301,11 +306,11 @@ def export_minari(src: str, out: str | None, dataset_id: str | None) -> None:
               help="Also write the audit as JSON here ('-' prints JSON instead of the table).")
 @click.option("--neighbours", default=50, show_default=True, type=click.IntRange(2),
               help="k of the k-nearest-neighbour coverage estimates.")
-@click.option("--stream", is_flag=True, help="Read it a row group at a time, never whole (a folder of "
-              "Parquet files always is); coverage is measured on a sample of whole episodes.")
+@stream_flag
 def audit(path: str, json_path: str | None, neighbours: int, stream: bool) -> None:
     """Coverage of a dataset before training: returns, lengths, rewards, ends, actions overall and
-    near similar states, behaviour entropy, and warnings in plain words."""
+    near similar states, behaviour entropy, and warnings in plain words. A streamed dataset is
+    counted whole; its coverage near similar states is measured on a sample of whole episodes."""
     from tether.atomic import atomic_write
     from tether.data.audit import audit as run_audit
     from tether.data.audit import render
@@ -697,7 +702,8 @@ def fit_command(data, mapping, budget, out, resume, seed, method, ray) -> None:
 @click.option("--env", "env_id", required=True,
               help="The gymnasium environment to act in (its spaces must be the log's), e.g. "
                    "tether.envs.sepsis_env:tether/ICUSepsis-v0.")
-@click.option("--budget", type=_range("budget_episodes"), required=True, help="Online episodes in all.")
+@click.option("--budget", type=_range("budget_episodes"), required=True,
+              help="Online episodes in all (a fit), or environment steps per seed (a run).")
 @click.option("--stages", type=_range("stages"), default=4, show_default=True,
               help="Stages the budget is released in; each after the first opens with a gate.")
 @click.option("--blocks", type=_range("blocks"), default=5, show_default=True,
@@ -713,14 +719,43 @@ def fit_command(data, mapping, budget, out, resume, seed, method, ray) -> None:
 @click.option("--out", type=click.Path(file_okay=False), help="The folder to write (default: finetune-FIT).")
 @click.option("--resume", is_flag=True, help="Continue a finetune in --out: every collected episode is kept.")
 @click.option("--seed", type=SEED, default=0, show_default=True, help="Seeds the stages' splits and episodes.")
+@click.option("--offline-share", type=_range("offline_share"), default=0.5, show_default=True,
+              help="A run: the share of each batch drawn from the log (the rest from online episodes).")
 def finetune_command(fit_dir, env_id, budget, stages, blocks, margin, n_wedge, data, scratch, out, resume,
-                     seed) -> None:
-    """Continue a tether fit online in gated stages (tabular data: SPIBB re-planned from counts).
+                     seed, offline_share) -> None:
+    """Continue a tether fit online in gated stages (tabular data: SPIBB re-planned from counts),
+    or a trained run online with a mixed replay.
 
-    Stage 1 deploys the fit's recommendation; each later stage deploys a policy re-planned on the
-    episodes gathered so far only if its paired gain over the deployed one clears 0 on held-out
-    episodes, and a new policy whose realised return falls too low is rolled back. OUT gets
-    finetune.json, report.html and every online episode (episodes/*.parquet)."""
+    A fit (FIT_DIR holds decision.json): stage 1 deploys the fit's recommendation; each later
+    stage deploys a policy re-planned on the episodes gathered so far only if its paired gain over
+    the deployed one clears 0 on held-out episodes, and a new policy whose realised return falls
+    too low is rolled back. OUT gets finetune.json, report.html and every online episode
+    (episodes/*.parquet).
+
+    A run folder (`tether train`'s --out): every seed acts online in ENV_ID for --budget steps,
+    updating on batches drawn --offline-share from its log and the rest from its own episodes
+    (no stages or gate); OUT (required) is the new run folder."""
+    if (Path(fit_dir) / "config.json").is_file():
+        ctx = click.get_current_context()
+        fit_only = [f"--{name.replace('_', '-')}" for name in ("stages", "blocks", "margin", "n_wedge", "scratch",
+                                                               "resume", "seed")
+                    if ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE]
+        if fit_only:
+            raise click.UsageError(f"{', '.join(fit_only)} apply to a fit folder; {fit_dir} is a run folder")
+        if out is None:
+            raise click.UsageError("a run folder is continued into a new one: give --out")
+        from tether.online import finetune_run
+
+        tuned = finetune_run(fit_dir, env_id, budget, out, data=data, offline_share=offline_share)
+        last = {m["seed"]: m.get("episode_return") for m in tuned.metrics}
+        shown = ", ".join(f"seed {s}: {'—' if r is None else f'{r:.4g}'}" for s, r in last.items())
+        print(f"{tuned.algo.name}: {tuned.step:,} online steps × {len(tuned.seeds)} seeds in {env_id}, "
+              f"{100 * offline_share:g} % of each batch from the log")
+        print(f"last chunk's episode return: {shown}")
+        print(f"run: {tuned.path}")
+        return
+    if click.get_current_context().get_parameter_source("offline_share") == click.core.ParameterSource.COMMANDLINE:
+        raise click.UsageError("--offline-share applies to a run folder; a fit is continued with SPIBB")
     from tether.finetune import finetune
 
     result = finetune(fit_dir, env_id, budget, stages=stages, blocks=blocks, margin=margin, n_wedge=n_wedge,

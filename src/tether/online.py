@@ -291,3 +291,37 @@ def finetune_online(run: Run, env_id: str, *, steps: int, offline: Dataset | Non
                         learning_starts=chunk_size, epsilon_start=epsilon, epsilon_end=epsilon,
                         epsilon_decay_steps=1, progress=progress, on_chunk=on_chunk, start=run,
                         offline=offline, offline_share=offline_share)
+
+
+def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_share: float = 0.5,
+                 batch_size: int = 256, chunk_size: int = 500, progress: bool = True) -> Run:
+    """`tether finetune RUN`: the run folder `run_dir` continued online (finetune_online) for
+    `steps` environment steps per seed, with the dataset it was trained on (or `data`) as the
+    offline half of the replay; the result is a new run folder `out` (config.json, metrics.jsonl
+    with each chunk's episode_return, params.msgpack) that evaluate, export and ope read."""
+    from tether.data.dataset import fingerprint
+    from tether.data.registry import load_any
+    from tether.engine import DatasetRef, RunFolder, load_run
+
+    folder = RunFolder(out)
+    if folder.exists():
+        raise ConfigError(f"{folder.path} already holds a run; choose another --out")
+    run = load_run(run_dir)
+    ref = run.record.dataset if run.record is not None else None
+    source = data if data is not None else (ref.path if ref is not None else None)
+    if source is None:
+        raise ConfigError(f"{run_dir} does not record the path of the dataset it was trained on; give it with --data")
+    log = load_any(source)
+    if data is None and ref.sha256 and fingerprint(log) != ref.sha256:
+        raise ConfigError(f"{source} is not the dataset {run_dir} was trained on (its SHA-256 differs); "
+                          f"give the log to use with --data")
+    settings = Settings(int(steps), len(run.seeds), run.settings.seed, int(batch_size), int(chunk_size))
+    record = RunConfig(run.algo, run.config, settings, run.spec, DatasetRef.of(log, str(source)))
+    with folder.lock():
+        folder.start(record, None, resume=False)
+        tuned = finetune_online(run, env_id, steps=steps, offline=log, offline_share=offline_share,
+                                batch_size=batch_size, chunk_size=chunk_size, progress=progress)
+        folder.append_metrics(tuned.metrics)
+        folder.write_params(tuned.step, (tuned.state, init_keys(settings)))
+    tuned.path, tuned.record = folder.path, record
+    return tuned

@@ -66,6 +66,11 @@ def _folder_hint(path: Path) -> str:
         return " (it looks like a run folder: give the dataset it was trained on)"
     if (path / "metadata.json").is_file() or (path / "data" / "metadata.json").is_file():
         return " (it looks like a Minari dataset: `tether dataset import-minari` reads it)"
-    if any(p.suffix.lower() == ".parquet" for p in path.iterdir()):
+    if parquet_folder(path):
         return " (a folder of Parquet files is a streamed dataset: tether.stream(PATH) reads it)"
     return ""
+
+
+def parquet_folder(path: Path) -> bool:
+    """A folder holding Parquet files: a streamed dataset (tether.data.stream), never loaded whole."""
+    return path.is_dir() and any(p.suffix.lower() == ".parquet" and p.is_file() for p in path.iterdir())

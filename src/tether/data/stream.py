@@ -32,7 +32,6 @@ from tether.data.summary import Stats
 from tether.domains import STREAM_BLOCK_ROWS, STREAM_WINDOW_ROWS, argument
 from tether.errors import DatasetError
 
-BLOCK_ROWS, WINDOW_ROWS = STREAM_BLOCK_ROWS, STREAM_WINDOW_ROWS
 SAMPLE_STEPS = 200_000  # at most this many steps of whole episodes held for the monitors and the audit
 
 
@@ -46,7 +45,8 @@ class Group:
     rows: int
 
 
-def open_stream(path: str | os.PathLike, window: int = WINDOW_ROWS, block: int = BLOCK_ROWS) -> StreamedDataset:
+def open_stream(path: str | os.PathLike, window: int = STREAM_WINDOW_ROWS,
+                block: int = STREAM_BLOCK_ROWS) -> StreamedDataset:
     """A folder of tether Parquet files (each a log of whole episodes, read in name order), or one
     Parquet file, as a StreamedDataset: validated and summarised in one pass that holds one row
     group at a time. `window` (steps on the device, rounded up to whole blocks) and `block` (steps
