@@ -211,6 +211,10 @@ def test_a_bad_row_is_named_with_its_file(tmp_path, column, row, value, words):
 def test_files_that_do_not_belong_together_are_refused(tmp_path):
     write_parts([_part(0), _part(1, discrete=True)], tmp_path / "mixed", row_group_rows=GROUP)
     assert_one_line_error(run_cli("dataset", "info", tmp_path / "mixed"), "part-00001.parquet", "does not match")
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "part-00000.parquet").write_bytes(b"not parquet at all")
+    assert_one_line_error(run_cli("dataset", "validate", tmp_path / "junk"),
+                          "part-00000.parquet is not a readable Parquet file")
     (tmp_path / "empty").mkdir()
     assert_one_line_error(run_cli("dataset", "info", tmp_path / "empty"), "empty is a folder")
     with pytest.raises(DatasetError, match="holds no .parquet files"):

@@ -67,7 +67,8 @@ def _folder_hint(path: Path) -> str:
     if (path / "metadata.json").is_file() or (path / "data" / "metadata.json").is_file():
         return " (it looks like a Minari dataset: `tether dataset import-minari` reads it)"
     if parquet_folder(path):
-        return " (a folder of Parquet files is a streamed dataset: tether.stream(PATH) reads it)"
+        return (" (a folder of Parquet files is a streamed dataset, which train, dataset info, validate "
+                "and audit read, and tether.stream(PATH); this needs the data in memory)")
     return ""
 
 

@@ -90,8 +90,14 @@ class StreamedDataset:
         self.block_rows = block
         self.slots = -(-window // block)  # blocks in the window
         self.origin = path.name
-        self._dataset = pads.dataset([str(f) for f in files], format="parquet")
-        self._fragments = list(self._dataset.get_fragments())
+        self._fragments = []
+        for f in files:  # one dataset per file: an unreadable one is named
+            try:
+                fragment = next(iter(pads.dataset(str(f), format="parquet").get_fragments()))
+                fragment.physical_schema  # noqa: B018 (reads the footer)
+            except (pa.ArrowException, OSError, StopIteration) as e:
+                raise DatasetError(f"{f.name} is not a readable Parquet file: {_detail(e)}") from None
+            self._fragments.append(fragment)
         self._pieces: list[list] = []  # each file's row groups, as fragments
         self._names = [f.name for f in files]
         self._scan()
@@ -228,7 +234,10 @@ class StreamedDataset:
     def _read(self, piece, origin: str, first_row: int) -> dict:
         """One row group's columns as NumPy arrays; final_observation: its set rows only, with
         `final_set` the mask of them. A null anywhere else is an error naming the row."""
-        table = piece.to_table(columns=self._columns, use_threads=False)
+        try:
+            table = piece.to_table(columns=self._columns, use_threads=False)
+        except (pa.ArrowException, OSError) as e:
+            raise DatasetError(f"{origin} is not a readable Parquet file: {_detail(e)}") from None
         out = {}
         for name in self._columns:
             arr = table.column(name).combine_chunks()
@@ -390,3 +399,7 @@ class StreamedDataset:
             np.concatenate(pieces["prob"]) if pieces["prob"] else None, dict(self.metadata),
             origin=f"{self.origin} (a sample of {len(chosen)} episodes)").validate()
         return self._sample
+
+
+def _detail(e: Exception) -> str:
+    return " ".join(str(e).split()) or type(e).__name__
