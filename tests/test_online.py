@@ -124,6 +124,10 @@ def test_an_offline_run_goes_on_online_from_its_own_parameters():
     assert finetune_online(offline, "Pendulum-v1", offline=log, **kw).metrics == tuned.metrics
     with pytest.raises(ConfigError, match="CartPole-v1 does not match the run"):
         finetune_online(offline, "CartPole-v1", **kw)
+    with pytest.raises(ConfigError, match="Pendulum-v1 does not match the log"):
+        finetune_online(offline, "Pendulum-v1", offline=tether.Dataset.from_transitions(
+            np.zeros((4, 3)), np.zeros(4, np.int64), np.zeros(4), np.zeros((4, 3)), np.r_[0, 0, 0, 1],
+            np.zeros(4), tether.Discrete(2)), **kw)
     with pytest.raises(ConfigError, match="offline_share must be"):
         finetune_online(offline, "Pendulum-v1", offline=log, offline_share=1.5, **kw)
 

@@ -138,17 +138,17 @@ def train_online(
         algo, seeds, seed = start.algo.name, len(start.seeds), start.settings.seed
     env = make_vector_env(env_id, seeds)
     space = space_from_gymnasium(env.single_action_space)
+    env_obs = int(np.prod(env.single_observation_space.shape))
+    given = ([("the run", start.spec.action_space, start.spec.obs_dim)] if start is not None else []) + (
+        [("the log", offline.action_space, offline.obs_dim)] if offline is not None else [])
+    for what, act, dim in given:
+        if act != space or dim != env_obs:
+            env.close()
+            raise ConfigError(f"{env_id} does not match {what}: its actions {space.to_dict()} and {env_obs} "
+                              f"observation values, {what}'s {act.to_dict()} and {dim}")
     try:
         algorithm = start.algo if start is not None else algos.get(algo, space.kind)
-        if start is not None and (space != start.spec.action_space
-                                  or int(np.prod(env.single_observation_space.shape)) != start.spec.obs_dim):
-            raise ConfigError(f"{env_id} does not match the run: its actions {space.to_dict()} and "
-                              f"{int(np.prod(env.single_observation_space.shape))} observation values, the "
-                              f"run's {start.spec.action_space.to_dict()} and {start.spec.obs_dim}")
     except ConfigError:
-        if start is not None:
-            env.close()
-            raise
         env.close()
         kinds = algos.kinds(algo)
         raise ConfigError(f"online training of {algo} needs a {' or '.join(kinds)} environment; "
