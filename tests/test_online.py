@@ -163,3 +163,8 @@ def test_finetune_continues_a_run_folder_into_a_new_one(tmp_path):
     assert_one_line_error(run_cli("finetune", tmp_path / "run", "--env", "Pendulum-v1", "--budget", "10",
                                   "--out", tmp_path / "y"), "is not the dataset", "SHA-256 differs")
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+    # an environment that is not the run's: refused, and nothing is left to block a second try
+    assert_one_line_error(run_cli("finetune", tmp_path / "run", "--env", "CartPole-v1", "--budget", "10",
+                                  "--data", tmp_path / "log.parquet", "--out", tmp_path / "z"),
+                          "CartPole-v1 does not match the run")
+    assert not (tmp_path / "z").exists()

@@ -223,3 +223,19 @@ def test_files_that_do_not_belong_together_are_refused(tmp_path):
                   "--out", tmp_path / "run")
     assert bad.returncode == 2 and "--window" in bad.stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_a_long_episode_is_cut_to_the_sample_size_and_a_flipped_byte_is_refused(tmp_path):
+    one = _part(0, episodes=1)  # one episode of 30-110 steps, its file's only one
+    long = tether.Dataset.concatenate([one] * 1).with_metadata(gamma=0.9)
+    streamed = open_stream(write_parts([long], tmp_path / "long", row_group_rows=16))
+    sample = streamed.sample(max_steps=20)
+    assert sample.num_steps == 20 and sample.num_episodes == 1
+    assert sample.timeouts[-1] and not sample.terminals[-1]  # cut by the sample, not ended
+    np.testing.assert_array_equal(sample.observations, long.observations[:20])
+    np.testing.assert_array_equal(sample.final_observations[0], long.observations[20])
+    file = _write(tmp_path / "flip", _part(1))
+    raw = bytearray(file.read_bytes())
+    raw[len(raw) // 3] ^= 0xFF  # inside the data pages
+    file.write_bytes(bytes(raw))
+    assert_one_line_error(run_cli("dataset", "validate", tmp_path / "flip"), "part-00000.parquet")

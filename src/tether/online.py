@@ -134,6 +134,9 @@ def train_online(
     if chunk_size < 2:
         raise ConfigError(f"chunk_size must be at least 2 for online training, got {chunk_size}")
     offline_share = argument("offline_share", offline_share)
+    if offline is not None and not isinstance(offline, Dataset):
+        raise ConfigError(f"the offline half of the replay must be a Dataset in memory (tether.load), got "
+                          f"{type(offline).__name__}")
     if start is not None:
         algo, seeds, seed = start.algo.name, len(start.seeds), start.settings.seed
     env = make_vector_env(env_id, seeds)
@@ -308,6 +311,9 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
         raise ConfigError(f"{folder.path} already holds a run; choose another --out")
     run = load_run(run_dir)
     ref = run.record.dataset if run.record is not None else None
+    if data is None and ref is not None and ref.stream:
+        raise ConfigError(f"{run_dir} was trained on a streamed dataset; fine-tuning keeps its log in memory: "
+                          f"give a log that fits with --data")
     source = data if data is not None else (ref.path if ref is not None else None)
     if source is None:
         raise ConfigError(f"{run_dir} does not record the path of the dataset it was trained on; give it with --data")
@@ -317,11 +323,15 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
                           f"give the log to use with --data")
     settings = Settings(int(steps), len(run.seeds), run.settings.seed, int(batch_size), int(chunk_size))
     record = RunConfig(run.algo, run.config, settings, run.spec, DatasetRef.of(log, str(source)))
-    with folder.lock():
-        folder.start(record, None, resume=False)
-        tuned = finetune_online(run, env_id, steps=steps, offline=log, offline_share=offline_share,
-                                batch_size=batch_size, chunk_size=chunk_size, progress=progress)
-        folder.append_metrics(tuned.metrics)
-        folder.write_params(tuned.step, (tuned.state, init_keys(settings)))
+    try:
+        with folder.lock():
+            folder.start(record, None, resume=False)
+            tuned = finetune_online(run, env_id, steps=steps, offline=log, offline_share=offline_share,
+                                    batch_size=batch_size, chunk_size=chunk_size, progress=progress)
+            folder.append_metrics(tuned.metrics)
+            folder.write_params(tuned.step, (tuned.state, init_keys(settings)))
+    except BaseException:  # nothing half-written: a stopped or refused fine-tune leaves no run behind
+        folder.discard()
+        raise
     tuned.path, tuned.record = folder.path, record
     return tuned

@@ -3,9 +3,10 @@ group at a time through pyarrow's dataset API. Opening one validates and summari
 bounded pass; training reads it as a shuffled stream of equal blocks of steps
 (StreamedDataset.block), of which the engine keeps a window on the device (tether.engine.window).
 
-The stream, exactly: pass p of the data visits every row group once, in the order of a permutation
-drawn from (seed, p); the passes follow one another, and block j is the stream's rows
-[j·block, (j+1)·block), so blocks are equal and may join the end of one pass to the next. A row is
+The stream, exactly: every row group is cut into pieces of at most `block` rows; pass p of the data
+visits every piece once, in the order of a permutation drawn from (seed, p); the passes follow one
+another, and block j is the stream's rows [j·block, (j+1)·block), so blocks are equal, come from
+one or two random places, and may join the end of one pass to the next. A row is
 in exactly one block per pass, every block stays in the window for the same number of chunks, and
 the window always holds the same number of rows: every row is sampled at the same rate, except
 those in the first window of a run (they are resident for fewer chunks).
@@ -33,6 +34,9 @@ from tether.domains import STREAM_BLOCK_ROWS, STREAM_WINDOW_ROWS, argument
 from tether.errors import DatasetError
 
 SAMPLE_STEPS = 200_000  # at most this many steps of whole episodes held for the monitors and the audit
+# page checksums verified, as the in-memory reader does: a flipped byte is an error, not a number
+CHECKED = pads.ParquetFileFormat(
+    default_fragment_scan_options=pads.ParquetFragmentScanOptions(page_checksum_verification=True))
 
 
 @dataclass(frozen=True)
@@ -93,7 +97,7 @@ class StreamedDataset:
         self._fragments = []
         for f in files:  # one dataset per file: an unreadable one is named
             try:
-                fragment = next(iter(pads.dataset(str(f), format="parquet").get_fragments()))
+                fragment = next(iter(pads.dataset(str(f), format=CHECKED).get_fragments()))
                 fragment.physical_schema  # noqa: B018 (reads the footer)
             except (pa.ArrowException, OSError, StopIteration) as e:
                 raise DatasetError(f"{f.name} is not a readable Parquet file: {_detail(e)}") from None
@@ -168,6 +172,7 @@ class StreamedDataset:
             self._pieces.append(pieces)
             prev = None  # (episode id, step, flagged, terminal) of the file's previous row
             file_row, file_episodes = 0, episodes
+            filled = [g for g, piece in enumerate(pieces) if piece.row_groups[0].num_rows > 0]
             for g, piece in enumerate(pieces):
                 cols = self._read(piece, origin, file_row)
                 n = len(cols["reward"])
@@ -176,7 +181,7 @@ class StreamedDataset:
                 if prev is not None and not ends[-1]:
                     # copies: a view would keep the row group's Arrow buffers alive
                     successors[len(self.groups) - 1] = (cols["observation"][0].copy(), np.copy(cols["action"][0]))
-                last_group = g == len(pieces) - 1
+                last_group = g == filled[-1]
                 new, local_starts = self._check_order(cols, prev, origin, file_row, last_group)
                 is_last = cols["terminal"] | cols["timeout"]
                 if last_group:
@@ -207,6 +212,11 @@ class StreamedDataset:
             self._successor_obs[g], self._successor_act[g] = obs, act
         self.group_starts = np.array([g.first for g in self.groups], np.int64)
         self.group_rows = np.array([g.rows for g in self.groups], np.int64)
+        # the stream's unit of shuffling: a row group's rows cut into pieces of at most block_rows,
+        # so that each block comes from one or two random places in the data, not one row group
+        cuts = [(g, o, min(self.block_rows, rows - o)) for g, rows in enumerate(self.group_rows.tolist())
+                for o in range(0, rows, self.block_rows)]
+        self._piece_group, self._piece_start, self._piece_rows = (np.array(c, np.int64) for c in zip(*cuts))
 
     def _header(self, fragment, origin: str):
         schema = fragment.physical_schema
@@ -229,6 +239,10 @@ class StreamedDataset:
             vector = pa.types.is_fixed_size_list(t)
             if not (vector and t.value_type == pa.float32() if kind == VECTOR else t == kind):
                 raise DatasetError(f"column {name} must be {kind}, got {t} in {origin}")
+        sizes = schema.field("observation").type.list_size, schema.field("final_observation").type.list_size
+        if sizes[0] != sizes[1]:
+            raise DatasetError(f"column final_observation has {sizes[1]} values per row but observation has "
+                               f"{sizes[0]} in {origin}")
         return space, metadata, has_probs
 
     def _read(self, piece, origin: str, first_row: int) -> dict:
@@ -330,20 +344,20 @@ class StreamedDataset:
                nxt_act.astype(np.int32) if self.discrete else nxt_act, "rewards": cols["reward"],
                "terminals": cols["terminal"].astype(np.float32), "has_next_action": (~last).astype(np.float32),
                "rows": np.arange(group.first, group.first + n, dtype=np.int64)}
-        # one at a time: the stream goes through a row group's rows in order and never returns
-        # to one within a pass (a block that joins two reads the first's tail, then the second)
+        # one at a time: a block reads one piece, then the next, and the block after it goes on in
+        # the last one (a piece is visited once per pass)
         self._cache.clear()
         self._cache[g] = out
         pa.default_memory_pool().release_unused()
         return out
 
     def _order(self, seed: int, p: int) -> tuple[np.ndarray, np.ndarray]:
-        """Pass p's row groups in order, and where each starts in the pass."""
+        """Pass p's pieces in order, and where each starts in the pass."""
         key = (seed, p)
         if key not in self._orders:
-            order = np.random.default_rng([seed, p, 0x57AE]).permutation(len(self.groups))
+            order = np.random.default_rng([seed, p, 0x57AE]).permutation(len(self._piece_rows))
             self._orders = {k: v for k, v in self._orders.items() if k[1] >= p - 1}
-            self._orders[key] = order, np.concatenate([[0], np.cumsum(self.group_rows[order])[:-1]])
+            self._orders[key] = order, np.concatenate([[0], np.cumsum(self._piece_rows[order])[:-1]])
         return self._orders[key]
 
     def block(self, j: int, seed: int) -> dict:
@@ -356,10 +370,12 @@ class StreamedDataset:
             p, offset = divmod(s, n)
             order, starts = self._order(seed, p)
             k = int(np.searchsorted(starts, offset, side="right")) - 1
+            piece = int(order[k])
             within = offset - int(starts[k])
-            take = min(end - s, int(self.group_rows[order[k]]) - within)
-            group = self._group(int(order[k]))
-            parts.append({key: v[within:within + take] for key, v in group.items()})
+            take = min(end - s, int(self._piece_rows[piece]) - within)
+            first = int(self._piece_start[piece]) + within
+            group = self._group(int(self._piece_group[piece]))
+            parts.append({key: v[first:first + take] for key, v in group.items()})
             s += take
         return {key: np.concatenate([part[key] for part in parts]) for key in parts[0]}
 
@@ -374,7 +390,11 @@ class StreamedDataset:
         while len(chosen) > 1 and lengths[chosen].sum() > max_steps:
             chosen = chosen[::2]
         firsts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-        wanted = np.concatenate([np.arange(firsts[e], firsts[e] + lengths[e]) for e in chosen])
+        kept = np.minimum(lengths[chosen], max_steps)  # one episode longer than that is cut
+        cut = bool(kept.sum() < lengths[chosen].sum())
+        wanted = np.concatenate([np.arange(firsts[e], firsts[e] + k) for e, k in zip(chosen, kept, strict=True)])
+        if cut:  # the row after the cut is the cut episode's final observation
+            wanted = np.append(wanted, wanted[-1] + 1)
         pieces: dict[str, list] = {k: [] for k in ("obs", "act", "rew", "term", "tout", "prob", "final")}
         for g in np.unique(np.searchsorted(self.group_starts, wanted, side="right") - 1):
             group = self.groups[int(g)]
@@ -389,14 +409,19 @@ class StreamedDataset:
                 pieces["prob"].append(cols["behavior_prob"][inside])
             set_rows = np.flatnonzero(cols["final_set"])
             pieces["final"].append(cols["final_observation"][np.isin(set_rows, inside)])
-        starts = np.concatenate([[0], np.cumsum(lengths[chosen])[:-1]]).astype(np.int64)
-        term, tout = np.concatenate(pieces["term"]), np.concatenate(pieces["tout"])
-        ends = starts + lengths[chosen] - 1
-        tout[ends] |= ~(term[ends] | tout[ends])  # a file's unfinished last episode, cut here
+        starts = np.concatenate([[0], np.cumsum(kept)[:-1]]).astype(np.int64)
+        cols = {k: np.concatenate(v) for k, v in pieces.items() if v}
+        finals = cols["final"]
+        if cut:
+            finals = cols["obs"][-1:]
+            cols = {k: v[:-1] if k != "final" else v for k, v in cols.items()}
+            cols["term"][-1] = False
+        term, tout = cols["term"], cols["tout"]
+        ends = starts + kept - 1
+        tout[ends] |= ~(term[ends] | tout[ends])  # a file's unfinished last episode, or the cut
         self._sample = Dataset(
-            np.concatenate(pieces["obs"]), np.concatenate(pieces["act"]), np.concatenate(pieces["rew"]),
-            term, tout, starts, np.concatenate(pieces["final"]), self.action_space,
-            np.concatenate(pieces["prob"]) if pieces["prob"] else None, dict(self.metadata),
+            cols["obs"], cols["act"], cols["rew"], term, tout, starts, finals, self.action_space,
+            cols.get("prob"), dict(self.metadata),
             origin=f"{self.origin} (a sample of {len(chosen)} episodes)").validate()
         return self._sample
 

@@ -15,6 +15,7 @@ import contextlib
 import json
 import os
 import re
+import shutil
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -265,6 +266,16 @@ class RunFolder:
             atomic_write(self.path / PARAMS_FILE, serialize(step, carry))
 
     # ------------------------------------------------------------------ a run's start
+
+    def discard(self) -> None:
+        """Remove the run this folder holds (its own files only), and the folder where nothing else
+        is in it: what a run stopped or refused before its end wrote, so nothing half-written stays.
+        The caller no longer holds the lock."""
+        for name in (CONFIG_FILE, METRICS_FILE, PARAMS_FILE, DIAGNOSTICS_FILE, EVALUATION_FILE, LOCK_FILE):
+            (self.path / name).unlink(missing_ok=True)
+        shutil.rmtree(self.path / CHECKPOINT_DIR, ignore_errors=True)
+        with contextlib.suppress(OSError):
+            self.path.rmdir()
 
     def start(self, record: RunConfig, carry, resume: bool):
         """Open the folder for training: (steps done, carry, metric lines so far). A fresh start
