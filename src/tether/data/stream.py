@@ -216,7 +216,7 @@ class StreamedDataset:
         # so that each block comes from one or two random places in the data, not one row group
         cuts = [(g, o, min(self.block_rows, rows - o)) for g, rows in enumerate(self.group_rows.tolist())
                 for o in range(0, rows, self.block_rows)]
-        self._piece_group, self._piece_start, self._piece_rows = (np.array(c, np.int64) for c in zip(*cuts))
+        self._piece_group, self._piece_start, self._piece_rows = (np.array(c, np.int64) for c in zip(*cuts, strict=True))
 
     def _header(self, fragment, origin: str):
         schema = fragment.physical_schema
