@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import subprocess
 import sys
 import time
@@ -28,6 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
 import tether  # noqa: E402
+from scores import machine  # noqa: E402  (benchmarks/ is the script's folder)
 from tether.envs.suite import normalized_score  # noqa: E402
 from tether.online import finetune_online  # noqa: E402
 
@@ -80,13 +80,11 @@ def main() -> None:
         return
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                             cwd=ROOT).stdout.strip()
-    model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                  if line.startswith("model name")), platform.machine())
     command = (f"benchmarks/finetune_online.py --dataset {a.dataset} --seeds {a.seeds} --offline-steps "
                f"{a.offline_steps} --online-steps {a.online_steps} --offline-share {a.offline_share} "
                f"--chunk {a.chunk} --eval-episodes {a.eval_episodes}")
     doc = {"command": command, "commit": commit, "date": time.strftime("%Y-%m-%d"),
-           "machine": f"{model}, 2 cores", "env_id": env_id, "summary": summary, "rows": rows}
+           "machine": machine(), "env_id": env_id, "summary": summary, "rows": rows}
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / f"{a.dataset}.json").write_text(json.dumps(doc, indent=1))
     lines = [f"# Offline IQL fine-tuned online on {a.dataset}", "",

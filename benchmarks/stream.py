@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -161,9 +160,9 @@ def main() -> None:
         return
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                             cwd=ROOT).stdout.strip()
-    model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                  if line.startswith("model name")), platform.processor() or platform.machine())
-    machine = f"{model}, {os.cpu_count()} cores"
+    from scores import machine as machine_of  # benchmarks/ is the script's folder
+
+    machine = machine_of()
     command = (f"benchmarks/stream.py --steps {a.steps} --subset {a.subset} --updates {a.updates} --chunk {a.chunk} "
                f"--window {a.window} --block {a.block}" + (" --diagnostics" if a.diagnostics else ""))
     doc = {"command": command, "commit": commit, "date": time.strftime("%Y-%m-%d"), "machine": machine,

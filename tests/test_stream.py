@@ -54,8 +54,9 @@ def folder(tmp_path_factory):
 def test_the_stream_counts_what_the_data_in_memory_counts(folder):
     path, parts = folder
     streamed = open_stream(path, window=400, block=100)
-    assert [len(pq.ParquetFile(f).metadata.row_group(0).to_dict()["columns"]) for f in streamed.files]
-    assert len(streamed.groups) > len(parts)  # several row groups per file
+    # several row groups per file, each as write_parts was asked to cut them
+    assert len(streamed.groups) > len(parts)
+    assert all(pq.ParquetFile(f).metadata.row_group(0).num_rows == GROUP for f in streamed.files)
     whole = [describe(p) for p in parts]
     info = describe(streamed)
     assert info["steps"] == sum(w["steps"] for w in whole)
@@ -153,7 +154,6 @@ def test_a_streamed_run_resumes_bit_identically_and_refuses_another_window(folde
     with pytest.raises(tether.ConfigError, match="another window"):
         tether.train(open_stream(path, window=800, block=100), "td3bc", {"hidden": (32, 32)},
                      out=tmp_path / "cut", resume=True, **kw)
-    # a window that differs from the in-memory data changes what is learned, not its kind
     assert whole.metrics[-1]["step"] == 400 and np.isfinite(whole.metrics[-1]["loss"])
 
 

@@ -103,10 +103,14 @@ def observation_stats(observations) -> tuple[tuple[float, ...], tuple[float, ...
     """The per-dimension mean and std (+ OBS_STD_EPS) of a dataset's observations, for Spec."""
     import numpy as np
 
-    if hasattr(observations, "m2"):  # a streamed dataset's, gathered block by block (data.summary.Moments)
-        return tuple(observations.mean.tolist()), tuple((observations.std + OBS_STD_EPS).tolist())
     obs = np.asarray(observations, np.float64)
-    return tuple(obs.mean(0).tolist()), tuple((obs.std(0) + OBS_STD_EPS).tolist())
+    return normalizer(obs.mean(0), obs.std(0))
+
+
+def normalizer(mean, std) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Spec's (obs_mean, obs_std) from per-dimension statistics however they were gathered (a
+    streamed dataset's come block by block): the std gets OBS_STD_EPS."""
+    return tuple(float(m) for m in mean), tuple(float(x) + OBS_STD_EPS for x in std)
 
 
 def reward_scale(dataset) -> float:

@@ -138,7 +138,7 @@ def audit(ds, k: int = NEIGHBOURS) -> dict:
         "behavior_probs": info["behavior_probs"],
         "warnings": [],
     }
-    near = ds.sample() if hasattr(ds, "sample") else ds  # the steps coverage is measured among
+    near = ds.sample() if getattr(ds, "streamed", False) else ds  # the steps coverage is measured among
     out["neighbours"] = min(k, near.num_steps)
     if near is not ds:
         out["coverage_sample"] = {"steps": near.num_steps, "episodes": near.num_episodes}

@@ -26,7 +26,7 @@ import pyarrow.dataset as pads
 from tether.atomic import atomic_open
 from tether.data.dataset import Dataset, metadata_gamma
 from tether.data.formats.header import parse_header
-from tether.data.formats.parquet import BATCH_ROWS, VECTOR, _numpy
+from tether.data.formats.parquet import BATCH_ROWS, VECTOR, _numpy, check_type, unreadable
 from tether.data.formats.parquet import write as write_parquet
 from tether.data.spaces import Discrete
 from tether.data.summary import Stats
@@ -100,7 +100,7 @@ class StreamedDataset:
                 fragment = next(iter(pads.dataset(str(f), format=CHECKED).get_fragments()))
                 fragment.physical_schema  # noqa: B018 (reads the footer)
             except (pa.ArrowException, OSError, StopIteration) as e:
-                raise DatasetError(f"{f.name} is not a readable Parquet file: {_detail(e)}") from None
+                raise unreadable(f.name, e) from None
             self._fragments.append(fragment)
         self._pieces: list[list] = []  # each file's row groups, as fragments
         self._names = [f.name for f in files]
@@ -235,10 +235,7 @@ class StreamedDataset:
         for name, kind in expected.items():
             if name not in schema.names:
                 raise DatasetError(f"{origin} has no column {name!r}")
-            t = schema.field(name).type
-            vector = pa.types.is_fixed_size_list(t)
-            if not (vector and t.value_type == pa.float32() if kind == VECTOR else t == kind):
-                raise DatasetError(f"column {name} must be {kind}, got {t} in {origin}")
+            check_type(name, schema.field(name).type, kind, origin)
         sizes = schema.field("observation").type.list_size, schema.field("final_observation").type.list_size
         if sizes[0] != sizes[1]:
             raise DatasetError(f"column final_observation has {sizes[1]} values per row but observation has "
@@ -251,7 +248,7 @@ class StreamedDataset:
         try:
             table = piece.to_table(columns=self._columns, use_threads=False)
         except (pa.ArrowException, OSError) as e:
-            raise DatasetError(f"{origin} is not a readable Parquet file: {_detail(e)}") from None
+            raise unreadable(origin, e) from None
         out = {}
         for name in self._columns:
             arr = table.column(name).combine_chunks()
@@ -424,7 +421,3 @@ class StreamedDataset:
             cols.get("prob"), dict(self.metadata),
             origin=f"{self.origin} (a sample of {len(chosen)} episodes)").validate()
         return self._sample
-
-
-def _detail(e: Exception) -> str:
-    return " ".join(str(e).split()) or type(e).__name__

@@ -121,7 +121,7 @@ class Stats:
 
 def stats_of(ds) -> Stats:
     """A Dataset's Stats, or a streamed dataset's, gathered when it was opened."""
-    return ds.stats if hasattr(ds, "stats") else Stats.of(ds)
+    return ds.stats if getattr(ds, "streamed", False) else Stats.of(ds)
 
 
 def describe(ds, stats: Stats | None = None) -> dict:

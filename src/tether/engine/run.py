@@ -15,7 +15,7 @@ import numpy as np
 
 from tether import algos
 from tether import diagnostics as diag
-from tether.algos.core import Algorithm, Spec, observation_stats, reward_scale
+from tether.algos.core import Algorithm, Spec, normalizer, observation_stats, reward_scale
 from tether.data.dataset import Dataset, metadata_gamma
 from tether.engine.device import (
     DeviceData,
@@ -208,8 +208,9 @@ def train(
         cfg = dataclasses.replace(cfg, gamma=hint)  # the dataset's own discount
     spec = Spec(dataset.obs_dim, dataset.action_space)
     if getattr(cfg, "normalize_observations", False):  # statistics of the data, kept in the run
-        spec = Spec(dataset.obs_dim, dataset.action_space,
-                    *observation_stats(dataset.stats.observations if streamed else dataset.observations))
+        moments = dataset.stats.observations if streamed else None  # gathered when it was opened
+        spec = Spec(dataset.obs_dim, dataset.action_space, *(normalizer(moments.mean, moments.std) if streamed
+                                                             else observation_stats(dataset.observations)))
     if getattr(cfg, "normalize_rewards", False):  # the factor is kept in the run like the statistics
         spec = dataclasses.replace(spec, reward_scale=reward_scale(dataset))
     record = RunConfig(algorithm, cfg, settings, spec, DatasetRef.of(dataset, dataset_path),

@@ -66,8 +66,8 @@ class Feed:
         """The window of `period`, built a block at a time in place (the whole window is never
         held twice)."""
         window = None
-        for slot, b in enumerate(self.blocks_at(period)):
-            block = self.stream.block(b, self.seed)
+        for b in sorted(self.blocks_at(period)):  # in stream order: each row group decoded once
+            slot, block = b % self.slots, self.stream.block(b, self.seed)
             if window is None:
                 size = self.slots * self.block
                 window = Window(*(jnp.zeros((size, *block[f].shape[1:]), block[f].dtype) for f in FIELDS))

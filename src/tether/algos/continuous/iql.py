@@ -141,8 +141,8 @@ def action_dist(state: IQLState, x: jax.Array, cfg: IQLConfig, spec: Spec) -> tu
 
 
 def explore(state: IQLState, x: jax.Array, key: jax.Array, cfg: IQLConfig, spec: Spec) -> jax.Array:
-    """A draw from the actor, clip(mean + std·ε): how IQL acts while it is fine-tuned online
-    (Kostrikov et al. 2021, Section 5.3)."""
+    """A draw from the actor, clip(mean + std·ε): how IQL acts while it is fine-tuned online, the
+    paper's online fine-tuning setting."""
     mean, log_std = nets(spec, cfg)[2].apply(state.params["pi"], x)
     return jnp.clip(mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape), -1.0, 1.0)
 

@@ -89,12 +89,23 @@ def read(path: Path) -> dict:
         with pq.ParquetFile(path, page_checksum_verification=True) as pf:
             return _read(pf, origin)
     except (pa.ArrowException, OSError) as e:
-        detail = " ".join(str(e).split()) or type(e).__name__
-        raise DatasetError(f"{origin} is not a readable Parquet file: {detail}") from None
+        raise unreadable(origin, e) from None
     finally:
         # Arrow's allocator keeps the decoded batches' pages for reuse: on a 1M x 17 set that was
         # 150 MB held after the arrays were copied out. Nothing Arrow-side outlives the read.
         pa.default_memory_pool().release_unused()
+
+
+def unreadable(origin: str, e: Exception) -> DatasetError:
+    """The one-line error for a file pyarrow cannot read."""
+    return DatasetError(f"{origin} is not a readable Parquet file: {' '.join(str(e).split()) or type(e).__name__}")
+
+
+def check_type(name: str, t: pa.DataType, expected: pa.DataType | str, origin: str) -> None:
+    """Column `name` of type `t` is what tether writes there (VECTOR: a fixed-size float32 list)."""
+    vector = pa.types.is_fixed_size_list(t)
+    if not (vector and t.value_type == pa.float32() if expected == VECTOR else t == expected):
+        raise DatasetError(f"column {name} must be {expected}, got {t} in {origin}")
 
 
 def _column(
@@ -114,10 +125,8 @@ def _column(
     if name not in schema.names:
         raise DatasetError(f"{origin} has no column {name!r}")
     t = schema.field(name).type
+    check_type(name, t, expected, origin)
     vector = pa.types.is_fixed_size_list(t)
-    ok = vector and t.value_type == pa.float32() if expected == VECTOR else t == expected
-    if not ok:
-        raise DatasetError(f"column {name} must be {expected}, got {t} in {origin}")
 
     if present is None:
         present = np.ones(pf.metadata.num_rows, dtype=bool)
