@@ -117,6 +117,28 @@ def test_a_paired_gain_decides_where_the_candidates_have_one():
     bc = {**row("bc/seed0", 0.8, 0.75), "gain": 0.02, "gain_lower": 0.005, "gain_upper": 0.04}
     assert fitting.decision_of({**rl, "over_bc_lower": -0.002}, bc, behavior, 0.95)[0] == "bc"
     assert fitting.decision_of({**rl, "over_bc_lower": 0.002}, bc, behavior, 0.95)[0] == "deploy"
+    # the test part's rows carry the one-sided bound (the 5 % quantile at 95 %), which decides:
+    # above 0 where the two-sided interval's lower end (2.5 %) is not, and the reason says so
+    close = {**rl, "gain_lower": -0.001, "gain_bound": 0.002}
+    decision, reason = fitting.decision_of(close, None, behavior, 0.95)
+    assert decision == "deploy" and "one-sided 95% lower bound +0.002" in reason
+    assert fitting.decision_of({**close, "gain_bound": -0.0001}, None, behavior, 0.95)[0] == "behavior"
+    assert fitting.decision_of({**close, "over_bc_lower": -0.003, "over_bc_bound": -0.001}, bc, behavior,
+                               0.95)[0] == "bc"
+
+
+def test_the_one_sided_bound_is_the_lower_quantile_of_the_paired_differences():
+    from tether.ope.core import Estimate
+
+    rng = np.random.default_rng(0)
+    base = rng.normal(0.78, 0.01, 2000)
+    est = base + rng.normal(0.02, 0.01, 2000)
+    e = Estimate("model", float(est.mean()), None, None, samples=est)
+    b = Estimate("observed", float(base.mean()), None, None, samples=base)
+    d = est - base
+    assert fitting.one_sided(e, b, 0.95) == pytest.approx(np.quantile(d, 0.05))
+    # looser than the two-sided interval's lower end at the same level
+    assert fitting.one_sided(e, b, 0.95) > np.quantile(d, 0.025)
 
 
 def test_fit_decides_writes_its_evidence_and_resumes(tmp_path, capsys, known_coverage):

@@ -2,9 +2,10 @@
 cloning and the offline-RL candidates on one part, choose among them by off-policy estimates on
 a second, and decide on a third that nothing was trained or chosen on:
 
-- **deploy** the chosen offline-RL candidate when the lower end of its interval exceeds both the
-  behaviour's observed value and BC's estimate;
-- **use BC** when no offline-RL candidate does that but BC's lower end exceeds the behaviour's;
+- **deploy** the chosen offline-RL candidate when it beats both the behaviour's observed value and
+  BC's estimate with 95 % confidence: the one-sided lower bound of its paired gain over each is
+  above 0;
+- **use BC** when no offline-RL candidate does that but BC beats the behaviour so;
 - **keep the behaviour** policy otherwise.
 
 On tabular data the candidates include Π_b-SPIBB planned from the training part's counts. The
@@ -389,7 +390,8 @@ def estimate(policies, names, kinds, part: Dataset, method: str, budget: Budget,
     `fallback` the counts the model estimator uses for pairs `part` never shows (a pair neither
     shows counts as the worst value the rewards allow, within model.MAX_UNSEEN_VISITS);
     `choosing`: each row also gets gain_lower_95, its gain's lower end at 95 %, which the
-    finalists are chosen by."""
+    finalists are chosen by; otherwise (the test part) gain_bound, the gain's one-sided lower
+    bound at the level (one_sided), which the decision tests."""
     from tether.ope.core import DEFAULT_CONFIDENCE, paired_gain
     from tether.ope.evaluate import evaluate
     from tether.ope.gate import decide
@@ -409,45 +411,67 @@ def estimate(policies, names, kinds, part: Dataset, method: str, budget: Budget,
             if choosing:
                 row["gain_lower_95"] = (gain[1] if level == DEFAULT_CONFIDENCE else
                                         paired_gain(p.estimates[method], ev.behavior, DEFAULT_CONFIDENCE)[1])
+            else:
+                row["gain_bound"] = one_sided(p.estimates[method], ev.behavior, level)
     return ev, rows
 
 
+def one_sided(est, base, confidence: float) -> float | None:
+    """The one-sided lower bound at `confidence` of est − base over the resamples both share:
+    their difference's (1 − confidence) quantile, the lower end of the two-sided interval at
+    2·confidence − 1. "Beats it with 95 % confidence" is this bound above 0; the two-sided 95 %
+    interval's lower end (the 2.5 % quantile) asks for 97.5 %."""
+    from tether.ope.core import paired_gain
+
+    found = paired_gain(est, base, 2 * confidence - 1)
+    return None if found is None else found[1]
+
+
+def _bound(row: dict, key: str) -> float | None:
+    """A test row's one-sided bound of the gain `key` (gain, over_bc), else its two-sided lower end."""
+    found = row.get(f"{key}_bound")
+    return row.get(f"{key}_lower") if found is None else found
+
+
 def _clears(row: dict, base: float) -> bool:
-    """Whether a test row beats the behaviour: its paired gain's lower bound above 0, or (no paired
-    resamples) its own lower bound above the behaviour's observed value."""
-    if row.get("gain_lower") is not None:
-        return row["gain_lower"] > 0
+    """Whether a test row beats the behaviour: its paired gain's one-sided lower bound above 0, or
+    (no paired resamples) its own two-sided lower bound above the behaviour's observed value."""
+    if _bound(row, "gain") is not None:
+        return _bound(row, "gain") > 0
     return row["lower"] > base
 
 
 def _beats_bc(rl: dict, bc: dict | None) -> bool:
     if bc is None or not bc.get("usable"):
         return True
-    if rl.get("over_bc_lower") is not None:
-        return rl["over_bc_lower"] > 0
+    if _bound(rl, "over_bc") is not None:
+        return _bound(rl, "over_bc") > 0
     return rl["lower"] > bc["value"]
 
 
 def _evidence(row: dict, base: float, pct: str) -> str:
     if row.get("gain_lower") is not None:
+        bound = ("" if row.get("gain_bound") is None else
+                 f", one-sided {pct} lower bound {row['gain_bound']:+.4g}")
         return (f"its estimated gain over the behaviour's observed {base:.4g} is {row['gain']:+.4g}, "
-                f"{pct} interval [{row['gain_lower']:+.4g}, {row['gain_upper']:+.4g}] over the same "
+                f"{pct} interval [{row['gain_lower']:+.4g}, {row['gain_upper']:+.4g}]{bound} over the same "
                 "resampled episodes")
     return f"the {pct} lower bound of its estimate is {row['lower']:.4g}, against the behaviour's observed {base:.4g}"
 
 
 def decision_of(rl: dict | None, bc: dict | None, behavior: dict, confidence: float) -> tuple[str, str]:
     """The decision and its one-sentence reason, from the finalists' test-part rows: a candidate
-    beats the behaviour when its paired gain's interval lies above 0 (_clears), and the offline-RL
-    finalist beats BC when its paired gain over BC's estimate does (over_bc_lower)."""
+    beats the behaviour when its paired gain's one-sided lower bound at `confidence` is above 0
+    (_clears), and the offline-RL finalist beats BC when its paired gain over BC's estimate's is
+    (_beats_bc)."""
     pct = f"{100 * confidence:g}%"
     base = behavior["value"]
     bc_value = None if bc is None else bc["value"]
     if rl is not None and rl.get("usable") and _clears(rl, base) and _beats_bc(rl, bc):
         if bc is None or not bc.get("usable"):
             versus_bc = "no BC estimate was usable"
-        elif rl.get("over_bc_lower") is not None:
-            versus_bc = f"its gain over BC's estimate {bc_value:.4g} has lower bound {rl['over_bc_lower']:+.4g}"
+        elif _bound(rl, "over_bc") is not None:
+            versus_bc = f"its gain over BC's estimate {bc_value:.4g} has lower bound {_bound(rl, 'over_bc'):+.4g}"
         else:
             versus_bc = f"its lower bound is above BC's estimate {bc_value:.4g}"
         return "deploy", (f"Deploy {rl['policy']}: on the held-out test episodes {_evidence(rl, base, pct)}, "
@@ -458,7 +482,7 @@ def decision_of(rl: dict | None, bc: dict | None, behavior: dict, confidence: fl
                f"with {pct} confidence")
         return "bc", f"Use BC ({bc['policy']}): on the held-out test episodes {_evidence(bc, base, pct)}, and {why}."
     best = max((r for r in (rl, bc) if r is not None and r.get("usable")),
-               key=lambda r: r["gain_lower"] if r.get("gain_lower") is not None else r["lower"] - base, default=None)
+               key=lambda r: _bound(r, "gain") if _bound(r, "gain") is not None else r["lower"] - base, default=None)
     detail = ("no candidate's estimate was usable" if best is None else
               f"the best, {best['policy']}: {_evidence(best, base, pct)}")
     return "behavior", (f"Keep the behaviour policy: nothing beats its observed {base:.4g} on the held-out "
@@ -613,7 +637,8 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
             rl_e, bc_e = (p.estimates[method] for p in ev.policies)
             over = paired_gain(rl_e, bc_e, DEFAULT_CONFIDENCE)
             if over is not None:
-                test_rows["rl"].update(over_bc=over[0], over_bc_lower=over[1], over_bc_upper=over[2])
+                test_rows["rl"].update(over_bc=over[0], over_bc_lower=over[1], over_bc_upper=over[2],
+                                       over_bc_bound=one_sided(rl_e, bc_e, DEFAULT_CONFIDENCE))
     else:
         from tether.ope.core import behavior_value, dataset_gamma
 
