@@ -120,12 +120,6 @@ def test_a_stage_deploys_a_replanned_policy_only_on_evidence(fits, tmp_path):
 
 
 def test_a_new_policy_that_fails_online_is_rolled_back(fits, tmp_path):
-    from tether.finetune import start_policy
-
-    # the fit deployed its cross-fitted SPIBB: two tables, one per episode, each taking action 1
-    start, said = start_policy(fits[300][0].out, fits[300][1])
-    assert isinstance(start, fitting.Mixture) and len(start.members) == 2 and said["n_wedge"] == 10
-    assert all(m.probs[0, 1] == pytest.approx(1.0) for m in start.members)
     # the log says action 1 pays; in this environment it no longer does
     result = run(fits, 300, tmp_path / "ft", env="tether-test/ChangedBandit-v0")
     first = result.stages[0]
@@ -137,11 +131,6 @@ def test_a_new_policy_that_fails_online_is_rolled_back(fits, tmp_path):
     assert first["realised"] < behaviour_lower
     assert result.summary["rollbacks"] >= 1 and result.summary["dip"] > 0.1
     assert "rolled back" in (tmp_path / "ft" / "report.html").read_text()
-    # every table of the mixture was planned on all but one fold of the fit's test part, so no log
-    # episode is held out from it: the whole log plans, and stage 2's gate decides on stage 1's
-    # held-out share alone (40 % of its 40 episodes)
-    gate = result.stages[1]["gate"]
-    assert gate["planned_on"] == 300 + 24 and gate["decided_on"] == 16, gate
 
 
 def test_an_interrupted_finetune_resumes_with_every_episode_it_collected(fits, tmp_path):

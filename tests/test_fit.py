@@ -2,7 +2,6 @@
 one line, the three decisions follow their rule, a fit writes its decision, report and policy,
 and a resumed fit reuses what finished."""
 
-import dataclasses
 import json
 
 import numpy as np
@@ -213,13 +212,10 @@ def test_selection_intervals_are_wider_for_more_candidates():
     assert fitting.selection_confidence(500, 0.95) == 0.999  # the domain's most
 
 
-SPIBB_AND_BC = fitting.Budget(steps=200, seeds=1, grid={"discrete": [("bc", {})], "tabular": [("spibb", {"n_wedge": 5})]},
-                              fqe_steps=100, bootstrap=100, batch_size=32, hidden=(16, 16))
-
-
 def test_a_spibb_finalist_is_planned_again_on_the_training_and_selection_parts(tmp_path, known_coverage):
     ds = bandit(150)
-    budget = dataclasses.replace(SPIBB_AND_BC, folds=1)
+    budget = fitting.Budget(steps=200, seeds=1, grid={"discrete": [("bc", {})], "tabular": [("spibb", {"n_wedge": 5})]},
+                            fqe_steps=100, bootstrap=100, batch_size=32, hidden=(16, 16))
     result = fitting.fit(ds, budget=budget, out=tmp_path / "fit", progress=False, quiet=True)
     assert result.decision == "deploy" and result.chosen["candidate"] == "spibb-n_wedge5"
     assert result.chosen["planned_on"] == "train and select parts"
@@ -228,43 +224,3 @@ def test_a_spibb_finalist_is_planned_again_on_the_training_and_selection_parts(t
     assert len(result.policy.states.states) == result.split["train"] + result.split["select"]
     (selected,) = [r for r in result.candidates if r.get("candidate") == "spibb-n_wedge5"]
     assert selected["gain_lower_95"] >= selected["gain_lower"]  # the chooser's level is the wider
-
-
-def test_a_cross_fitted_spibb_finalist_is_a_mixture_each_member_decided_on_the_fold_it_never_saw(tmp_path,
-                                                                                               known_coverage):
-    from tether.export_loader import Policy
-
-    ds = bandit(150)
-    result = fitting.fit(ds, budget=SPIBB_AND_BC, out=tmp_path / "fit", progress=False, quiet=True)
-    assert SPIBB_AND_BC.folds == 2 and result.decision == "deploy", result.reason
-    mixture = result.policy
-    assert isinstance(mixture, fitting.Mixture) and len(mixture.members) == 2
-    split = json.loads((tmp_path / "fit" / fitting.SPLIT_FILE).read_text())
-    test = np.asarray(split["test"])
-    fold = fitting.fold_of(len(test), 2, split["seed"])
-    assert sorted(np.bincount(fold)) == [30, 30]  # 60 test episodes, two folds within 1 of each other
-    for k, member in enumerate(mixture.members):
-        # one step per episode: member k counted every episode but those of fold k
-        assert len(member.states.states) == len(split["train"]) + len(split["select"]) + int(np.sum(fold != k))
-    chosen = result.chosen
-    assert chosen["folds"] == 2 and len(chosen["fold_values"]) == 2 and chosen["members"] == 2
-    assert chosen["value"] == pytest.approx(np.mean(chosen["fold_values"]))
-    assert chosen["lower"] <= chosen["value"] <= chosen["upper"] and chosen["gain_bound"] >= chosen["gain_lower"]
-    assert "one is drawn per episode" in chosen["planned"]
-    # exported as the two tables: an episode follows the one it draws at its start
-    exported = Policy(tmp_path / "fit" / "policy.npz")
-    assert exported.meta["rule"] == "mixture" and exported.meta["members"] == 2
-    with pytest.raises(ValueError, match="start_episode"):
-        exported(np.asarray([1.0, 0.0], np.float32))
-    drawn = {exported.start_episode(np.random.default_rng(s)).member for s in range(20)}
-    assert drawn == {0, 1}
-    p = exported(np.asarray([[1.0, 0.0]], np.float32))["probabilities"]
-    assert p == pytest.approx(mixture.members[exported.member].probs[:1].astype(np.float32))
-    assert mixture.action_probs(np.asarray([[1.0, 0.0]], np.float32)) == pytest.approx(
-        np.mean([m.probs[:1] for m in mixture.members], axis=0))
-
-
-def test_a_budget_needs_at_least_one_fold(tmp_path):
-    with pytest.raises(ConfigError, match="folds must be an integer of at least 1, got 0"):
-        fitting.fit(bandit(60), budget=dataclasses.replace(SPIBB_AND_BC, folds=0), out=tmp_path / "f", quiet=True)
-    assert not (tmp_path / "f").exists()

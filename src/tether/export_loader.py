@@ -10,10 +10,6 @@ This file imports nothing but NumPy and the standard library: copy it next to yo
     out["logits"]            # float32 [batch, n] where it is a categorical policy (bc, iql)
     out["probabilities"]     # float32 [batch, n] for a tabular policy (tether fit's spibb): act samples it
     policy.meta              # algorithm, seed, training step, rule, ...
-
-A policy whose meta["rule"] is "mixture" (tether fit's cross-fitted SPIBB) is K tables, of which
-each episode follows one: call policy.start_episode(rng) at the start of every episode (for any
-other policy it does nothing), then policy(obs) and policy.act(obs, rng) as above.
 """
 
 import json
@@ -33,13 +29,6 @@ class Policy:
             self.arrays = {k: f[k] for k in f.files if k != "meta"}
         if self.meta.get("format") != "tether-policy" or self.meta.get("version") != 1:
             raise ValueError(f"{path} is not a tether policy export of version 1")
-        self.member = None  # a mixture's table for the current episode (start_episode)
-
-    def start_episode(self, rng=None):
-        """At the start of each episode: a mixture draws the table the episode follows, uniformly."""
-        if self.meta["rule"] == "mixture":
-            self.member = int((rng or np.random.default_rng()).integers(self.meta["members"]))
-        return self
 
     def _net(self, name, x):
         layers = self.meta["nets"][name]
@@ -55,16 +44,10 @@ class Policy:
         x = np.atleast_2d(x)
         if x.ndim != 2 or x.shape[1] != self.meta["obs_dim"]:
             raise ValueError(f"observations must be [batch, {self.meta['obs_dim']}], got {x.shape}")
-        if self.meta["rule"] in ("table", "mixture"):
+        if self.meta["rule"] == "table":
             # a tabular policy (tether fit's SPIBB): the probabilities of the nearest listed
             # observation; it acts by sampling them, so there is no single greedy action
-            table = "table"
-            if self.meta["rule"] == "mixture":
-                if self.member is None:
-                    raise ValueError(f"this policy is a mixture of {self.meta['members']} tables, one per "
-                                     "episode: call start_episode() at the start of each episode")
-                table = f"member{self.member}"
-            out = {"probabilities": self.arrays[f"{table}.probabilities"][nearest(x, self.arrays[f"{table}.observations"])]}
+            out = {"probabilities": self.arrays["table.probabilities"][nearest(x, self.arrays["table.observations"])]}
             return {k: v[0] for k, v in out.items()} if single else out
         if "obs_mean" in self.arrays:  # the normalisation the policy was trained with
             x = (x - self.arrays["obs_mean"]) / self.arrays["obs_std"]

@@ -81,22 +81,8 @@ def _load_table(path: Path, name: str):
     return _table(name, p.arrays["table.observations"], p.arrays["table.probabilities"], p.meta.get("options"))
 
 
-def _load_policy(path: Path, name: str):
-    """policy.npz of a table, or of a mixture of tables (tether fit's cross-fitted SPIBB)."""
-    from tether.export_loader import Policy
-    from tether.pipeline import Mixture
-
-    p = Policy(path)
-    if p.meta["rule"] != "mixture":
-        return _load_table(path, name)
-    members = [_table(f"{name} [{k + 1}/{p.meta['members']}]", p.arrays[f"member{k}.observations"],
-                      p.arrays[f"member{k}.probabilities"], p.meta.get("options")) for k in range(p.meta["members"])]
-    return Mixture(name, "spibb", dict(p.meta.get("options") or {}), members)
-
-
-def _members(policy) -> list:
-    """The tables a policy acts as: a mixture's members, else itself."""
-    return list(getattr(policy, "members", None) or [policy])
+def _probs_at(policy, observations: np.ndarray) -> np.ndarray:
+    return policy.probs[policy.state_of(np.asarray(observations, np.float32))]
 
 
 def start_policy(fit_dir: Path, log: Dataset) -> tuple[object, dict]:
@@ -123,8 +109,8 @@ def start_policy(fit_dir: Path, log: Dataset) -> tuple[object, dict]:
     if not exported.is_file():
         raise ConfigError(f"{fit_dir} decided {decision['decision']} but holds no policy.npz")
     loaded = Policy(exported)
-    if loaded.meta["rule"] in ("table", "mixture"):
-        policy = _load_policy(exported, chosen.get("policy", "fit"))
+    if loaded.meta["rule"] == "table":
+        policy = _load_table(exported, chosen.get("policy", "fit"))
         info["n_wedge"] = float((chosen.get("options") or {}).get("n_wedge", DEFAULT_N_WEDGE))
     else:  # BC or an engine policy: its actions at the log's states, as a table
         out = loaded(tab.observations)
@@ -156,7 +142,7 @@ def plan(data: Dataset, baseline, n_wedge: float, name: str):
     tab, mdp, n_sa, _ = found
 
     try:
-        solved = spibb.spibb(mdp, baseline.action_probs(tab.observations), n_sa, spibb.SPIBBConfig(n_wedge=n_wedge))
+        solved = spibb.spibb(mdp, _probs_at(baseline, tab.observations), n_sa, spibb.SPIBBConfig(n_wedge=n_wedge))
     except (np.linalg.LinAlgError, RuntimeError):
         return None
     return TableCandidate(name, "spibb", {"n_wedge": n_wedge}, tab, solved.pi)
@@ -166,24 +152,19 @@ def gate(part: Dataset, held: Dataset, deployed, n_wedge: float, name: str, *, b
          confidence: float, seed: int) -> tuple[object | None, dict]:
     """Plan a candidate on `part` and weigh it against the deployed policy on `held`, which
     neither was planned on: (the candidate where its paired gain's interval lies above 0, else
-    None; the record of the gate). A deployed mixture's estimate is the mean of its members'."""
+    None; the record of the gate)."""
     from tether.ope.core import OPEError, paired_gain
     from tether.ope.model import estimate_many
-    from tether.pipeline import mean_estimate
 
     record = {"planned_on": part.num_episodes, "decided_on": held.num_episodes, "candidate": name}
     candidate = plan(part, deployed, n_wedge, name)
     if candidate is None:
         return None, {**record, "decision": "keep", "why": "planning in the count model failed"}
     try:
-        cand_e, *dep = estimate_many([candidate.ope_policy()] + [m.ope_policy() for m in _members(deployed)], held,
-                                     bootstrap=bootstrap, confidence=confidence, seed=seed, fallback=part,
-                                     unseen="worst")
+        cand_e, dep_e = estimate_many([candidate.ope_policy(), deployed.ope_policy()], held, bootstrap=bootstrap,
+                                      confidence=confidence, seed=seed, fallback=part, unseen="worst")
     except OPEError as e:
         return None, {**record, "decision": "keep", "why": f"no estimate: {e}"}
-    dep_e = dep[0] if len(dep) == 1 else mean_estimate(dep, confidence, "model")
-    if dep_e.value is None:
-        return None, {**record, "decision": "keep", "why": f"no estimate of the deployed policy: {dep_e.unsupported}"}
     record.update(value=cand_e.value, lower=cand_e.lower, upper=cand_e.upper, deployed_value=dep_e.value,
                   deployed_lower=dep_e.lower, deployed_upper=dep_e.upper)
     gain = paired_gain(cand_e, dep_e, confidence)
@@ -199,27 +180,17 @@ def gate(part: Dataset, held: Dataset, deployed, n_wedge: float, name: str, *, b
 
 def collect(env_id: str, policy, episodes: int, seed: int) -> Dataset:
     """`episodes` whole episodes of the table `policy` in env_id (env seeds seed, seed + 1, ...),
-    with the probability of each action taken as behavior_probs; a mixture follows one of its
-    tables per episode, drawn at the start (the probability logged is that table's)."""
+    with the probability of each action taken as behavior_probs."""
     from tether.envs.collect import rollouts
 
-    class Act:
-        def __init__(self):
-            self.tables = _members(policy)
-            self.cums = [np.cumsum(t.probs, axis=1) for t in self.tables]
-            self.k = 0
+    cum = np.cumsum(policy.probs, axis=1)
 
-        def start_episode(self, rng):
-            if len(self.tables) > 1:
-                self.k = int(rng.integers(len(self.tables)))
+    def act(obs, rng):
+        s = policy.state_of(obs[None])[0]
+        a = int(min(np.searchsorted(cum[s], rng.random() * cum[s, -1], side="right"), len(cum[s]) - 1))
+        return a, float(policy.probs[s, a])
 
-        def __call__(self, obs, rng):
-            table, cum = self.tables[self.k], self.cums[self.k]
-            s = table.state_of(obs[None])[0]
-            a = int(min(np.searchsorted(cum[s], rng.random() * cum[s, -1], side="right"), len(cum[s]) - 1))
-            return a, float(table.probs[s, a])
-
-    return rollouts(env_id, Act(), episodes=episodes, seed=seed, progress=False)
+    return rollouts(env_id, act, episodes=episodes, seed=seed, progress=False)
 
 
 def act_stage(files: list[Path], sizes: list[int], env_id: str, policy, seed: int, gamma: float,
@@ -314,7 +285,7 @@ def finetune(fit_dir, env: str, budget: int, *, stages: int = 4, blocks: int = 5
                               "mapped table): pass --data")
     log = data if isinstance(data, Dataset) else load_any(data)
     start, said = start_policy(fit_dir, log)
-    held_out = fit_pools(fit_dir, log, whole=len(_members(start)) > 1)
+    held_out = fit_pools(fit_dir, log)
     check_env(env, log)
     gamma = dataset_gamma(log, None)
     returns = log.discounted_returns(gamma)
@@ -426,12 +397,9 @@ def finetune(fit_dir, env: str, budget: int, *, stages: int = 4, blocks: int = 5
     return result
 
 
-def fit_pools(fit_dir: Path, log: Dataset, whole: bool = False) -> tuple[Dataset, Dataset | None]:
+def fit_pools(fit_dir: Path, log: Dataset) -> tuple[Dataset, Dataset]:
     """The log's episodes the fit planned on (its training and selection parts) and those it held
-    out (its test part), from its split.json; the log must be the data that fit was given.
-    `whole` (the fit deployed a cross-fitted mixture, whose tables were each planned on all but
-    one fold of the test part): every episode plans, and none is held out (the online episodes
-    will be), since no part of the log is one that no table of the deployed policy saw."""
+    out (its test part), from its split.json; the log must be the data that fit was given."""
     from tether.pipeline import SPLIT_FILE
 
     path = fit_dir / SPLIT_FILE
@@ -442,8 +410,6 @@ def fit_pools(fit_dir: Path, log: Dataset, whole: bool = False) -> tuple[Dataset
         raise ConfigError(f"{log.origin} is not the data the fit in {fit_dir} was given (its {SPLIT_FILE} "
                           "names another dataset's digest)")
     planned = np.sort(np.concatenate([split["train"], split["select"]])).astype(np.int64)
-    if whole:
-        return log.select_episodes(np.arange(log.num_episodes), origin=f"{log.origin} (every episode)"), None
     return (log.select_episodes(planned, origin=f"{log.origin} (the fit's training and selection parts)"),
             log.select_episodes(np.asarray(split["test"], np.int64), origin=f"{log.origin} (the fit's test part)"))
 

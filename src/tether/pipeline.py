@@ -35,8 +35,6 @@ SPLIT = (0.5, 0.1, 0.4)  # train, select, test: shares of the episodes (the deci
 MIN_EPISODES = 30  # below this the evaluation parts are too small to decide anything
 DECISION_FILE, SPLIT_FILE, REPORT_FILE = "decision.json", "split.json", "report.html"
 TRAIN_FILE = "train-part.parquet"  # the training part as a file, for candidates trained on Ray
-FOLD_SEED = 0xF01D  # with the fit's seed, the shuffle of the test part into folds
-FOLD_BOOTSTRAP_SEED = 7_919  # fold k's resamples are seeded seed + k · this
 # On tabular data fit decides with the count model, its training part's counts standing in for the
 # pairs a held-out part never shows (tether.ope.model): importance weights of policies that act
 # greedily over many steps are too thin there (on ICU-Sepsis's 4,000 test episodes of log seed 0,
@@ -56,7 +54,6 @@ class Budget:
     bootstrap: int
     batch_size: int = 256
     hidden: tuple[int, ...] = (128, 128)
-    folds: int = 2  # a table finalist's decision is cross-fitted over this many folds of the test part (1: not)
 
 
 def _grid(cql_alpha, iql_expectile, td3bc_alpha, n_wedge, min_prob) -> dict:
@@ -260,72 +257,6 @@ class TableCandidate:
         atomic_write(path, buf.getvalue())
 
 
-@dataclass
-class Mixture:
-    """A table finalist cross-fitted over K folds of the test part: member k is planned on every
-    episode but those of fold k and is estimated on fold k alone. The mixture acts as one member,
-    drawn uniformly at the start of each episode (draw), so its value is the mean of the members'
-    values, and the mean of their estimates estimates it from data none of them was planned on."""
-
-    name: str
-    algo: str
-    options: dict
-    members: list  # [K] TableCandidate
-    seeds: tuple = (0,)
-
-    def seed_index(self, seed: int) -> int:
-        return 0
-
-    def draw(self, rng: np.random.Generator) -> TableCandidate:
-        """The member an episode acts with: call once at the start of each episode."""
-        return self.members[int(rng.integers(len(self.members)))]
-
-    def action_probs(self, observations: np.ndarray) -> np.ndarray:
-        """[B, n] the members' mean probabilities: the chance of each action at an observation
-        before the episode's member is known. This is not a policy the mixture's value is the
-        value of (that is the mean of the members'); it serves as a baseline to plan against."""
-        return np.mean([m.action_probs(observations) for m in self.members], axis=0)
-
-    def export(self, path: Path) -> None:
-        """policy.npz with rule "mixture": each member's table (export_loader draws one per episode)."""
-        import io
-
-        first = self.members[0]
-        meta = {"format": "tether-policy", "version": 1, "rule": "mixture", "algorithm": self.algo,
-                "options": self.options, "obs_dim": int(first.observations.shape[1]),
-                "num_actions": int(first.probs.shape[1]), "members": len(self.members), "nets": {},
-                "stochastic": True}
-        arrays = {}
-        for k, m in enumerate(self.members):
-            arrays[f"member{k}.observations"] = m.observations
-            arrays[f"member{k}.probabilities"] = m.probs.astype(np.float32)
-        buf = io.BytesIO()
-        np.savez(buf, meta=np.array(json.dumps(meta)), **arrays)
-        atomic_write(path, buf.getvalue())
-
-
-def fold_of(episodes: int, folds: int, seed: int) -> np.ndarray:
-    """[episodes] the fold (0 … folds − 1) of each test episode, shuffled by seed, sizes within 1."""
-    return np.random.default_rng([seed, FOLD_SEED]).permutation(episodes) % folds
-
-
-def mean_estimate(estimates: list, confidence: float, method: str):
-    """The mean of several Estimates, resample by resample: of one policy on disjoint folds
-    (independent resamples, so the b-th of each combine into one resample of the whole), or of
-    the members of a Mixture on one part (shared resamples). Its interval is the percentile one of
-    the combined resamples; None where one has no value or no resamples."""
-    from tether.ope.core import Estimate, percentile_interval
-
-    if any(e.value is None or e.samples is None for e in estimates):
-        why = next((e.unsupported for e in estimates if e.unsupported), "an estimate has no resamples to combine")
-        return Estimate.refused(method, why)
-    samples = np.mean([np.asarray(e.samples, np.float64) for e in estimates], axis=0)
-    lo, hi = percentile_interval(samples, confidence)
-    details = {"combined": len(estimates), "values": [e.value for e in estimates],
-               "interval": "percentile over the combined resamples"}
-    return Estimate(method, float(np.mean([e.value for e in estimates])), lo, hi, details, samples=samples)
-
-
 def count_plan(train: Dataset):
     """The count MDP of a tabular dataset for planning: (its TabularStates, the TabularMDP of its
     counts, n(s, a), and π_b with mass only on the actions logged in each state), or None where
@@ -451,8 +382,7 @@ def selection_confidence(candidates: int, confidence: float) -> float:
 
 
 def estimate(policies, names, kinds, part: Dataset, method: str, budget: Budget, seed: int, support=None,
-             confidence: float | None = None, fallback: Dataset | None = None, choosing: bool = False,
-             beside: bool = True):
+             confidence: float | None = None, fallback: Dataset | None = None, choosing: bool = False):
     """Every policy's estimate on one part of the data, with the gate's checks per candidate and
     its paired gain over the behaviour (gain, gain_lower, gain_upper: the estimate minus the
     observed mean, over the same resampled episodes); `support` a whole_log_support function
@@ -461,14 +391,13 @@ def estimate(policies, names, kinds, part: Dataset, method: str, budget: Budget,
     shows counts as the worst value the rewards allow, within model.MAX_UNSEEN_VISITS);
     `choosing`: each row also gets gain_lower_95, its gain's lower end at 95 %, which the
     finalists are chosen by; otherwise (the test part) gain_bound, the gain's one-sided lower
-    bound at the level (one_sided), which the decision tests; `beside` False: no FQE value beside
-    the method's."""
+    bound at the level (one_sided), which the decision tests."""
     from tether.ope.core import DEFAULT_CONFIDENCE, paired_gain
     from tether.ope.evaluate import evaluate
     from tether.ope.gate import decide
 
     level = DEFAULT_CONFIDENCE if confidence is None else confidence
-    methods = [method] if method == "fqe" or not beside else [method, "fqe"]  # FQE's value beside the method's
+    methods = [method] if method == "fqe" else [method, "fqe"]  # FQE's value is shown beside the method's
     ev = evaluate(policies, part, methods, names=names, bootstrap=budget.bootstrap, seed=seed,
                   fqe_steps=budget.fqe_steps, fqe_bootstrap=None if method == "fqe" else 0,
                   behavior="auto" if support is None else support(part), confidence=level,
@@ -485,47 +414,6 @@ def estimate(policies, names, kinds, part: Dataset, method: str, budget: Budget,
             else:
                 row["gain_bound"] = one_sided(p.estimates[method], ev.behavior, level)
     return ev, rows
-
-
-def estimate_folds(policies, names, kinds, parts: list, fallbacks: list, method: str, budget: Budget, seed: int,
-                   support=None):
-    """The finalists' rows on the test part cut into folds: policies[j][k] is finalist j's policy
-    on fold k (a Mixture's member k, else the same policy on every fold), fallbacks[k] the counts
-    for the pairs fold k never shows. Each estimate is the mean of the folds' (mean_estimate; fold
-    k resampled with seed + k·FOLD_BOOTSTRAP_SEED), the behaviour's too, and the gains pair on the
-    combined resamples. One fold: estimate's own rows. (the behaviour's Estimate, the rows, each
-    finalist's Estimate)."""
-    from tether.ope.core import DEFAULT_CONFIDENCE, paired_gain
-
-    if len(parts) == 1:
-        ev, rows = estimate([p[0] for p in policies], names, kinds, parts[0], method, budget, seed, support,
-                            fallback=fallbacks[0])
-        return ev.behavior, rows, [p.estimates[method] for p in ev.policies]
-    evs, fold_rows = [], []
-    for k, (part, fallback) in enumerate(zip(parts, fallbacks, strict=True)):
-        ev, rows = estimate([p[k] for p in policies], names, kinds, part, method, budget,
-                            seed + FOLD_BOOTSTRAP_SEED * k, support, fallback=fallback, beside=False)
-        evs.append(ev)
-        fold_rows.append(rows)
-    level = DEFAULT_CONFIDENCE
-    behavior = mean_estimate([ev.behavior for ev in evs], level, evs[0].behavior.method)
-    rows, found = [], []
-    for j, name in enumerate(names):
-        e = mean_estimate([ev.policies[j].estimates[method] for ev in evs], level, method)
-        why = [r[j]["why"] for r in fold_rows if not r[j].get("usable") and r[j].get("why")]
-        row = {"policy": name, "method": method, "value": e.value, "lower": e.lower, "upper": e.upper,
-               "folds": len(parts), "fold_values": [ev.policies[j].estimates[method].value for ev in evs],
-               "usable": not why and all(r[j].get("usable") for r in fold_rows) and e.lower is not None}
-        if not row["usable"]:
-            row["why"] = why[0] if why else (e.unsupported or "no interval over the folds")
-        else:
-            gain = paired_gain(e, behavior, level)
-            if gain is not None:
-                row.update(gain=gain[0], gain_lower=gain[1], gain_upper=gain[2],
-                           gain_bound=one_sided(e, behavior, level))
-        rows.append(row)
-        found.append(e)
-    return behavior, rows, found
 
 
 def one_sided(est, base, confidence: float) -> float | None:
@@ -627,8 +515,6 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
 
     ray = argument("ray", ray)  # before any work
     spend = budget if isinstance(budget, Budget) else BUDGETS[budget]
-    if isinstance(spend.folds, bool) or not isinstance(spend.folds, int) or spend.folds < 1:
-        raise ConfigError(f"a budget's folds must be an integer of at least 1, got {spend.folds!r}")
     budget = budget if isinstance(budget, str) else "custom"
     ds = data if isinstance(data, Dataset) else load_any(data)
     given = None if isinstance(data, Dataset) else str(Path(data).resolve() if Path(data).is_file() else data)
@@ -723,52 +609,32 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
     test_rows = {}
     behavior_ev = None
     replanned = {}
-    if finalists:
-        # a SPIBB finalist is planned again without the training part's limit: on one fold the
-        # training and selection parts together; on K folds of the test part, K times, each on
-        # every episode but those of one fold, which alone decides on it (a Mixture)
-        tables = [i for i in finalists if isinstance(sources[i][3], TableCandidate)]
-        folds = min(spend.folds, len(parts["test"])) if tables else 1
-        fold = fold_of(len(parts["test"]), folds, seed)
-        fold_parts = [test if folds == 1 else
-                      ds.select_episodes(parts["test"][fold == k], origin=f"{ds.origin} (test fold {k + 1}/{folds})")
-                      for k in range(folds)]
-        planned_on = [ds.select_episodes(np.sort(np.concatenate([parts["train"], parts["select"],
-                                                                 parts["test"][fold != k]])),
-                                         origin=f"{ds.origin} (all but test fold {k + 1}/{folds})"
-                                         if folds > 1 else f"{ds.origin} (train and select parts)")
-                      for k in range(folds)] if tables else [train]
-        for i in tables:
-            grid = dataclasses.replace(spend, grid={"tabular": [(sources[i][1], sources[i][2])]})
-            members = [table_candidates(part, grid, say)[0] for part in planned_on]
-            if all(members):
-                members = [m[0] for m in members]
-                replanned[i] = members[0] if folds == 1 else Mixture(sources[i][0], sources[i][1], sources[i][2],
-                                                                     members)
+    if finalists:  # a SPIBB finalist is planned again on the training and selection parts together
+        if any(isinstance(sources[i][3], TableCandidate) for i in finalists):
+            both = ds.select_episodes(np.sort(np.concatenate([parts["train"], parts["select"]])),
+                                      origin=f"{ds.origin} (train and select parts)")
+            for i in finalists:
+                if isinstance(sources[i][3], TableCandidate):
+                    grid = [(sources[i][1], sources[i][2])]
+                    again, _ = table_candidates(both, dataclasses.replace(spend, grid={"tabular": grid}), say)
+                    if again:
+                        replanned[i] = again[0]
         for i, table in replanned.items():  # what is decided on, reported and exported from here on
             survivors = [(n, a, o, table if n == sources[i][0] else r, ss) for n, a, o, r, ss in survivors]
-
-        def on_folds(i):
-            got = replanned.get(i, sources[i][3])
-            if isinstance(got, Mixture):
-                return [m.ope_policy() for m in got.members]
-            return [policy_on(got, sources[i][4], part) for part in fold_parts]
-
-        split["folds"] = folds  # decision.json's split says how the test part decided (split.json is the parts)
-        behavior_ev, trows, ests = estimate_folds([on_folds(i) for i in finalists], [names[i] for i in finalists],
-                                                  [kinds[i] for i in finalists], fold_parts, planned_on, method,
-                                                  spend, seed, support)
+        final_policies = [policy_on(replanned.get(i, sources[i][3]), sources[i][4], test) for i in finalists]
+        ev, trows = estimate(final_policies, [names[i] for i in finalists], [kinds[i] for i in finalists],
+                             test, method, spend, seed, support,
+                             fallback=both if replanned else train)
+        behavior_ev = ev.behavior
         for i, tr in zip(finalists, trows, strict=True):
             test_rows[kinds[i]] = {**tr, "candidate": rows[i]["candidate"], "algo": rows[i]["algo"],
                                    "options": rows[i]["options"], "seed": rows[i]["seed"]}
             if i in replanned:
-                test_rows[kinds[i]]["planned_on"] = ("train and select parts" if folds == 1 else
-                                                     f"train and select parts and {folds - 1} of the test part's "
-                                                     f"{folds} folds, {folds} times")
+                test_rows[kinds[i]]["planned_on"] = "train and select parts"
         if len(finalists) == 2 and test_rows["rl"].get("usable") and test_rows["bc"].get("usable"):
             from tether.ope.core import paired_gain
 
-            rl_e, bc_e = ests
+            rl_e, bc_e = (p.estimates[method] for p in ev.policies)
             over = paired_gain(rl_e, bc_e, DEFAULT_CONFIDENCE)
             if over is not None:
                 test_rows["rl"].update(over_bc=over[0], over_bc_lower=over[1], over_bc_upper=over[2],
@@ -797,13 +663,7 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
     policy = None
     if chosen is not None:
         run = next(r for n, _, _, r, _ in survivors if n == chosen["candidate"])
-        if isinstance(run, Mixture):
-            policy = run
-            k = len(run.members)
-            chosen = {**chosen, "run": None, "members": k,
-                      "planned": f"{k} tables, each from the counts of every episode but one of the test part's "
-                                 f"{k} folds, on which alone it was estimated; one is drawn per episode (no run folder)"}
-        elif isinstance(run, TableCandidate):
+        if isinstance(run, TableCandidate):
             policy = run
             part = "training and selection parts'" if chosen.get("planned_on") else "training part's"
             chosen = {**chosen, "run": None, "planned": f"from the {part} counts (no run folder)"}
@@ -834,14 +694,9 @@ def simulator_truth(ds: Dataset):
         if run is None:  # the behaviour that logged the data: its exact value is in the metadata
             return float(ds.metadata["true_values"]["behavior"])
         key = id(run)
-        if key not in cache:  # the policy fit evaluates and deploys: a run's greedy act, a table's probs,
-            # a mixture's mean of its members' (it acts as one of them per episode)
-            if isinstance(run, Mixture):
-                cache[key] = [float(np.mean([value(m)[0] for m in run.members]))]
-            elif isinstance(run, TableCandidate):
-                cache[key] = [sepsis.true_value(run.action_probs(sepsis.observations()))]
-            else:
-                cache[key] = sepsis.true_value_of_run(run, greedy=True)
+        if key not in cache:  # the policy fit evaluates and deploys: a run's greedy act, a table's probs
+            cache[key] = ([sepsis.true_value(run.action_probs(sepsis.observations()))]
+                          if isinstance(run, TableCandidate) else sepsis.true_value_of_run(run, greedy=True))
         return cache[key]
 
     return value
@@ -850,7 +705,7 @@ def simulator_truth(ds: Dataset):
 def _export(policy, folder: Path, say) -> list[Path]:
     from tether.extras import installed
 
-    if isinstance(policy, (TableCandidate, Mixture)):
+    if isinstance(policy, TableCandidate):
         policy.export(folder / "policy.npz")
         say("a tabular policy exports as policy.npz only (a lookup table; tether's NumPy loader reads it)")
         return [folder / "policy.npz"]
@@ -905,16 +760,11 @@ def _write_report(result: Fit, ds: Dataset, budget: str, method: str, simulator:
                      f"model), shown so the estimates can be checked; the behaviour's is {_fmt(b.get('true_value'))}.")
     doc.bullets(lines)
     s = result.split
-    folds = s.get("folds", 1)
-    cross = (f" A SPIBB finalist was planned {folds} times, each time on every episode but one of {folds} folds "
-             "of the test part, and estimated on that fold alone; the policy deployed draws one of those tables "
-             "per episode, and its estimate is the mean of the folds'." if folds > 1 else "")
     doc.para(f"Episodes split by seed {s['seed']}: {s['train']} to train on, {s['select']} to choose the "
-             f"finalists on, {s['test']} to decide on (no candidate was trained or chosen on them).{cross} "
+             f"finalists on, {s['test']} to decide on (no candidate was trained or chosen on them). "
              f"Budget {budget}; estimator {method} with a bootstrap interval. A candidate's gain is its "
              "estimate minus the behaviour's observed value on the same resampled episodes, so the two "
-             "estimates' common noise cancels; the decision asks that gain's one-sided 95% lower bound "
-             "lie above 0.")
+             "estimates' common noise cancels; the decision asks that gain's interval to lie above 0.")
     if result.warnings:
         doc.heading("What weakens the evidence")
         doc.bullets(result.warnings)

@@ -12,8 +12,7 @@ from tether.data.spaces import Discrete, space_from_gymnasium
 from tether.extras import require_env
 from tether.progress import Progress
 
-# policy(observation, rng) -> (action, probability of that action, or None if unknown); a policy
-# with a start_episode(rng) method has it called after every reset (a mixture draws its table there)
+# policy(observation, rng) -> (action, probability of that action, or None if unknown)
 Policy = Callable[[np.ndarray, np.random.Generator], tuple[object, float | None]]
 
 
@@ -59,8 +58,6 @@ def rollouts(env_id: str, policy: Policy | None = None, *, episodes: int | None 
         with shown as advance:
             while (episodes is None or e < episodes) and (steps is None or len(obs_l) < steps):
                 obs, _ = env.reset(seed=seed + e)
-                if hasattr(policy, "start_episode"):  # a policy that keeps per-episode state (a mixture)
-                    policy.start_episode(rng)
                 e += 1
                 before = len(obs_l)
                 while True:
