@@ -15,6 +15,9 @@ That takes about 45 s a log. Then each rule is applied to the same numbers:
 
 - choosers: `surest`, fit's rule, picks the largest lower end of the gain's two-sided 95 % interval on the
   selection part; `bound` picks the largest one-sided 95 % bound; `largest` picks the largest gain;
+  `pessimistic` the largest count-model value on the selection part with no fallback, every pair
+  it never shows ending the episode at the lowest return (with no limit on how often: a ranking,
+  not an estimate);
 - deciding tests: `two-sided` needs the 2.5 % quantile of the test part's gain above 0 (fit's
   rule until c6171c1), `one-sided` its 5 % quantile (fit's rule since).
 
@@ -23,7 +26,8 @@ behaviour does; in fit-sepsis-paired, every deployed SPIBB's one-sided bound ove
 +0.008. And a log whose SPIBB fails the test keeps the behaviour here, where a fit could still
 choose BC.
 
-`--folds K` also replays a design fit does not have yet, for the N∧ fit's rule chooses: the test
+`--folds K` also replays a design fit does not have, for the N∧ the surest and the pessimistic
+choosers choose: the test
 part cut into K folds, the table planned K times, each on everything but one fold (the training,
 selection and other test folds), and estimated on that fold with its planning data as fallback.
 The policy it would deploy draws one of the K tables uniformly at the start of each episode; that
@@ -51,7 +55,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fit_sepsis import log, record  # noqa: E402
 
-CHOOSERS = {"surest": "lo95", "bound": "lo90", "largest": "gain"}
+CHOOSERS = {"surest": "lo95", "bound": "lo90", "largest": "gain", "pessimistic": "pessimistic"}
+CROSS_FITTED = ("surest", "pessimistic")  # the choosers whose choice --folds cross-fits
 TESTS = {"two-sided": "lo95", "one-sided": "lo90"}
 
 
@@ -87,15 +92,35 @@ def replay(seed: int, shares: tuple[float, float, float], folds: int = 0) -> dic
     planned, _ = pipeline.table_candidates(train, spend, lambda _: None)
     again, _ = pipeline.table_candidates(both, spend, lambda _: None)
     chosen_on = estimates(planned, select, train, support, seed)
+    for c, v in zip(chosen_on, pessimistic(planned, select, seed), strict=True):
+        c["pessimistic"] = v
     decided_on = estimates(again, test, both, support, seed)
     row = {"seed": seed, "shares": list(shares), "behaviour_true": float(ds.metadata["true_values"]["behavior"]),
            "candidates": [{"name": c.name, "true_train": truth(c)[0], "true": truth(a)[0], "select": s, "test": t}
                           for c, a, s, t in zip(planned, again, chosen_on, decided_on, strict=True)]}
     if folds:
-        chosen = max(range(len(planned)), key=lambda i: chosen_on[i][CHOOSERS["surest"]])
-        row["cross_fitted"] = {"candidate": planned[chosen].name, "folds": folds,
-                               **cross_fitted(ds, parts, planned[chosen].options, folds, support, truth, seed)}
+        row["cross_fitted"], done = {}, {}
+        for chooser in CROSS_FITTED:
+            i = max(range(len(planned)), key=lambda j: chosen_on[j][CHOOSERS[chooser]])
+            if i not in done:
+                done[i] = {"candidate": planned[i].name, "folds": folds,
+                           **cross_fitted(ds, parts, planned[i].options, folds, support, truth, seed)}
+            row["cross_fitted"][chooser] = done[i]
     return {**row, "seconds": time.perf_counter() - t0}
+
+
+def pessimistic(candidates, part, seed: int) -> list[float]:
+    """Each candidate's count-model value on `part` alone, a pair `part` never shows ending its
+    episode at the lowest return the rewards allow, however often the policy reaches one."""
+    from tether.ope import model
+
+    kept = model.MAX_UNSEEN_VISITS
+    model.MAX_UNSEEN_VISITS = float("inf")
+    try:
+        found = model.estimate_many([c.ope_policy() for c in candidates], part, bootstrap=2, seed=seed, unseen="worst")
+    finally:
+        model.MAX_UNSEEN_VISITS = kept
+    return [e.value if e.value is not None else e.details.get("unsupported_value", float("-inf")) for e in found]
 
 
 def cross_fitted(ds, parts: dict, options: dict, folds: int, support, truth, seed: int) -> dict:
@@ -152,16 +177,18 @@ def rules(rows: list[dict]) -> list[dict]:
                         "covers": sum(g["covers"] for g in got), "seeds": len(got),
                         "never_harm": bool(np.all(true >= np.array([r["behaviour_true"] for r in rows]) - 1e-12)),
                         "per_seed": [round(g["true"], 4) for g in got]})
-    if all("cross_fitted" in r for r in rows):
-        for test in TESTS:
-            got = [r["cross_fitted"] for r in rows]
-            deploy = [g[TESTS[test]] > 0 for g in got]
-            true = np.array([g["true"] if d else r["behaviour_true"] for g, d, r in zip(got, deploy, rows, strict=True)])
-            out.append({"chooser": f"surest, then {got[0]['folds']} folds cross-fitted", "test": test,
-                        "mean_true": float(true.mean()), "min_true": float(true.min()), "deploys": sum(deploy),
-                        "covers": sum((not d) or g["lower"] <= g["true"] <= g["upper"] for g, d in zip(got, deploy, strict=True)),
-                        "seeds": len(got), "never_harm": bool(np.all(true >= np.array([r["behaviour_true"] for r in rows]) - 1e-12)),
-                        "per_seed": [round(float(v), 4) for v in true]})
+    pairs = [(c, t) for c in CROSS_FITTED for t in TESTS] if all("cross_fitted" in r for r in rows) else []
+    for chooser, test in pairs:
+        got = [r["cross_fitted"][chooser] for r in rows]
+        deploy = [g[TESTS[test]] > 0 for g in got]
+        true = np.array([g["true"] if d else r["behaviour_true"] for g, d, r in zip(got, deploy, rows, strict=True)])
+        out.append({"chooser": f"{chooser}, then {got[0]['folds']} folds cross-fitted", "test": test,
+                    "mean_true": float(true.mean()), "min_true": float(true.min()), "deploys": sum(deploy),
+                    "covers": sum((not d) or g["lower"] <= g["true"] <= g["upper"]
+                                  for g, d in zip(got, deploy, strict=True)),
+                    "seeds": len(got),
+                    "never_harm": bool(np.all(true >= np.array([r["behaviour_true"] for r in rows]) - 1e-12)),
+                    "per_seed": [round(float(v), 4) for v in true]})
     return out
 
 
