@@ -233,6 +233,7 @@ def test_the_count_model_takes_the_pairs_a_part_lacks_from_its_fallback():
     r0, r1 = part.rewards.mean(), other.rewards[other.actions == 1].mean()
     assert e.value == pytest.approx(0.5 * r0 + 0.5 * r1, abs=1e-6)
     assert e.details["fallback"] == "other" and e.details["fallback_visits"] == pytest.approx(0.5)
+    assert e.details["visits"] == pytest.approx(1.0)  # one step per episode: half of it on the fallback's pair
     assert e.lower < e.value < e.upper and e.samples.shape == (200,)
     # a policy on the part's own pairs is the part's value whatever the fallback holds
     zero = TabularPolicy(np.array([[1.0, 0.0]]))

@@ -137,11 +137,11 @@ class _Model:
 def _value(f: _Fitted, pi: np.ndarray, gamma: float, worst: float | None = None, visits: bool = False):
     """(the policy's value in the model, the pairs it reaches that no count shows [S, A], and
     where `visits` its expected discounted visits per episode to pairs counted from the fallback
-    and to pairs no count shows, {"fallback": .., "unseen": ..}); value None where there is none.
-    `worst` (a value): a pair no count shows ends the episode with that return instead of making
-    the value undefined. With γ = 1, states from which the counted transitions never end hold
-    their mass forever: with no reward there it earns nothing (a pair whose few logged transitions
-    all return to its state); with one, the value is undefined."""
+    and to pairs no count shows, {"fallback": .., "unseen": .., "all": to any pair}); value None
+    where there is none. `worst` (a value): a pair no count shows ends the episode with that return
+    instead of making the value undefined. With γ = 1, states from which the counted transitions
+    never end hold their mass forever: with no reward there it earns nothing (a pair whose few
+    logged transitions all return to its state); with one, the value is undefined."""
     s_n = len(f.mu)
     P = sp.csr_matrix((pi.reshape(-1)[f.pair] * f.prob, (f.state, f.next)), shape=(s_n, s_n))
     reach = _reachable(P.T, f.mu > 0)
@@ -165,6 +165,7 @@ def _value(f: _Fitted, pi: np.ndarray, gamma: float, worst: float | None = None,
             d = np.linalg.solve(a.T, f.mu[idx])
             seen = {k: float(d @ np.sum(pi * which, axis=1)[idx])
                     for k, which in (("fallback", f.from_fallback), ("unseen", unseen))}
+            seen["all"] = float(d.sum())
     except np.linalg.LinAlgError:
         return None, unseen, {}
     return value, unseen, seen
@@ -245,7 +246,7 @@ def estimate_many(policies: list[Policy], dataset: Dataset, *, gamma: float | No
         value, missing, seen = _value(whole, pi, g, worst=worst, visits=True)
         mine = dict(details)
         if fb is not None and "fallback" in seen:
-            mine.update(fallback=fallback.origin, fallback_visits=seen["fallback"])
+            mine.update(fallback=fallback.origin, fallback_visits=seen["fallback"], visits=seen["all"])
         if missing.any() and worst is not None:
             mine.update(unseen_visits=seen["unseen"], unseen_value=lowest, unseen_pairs=int(missing.sum()))
             if seen["unseen"] <= MAX_UNSEEN_VISITS:  # priced at the worst: nothing left to refuse
