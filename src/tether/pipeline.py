@@ -462,8 +462,8 @@ def _evidence(row: dict, base: float, pct: str) -> str:
 def decision_of(rl: dict | None, bc: dict | None, behavior: dict, confidence: float) -> tuple[str, str]:
     """The decision and its one-sentence reason, from the finalists' test-part rows: a candidate
     beats the behaviour when its paired gain's one-sided lower bound at `confidence` is above 0
-    (_clears), and the offline-RL finalist beats BC when its paired gain over BC's estimate's is
-    (_beats_bc)."""
+    (_clears), and the offline-RL finalist beats BC when the same bound of its paired gain over
+    BC's estimate is (_beats_bc)."""
     pct = f"{100 * confidence:g}%"
     base = behavior["value"]
     bc_value = None if bc is None else bc["value"]
@@ -471,7 +471,8 @@ def decision_of(rl: dict | None, bc: dict | None, behavior: dict, confidence: fl
         if bc is None or not bc.get("usable"):
             versus_bc = "no BC estimate was usable"
         elif _bound(rl, "over_bc") is not None:
-            versus_bc = f"its gain over BC's estimate {bc_value:.4g} has lower bound {_bound(rl, 'over_bc'):+.4g}"
+            what = "one-sided lower bound" if rl.get("over_bc_bound") is not None else "lower bound"
+            versus_bc = f"its gain over BC's estimate {bc_value:.4g} has {what} {_bound(rl, 'over_bc'):+.4g}"
         else:
             versus_bc = f"its lower bound is above BC's estimate {bc_value:.4g}"
         return "deploy", (f"Deploy {rl['policy']}: on the held-out test episodes {_evidence(rl, base, pct)}, "
@@ -764,7 +765,8 @@ def _write_report(result: Fit, ds: Dataset, budget: str, method: str, simulator:
              f"finalists on, {s['test']} to decide on (no candidate was trained or chosen on them). "
              f"Budget {budget}; estimator {method} with a bootstrap interval. A candidate's gain is its "
              "estimate minus the behaviour's observed value on the same resampled episodes, so the two "
-             "estimates' common noise cancels; the decision asks that gain's interval to lie above 0.")
+             "estimates' common noise cancels; the decision asks that gain's one-sided 95% lower bound "
+             "to lie above 0.")
     if result.warnings:
         doc.heading("What weakens the evidence")
         doc.bullets(result.warnings)
