@@ -63,7 +63,7 @@ TESTS = {"two-sided": "lo95", "one-sided": "lo90"}
 def estimates(candidates, part, fallback, support, seed: int) -> list[dict]:
     """Each candidate's count-model estimate on `part` and its paired gain over the behaviour's
     observed mean: the value, its two-sided 95 % interval, the gain and its 2.5 % and 5 % quantiles."""
-    from tether.ope.core import paired_gain
+    from tether.ope.core import paired_bound, paired_gain
     from tether.ope.evaluate import evaluate
 
     ev = evaluate([c.ope_policy() for c in candidates], part, ["model"], names=[c.name for c in candidates],
@@ -73,7 +73,7 @@ def estimates(candidates, part, fallback, support, seed: int) -> list[dict]:
     for p in ev.policies:
         e = p.estimates["model"]
         out.append({"value": e.value, "lower": e.lower, "upper": e.upper, "gain": e.value - ev.behavior.value,
-                    "lo95": paired_gain(e, ev.behavior, 0.95)[1], "lo90": paired_gain(e, ev.behavior, 0.90)[1]})
+                    "lo95": paired_gain(e, ev.behavior, 0.95)[1], "lo90": paired_bound(e, ev.behavior, 0.95)})
     return out
 
 
@@ -114,12 +114,8 @@ def pessimistic(candidates, part, seed: int) -> list[float]:
     episode at the lowest return the rewards allow, however often the policy reaches one."""
     from tether.ope import model
 
-    kept = model.MAX_UNSEEN_VISITS
-    model.MAX_UNSEEN_VISITS = float("inf")
-    try:
-        found = model.estimate_many([c.ope_policy() for c in candidates], part, bootstrap=2, seed=seed, unseen="worst")
-    finally:
-        model.MAX_UNSEEN_VISITS = kept
+    found = model.estimate_many([c.ope_policy() for c in candidates], part, bootstrap=2, seed=seed, unseen="worst",
+                                max_unseen=float("inf"))
     return [e.value if e.value is not None else e.details.get("unsupported_value", float("-inf")) for e in found]
 
 

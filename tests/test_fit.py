@@ -128,7 +128,7 @@ def test_a_paired_gain_decides_where_the_candidates_have_one():
 
 
 def test_the_one_sided_bound_is_the_lower_quantile_of_the_paired_differences():
-    from tether.ope.core import Estimate
+    from tether.ope.core import Estimate, paired_bound
 
     rng = np.random.default_rng(0)
     base = rng.normal(0.78, 0.01, 2000)
@@ -136,9 +136,9 @@ def test_the_one_sided_bound_is_the_lower_quantile_of_the_paired_differences():
     e = Estimate("model", float(est.mean()), None, None, samples=est)
     b = Estimate("observed", float(base.mean()), None, None, samples=base)
     d = est - base
-    assert fitting.one_sided(e, b, 0.95) == pytest.approx(np.quantile(d, 0.05))
+    assert paired_bound(e, b, 0.95) == pytest.approx(np.quantile(d, 0.05))
     # looser than the two-sided interval's lower end at the same level
-    assert fitting.one_sided(e, b, 0.95) > np.quantile(d, 0.025)
+    assert paired_bound(e, b, 0.95) > np.quantile(d, 0.025)
 
 
 def test_fit_decides_writes_its_evidence_and_resumes(tmp_path, capsys, known_coverage):

@@ -735,7 +735,8 @@ def finetune_command(fit_dir, env_id, budget, stages, blocks, margin, n_wedge, d
     A run folder (`tether train`'s --out): every seed acts online in ENV_ID for --budget steps,
     updating on batches drawn --offline-share from its log and the rest from its own episodes
     (no stages or gate); OUT (required) is the new run folder."""
-    if (Path(fit_dir) / "config.json").is_file():
+    if (Path(fit_dir) / "config.json").is_file():  # a run folder's record (engine.folder.CONFIG_FILE, not
+        # imported: the engine brings JAX, which a fit's finetune never needs)
         ctx = click.get_current_context()
         fit_only = [f"--{name.replace('_', '-')}" for name in ("stages", "blocks", "margin", "n_wedge", "scratch",
                                                                "resume", "seed")

@@ -141,13 +141,13 @@ def train_online(
         algo, seeds, seed = start.algo.name, len(start.seeds), start.settings.seed
     env = make_vector_env(env_id, seeds)
     space = space_from_gymnasium(env.single_action_space)
-    env_obs = int(np.prod(env.single_observation_space.shape))
+    obs_dim = int(np.prod(env.single_observation_space.shape))
     given = ([("the run", start.spec.action_space, start.spec.obs_dim)] if start is not None else []) + (
         [("the log", offline.action_space, offline.obs_dim)] if offline is not None else [])
     for what, act, dim in given:
-        if act != space or dim != env_obs:
+        if act != space or dim != obs_dim:
             env.close()
-            raise ConfigError(f"{env_id} does not match {what}: its actions {space.to_dict()} and {env_obs} "
+            raise ConfigError(f"{env_id} does not match {what}: its actions {space.to_dict()} and {obs_dim} "
                               f"observation values, {what}'s {act.to_dict()} and {dim}")
     try:
         algorithm = start.algo if start is not None else algos.get(algo, space.kind)
@@ -162,7 +162,6 @@ def train_online(
         raise ConfigError(f"{algo} has no exploring policy for online training; continuous "
                           f"algorithms that have one: "
                           f"{', '.join(n for n in algos.names('continuous') if algos.get(n, 'continuous').explores)}")
-    obs_dim = int(np.prod(env.single_observation_space.shape))
     spec = start.spec if start is not None else Spec(obs_dim, space)
     cfg = start.config if start is not None else algorithm.make_config(config)
     settings = Settings(int(steps), int(seeds), int(seed), int(batch_size), int(chunk_size))
@@ -274,8 +273,6 @@ def _fill_invalid(rows: Replay, mask: np.ndarray) -> Replay:
             arr[i, j] = arr[i, k]
         out.append(arr)
     return Replay(*out)
-
-
 
 
 def finetune_online(run: Run, env_id: str, *, steps: int, offline: Dataset | None = None,

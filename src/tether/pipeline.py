@@ -391,8 +391,8 @@ def estimate(policies, names, kinds, part: Dataset, method: str, budget: Budget,
     shows counts as the worst value the rewards allow, within model.MAX_UNSEEN_VISITS);
     `choosing`: each row also gets gain_lower_95, its gain's lower end at 95 %, which the
     finalists are chosen by; otherwise (the test part) gain_bound, the gain's one-sided lower
-    bound at the level (one_sided), which the decision tests."""
-    from tether.ope.core import DEFAULT_CONFIDENCE, paired_gain
+    bound at the level (ope.core.paired_bound), which the decision tests."""
+    from tether.ope.core import DEFAULT_CONFIDENCE, paired_bound, paired_gain
     from tether.ope.evaluate import evaluate
     from tether.ope.gate import decide
 
@@ -412,19 +412,8 @@ def estimate(policies, names, kinds, part: Dataset, method: str, budget: Budget,
                 row["gain_lower_95"] = (gain[1] if level == DEFAULT_CONFIDENCE else
                                         paired_gain(p.estimates[method], ev.behavior, DEFAULT_CONFIDENCE)[1])
             else:
-                row["gain_bound"] = one_sided(p.estimates[method], ev.behavior, level)
+                row["gain_bound"] = paired_bound(p.estimates[method], ev.behavior, level)
     return ev, rows
-
-
-def one_sided(est, base, confidence: float) -> float | None:
-    """The one-sided lower bound at `confidence` of est − base over the resamples both share:
-    their difference's (1 − confidence) quantile, the lower end of the two-sided interval at
-    2·confidence − 1. "Beats it with 95 % confidence" is this bound above 0; the two-sided 95 %
-    interval's lower end (the 2.5 % quantile) asks for 97.5 %."""
-    from tether.ope.core import paired_gain
-
-    found = paired_gain(est, base, 2 * confidence - 1)
-    return None if found is None else found[1]
 
 
 def _bound(row: dict, key: str) -> float | None:
@@ -633,13 +622,13 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
             if i in replanned:
                 test_rows[kinds[i]]["planned_on"] = "train and select parts"
         if len(finalists) == 2 and test_rows["rl"].get("usable") and test_rows["bc"].get("usable"):
-            from tether.ope.core import paired_gain
+            from tether.ope.core import paired_bound, paired_gain
 
             rl_e, bc_e = (p.estimates[method] for p in ev.policies)
             over = paired_gain(rl_e, bc_e, DEFAULT_CONFIDENCE)
             if over is not None:
                 test_rows["rl"].update(over_bc=over[0], over_bc_lower=over[1], over_bc_upper=over[2],
-                                       over_bc_bound=one_sided(rl_e, bc_e, DEFAULT_CONFIDENCE))
+                                       over_bc_bound=paired_bound(rl_e, bc_e, DEFAULT_CONFIDENCE))
     else:
         from tether.ope.core import behavior_value, dataset_gamma
 

@@ -293,3 +293,8 @@ def test_a_pair_no_count_shows_can_count_as_the_worst_value_when_it_is_rarely_re
     assert e.details["unseen_visits"] == pytest.approx(0.005) and e.details["unseen_value"] == 0.0
     often = model.estimate(TabularPolicy(np.array([[0.9, 0.1]])), part, unseen="worst")
     assert "more than the 0.01" in often.unsupported
+    # how often is an argument: allowed that much, the same policy is priced at the worst
+    allowed = model.estimate(TabularPolicy(np.array([[0.9, 0.1]])), part, unseen="worst", max_unseen=0.2)
+    assert allowed.value == pytest.approx(0.9 * part.rewards.mean())
+    assert "more than the 0.05" in model.estimate(TabularPolicy(np.array([[0.9, 0.1]])), part, unseen="worst",
+                                                 max_unseen=0.05).unsupported

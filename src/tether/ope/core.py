@@ -423,6 +423,15 @@ def paired_gain(est: Estimate, base: Estimate, confidence: float) -> tuple[float
     return est.value - base.value, lo, hi
 
 
+def paired_bound(est: Estimate, base: Estimate, confidence: float) -> float | None:
+    """The one-sided lower bound at `confidence` of est − base over the resamples both share:
+    their difference's (1 − confidence) quantile, the lower end of paired_gain's interval at
+    2·confidence − 1; None where paired_gain has none. "Beats it with 95 % confidence" is this
+    bound above 0; the two-sided 95 % interval's lower end (the 2.5 % quantile) asks for 97.5 %."""
+    found = paired_gain(est, base, 2 * confidence - 1)
+    return None if found is None else found[1]
+
+
 # ---------------------------------------------------------------------- bootstrap over episodes
 
 

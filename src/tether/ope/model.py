@@ -208,13 +208,13 @@ def _shared_states(dataset: Dataset, fallback: Dataset | None, max_states: int):
 def estimate_many(policies: list[Policy], dataset: Dataset, *, gamma: float | None = None,
                   bootstrap: int = DEFAULT_BOOTSTRAP, confidence: float = DEFAULT_CONFIDENCE, seed: int = 0,
                   max_states: int = MAX_TABULAR_STATES, fallback: Dataset | None = None,
-                  unseen: str = "refuse") -> list[Estimate]:
+                  unseen: str = "refuse", max_unseen: float = MAX_UNSEEN_VISITS) -> list[Estimate]:
     """The count-based model's value of each policy, and a percentile bootstrap over episodes (of
     `fallback` too, where given: its counts stand in for the pairs `dataset` never shows). Every
     resample's model is counted once for all the policies. unseen="worst": a pair neither shows
     ends its episode with the lowest value the rewards allow (a pessimistic estimate, its
     interval too), as long as the policy's expected visits to such pairs stay at most
-    MAX_UNSEEN_VISITS per episode (details["unseen_visits"]); "refuse" (default): any such pair
+    `max_unseen` (MAX_UNSEEN_VISITS) per episode (details["unseen_visits"]); "refuse" (default): any such pair
     refuses the estimate."""
     if unseen not in ("refuse", "worst"):
         raise OPEError(f"unseen must be refuse or worst, got {unseen!r}")
@@ -249,13 +249,13 @@ def estimate_many(policies: list[Policy], dataset: Dataset, *, gamma: float | No
             mine.update(fallback=fallback.origin, fallback_visits=seen["fallback"], visits=seen["all"])
         if missing.any() and worst is not None:
             mine.update(unseen_visits=seen["unseen"], unseen_value=lowest, unseen_pairs=int(missing.sum()))
-            if seen["unseen"] <= MAX_UNSEEN_VISITS:  # priced at the worst: nothing left to refuse
+            if seen["unseen"] <= max_unseen:  # priced at the worst: nothing left to refuse
                 missing = np.zeros_like(missing)
         if missing.any():
             pairs = [(int(s), int(a)) for s, a in zip(*np.nonzero(missing), strict=True)]
             shown = ", ".join(f"(observation {obs[s].tolist()}, action {a})" for s, a in pairs[:3])
             where = "the data never shows" if fb is None else "neither the data nor its fallback shows"
-            many = (f" ({mine['unseen_visits']:.3g} visits per episode, more than the {MAX_UNSEEN_VISITS:g} "
+            many = (f" ({mine['unseen_visits']:.3g} visits per episode, more than the {max_unseen:g} "
                     "a pessimistic fill may carry)") if "unseen_visits" in mine else ""
             out.append(Estimate.refused("model", f"the policy reaches {len(pairs)} state-action pairs {where}{many}: "
                                         f"{shown}{' ...' if len(pairs) > 3 else ''}", **{**mine, "unseen_pairs": pairs}))

@@ -143,8 +143,8 @@ def action_dist(state: IQLState, x: jax.Array, cfg: IQLConfig, spec: Spec) -> tu
 def explore(state: IQLState, x: jax.Array, key: jax.Array, cfg: IQLConfig, spec: Spec) -> jax.Array:
     """A draw from the actor, clip(mean + std·ε): how IQL acts while it is fine-tuned online, the
     paper's online fine-tuning setting."""
-    mean, log_std = nets(spec, cfg)[2].apply(state.params["pi"], x)
-    return jnp.clip(mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape), -1.0, 1.0)
+    mean, std = action_dist(state, x, cfg, spec)
+    return jnp.clip(mean + std * jax.random.normal(key, mean.shape), -1.0, 1.0)
 
 
 def q_at(state: IQLState, x: jax.Array, actions: jax.Array, cfg: IQLConfig, spec: Spec) -> jax.Array:
