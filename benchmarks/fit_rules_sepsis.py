@@ -13,11 +13,12 @@ fit's own functions and seeds:
 
 That takes about 45 s a log. Then each rule is applied to the same numbers:
 
-- choosers: `surest`, fit's rule, picks the largest lower end of the gain's two-sided 95 % interval on the
-  selection part; `bound` picks the largest one-sided 95 % bound; `largest` picks the largest gain;
-  `pessimistic` the largest count-model value on the selection part with no fallback, every pair
-  it never shows ending the episode at the lowest return (with no limit on how often: a ranking,
-  not an estimate);
+- choosers: `pessimistic`, fit's rule since the split became 70/10/20
+  (pipeline.pessimistic_values), picks the largest count-model value on the selection part with
+  no fallback, every pair it never shows ending the episode at the lowest return (with no limit
+  on how often: a ranking, not an estimate); `surest`, fit's rule before, picks the largest lower
+  end of the gain's two-sided 95 % interval on the selection part; `bound` picks the largest
+  one-sided 95 % bound; `largest` picks the largest gain;
 - deciding tests: `two-sided` needs the 2.5 % quantile of the test part's gain above 0 (fit's
   rule until c6171c1), `one-sided` its 5 % quantile (fit's rule since).
 
@@ -54,8 +55,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fit_sepsis import log, record  # noqa: E402
+from tether.pipeline import SPLIT  # noqa: E402
 
-CHOOSERS = {"surest": "lo95", "bound": "lo90", "largest": "gain", "pessimistic": "pessimistic"}
+CHOOSERS = {"pessimistic": "pessimistic", "surest": "lo95", "bound": "lo90", "largest": "gain"}
 CROSS_FITTED = ("surest", "pessimistic")  # the choosers whose choice --folds cross-fits
 TESTS = {"two-sided": "lo95", "one-sided": "lo90"}
 
@@ -92,7 +94,8 @@ def replay(seed: int, shares: tuple[float, float, float], folds: int = 0) -> dic
     planned, _ = pipeline.table_candidates(train, spend, lambda _: None)
     again, _ = pipeline.table_candidates(both, spend, lambda _: None)
     chosen_on = estimates(planned, select, train, support, seed)
-    for c, v in zip(chosen_on, pessimistic(planned, select, seed), strict=True):
+    for c, v in zip(chosen_on, pipeline.pessimistic_values([c.ope_policy() for c in planned], select, seed),
+                    strict=True):
         c["pessimistic"] = v
     decided_on = estimates(again, test, both, support, seed)
     row = {"seed": seed, "shares": list(shares), "behaviour_true": float(ds.metadata["true_values"]["behavior"]),
@@ -107,16 +110,6 @@ def replay(seed: int, shares: tuple[float, float, float], folds: int = 0) -> dic
                            **cross_fitted(ds, parts, planned[i].options, folds, support, truth, seed)}
             row["cross_fitted"][chooser] = done[i]
     return {**row, "seconds": time.perf_counter() - t0}
-
-
-def pessimistic(candidates, part, seed: int) -> list[float]:
-    """Each candidate's count-model value on `part` alone, a pair `part` never shows ending its
-    episode at the lowest return the rewards allow, however often the policy reaches one."""
-    from tether.ope import model
-
-    found = model.estimate_many([c.ope_policy() for c in candidates], part, bootstrap=2, seed=seed, unseen="worst",
-                                max_unseen=float("inf"))
-    return [e.value if e.value is not None else e.details.get("unsupported_value", float("-inf")) for e in found]
 
 
 def cross_fitted(ds, parts: dict, options: dict, folds: int, support, truth, seed: int) -> dict:
@@ -192,7 +185,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seeds", type=int, default=10)
     p.add_argument("--first-seed", type=int, default=0)
-    p.add_argument("--split", default="0.5,0.1,0.4", help="train, select and test shares")
+    p.add_argument("--split", default=",".join(f"{x:g}" for x in SPLIT), help="train, select and test shares")
     p.add_argument("--folds", type=int, default=0, help="also replay the cross-fitted decision with K folds (0: not)")
     p.add_argument("--out", help="folder for results.json and results.md")
     a = p.parse_args()

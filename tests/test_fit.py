@@ -46,12 +46,12 @@ def test_split_is_a_seeded_partition_of_the_episodes():
     parts = fitting.split_episodes(ds, seed=3)
     every = np.concatenate(list(parts.values()))
     assert sorted(every.tolist()) == list(range(101))  # disjoint and complete
-    assert [len(parts[k]) for k in ("train", "select", "test")] == [50, 10, 41]
+    assert [len(parts[k]) for k in ("train", "select", "test")] == [71, 10, 20]
     again = fitting.split_episodes(ds, seed=3)
     assert all(np.array_equal(parts[k], again[k]) for k in parts)
     assert not np.array_equal(parts["test"], fitting.split_episodes(ds, seed=4)["test"])
     sub = ds.select_episodes(parts["test"])
-    assert sub.num_episodes == 41 and np.array_equal(sub.actions, ds.actions[parts["test"]])
+    assert sub.num_episodes == 20 and np.array_equal(sub.actions, ds.actions[parts["test"]])
     assert np.array_equal(sub.behavior_probs, ds.behavior_probs[parts["test"]])
 
 
@@ -141,6 +141,29 @@ def test_the_one_sided_bound_is_the_lower_quantile_of_the_paired_differences():
     assert paired_bound(e, b, 0.95) > np.quantile(d, 0.025)
 
 
+def test_the_finalists_on_tabular_data_are_ranked_by_what_the_selection_part_alone_shows():
+    from tether.ope import model
+    from tether.ope.core import TabularPolicy
+
+    def one_state(actions, rewards, origin):
+        n = len(actions)
+        obs = np.tile(np.asarray([[1.0, 0.0]], np.float32), (n, 1))
+        return Dataset.from_transitions(obs, np.asarray(actions, np.int64), np.asarray(rewards, np.float32),
+                                        np.zeros_like(obs), np.ones(n, bool), np.zeros(n, bool), Discrete(2),
+                                        metadata={"gamma": 0.99}, origin=origin)
+
+    train = one_state([0] * 20 + [1] * 20, [0.5] * 20 + [1.0] * 20, "train")  # action 1 pays more here
+    select = one_state([0] * 30, [0.0, 1.0] * 15, "select")  # ... and is never shown here
+    bold, safe, half = (TabularPolicy(np.array([p])) for p in ([0.0, 1.0], [1.0, 0.0], [0.5, 0.5]))
+    # filled from the training part's counts, the bold policy looks best on the selection part
+    filled = model.estimate_many([bold, safe], select, bootstrap=20, fallback=train, unseen="worst")
+    assert [e.value for e in filled] == [pytest.approx(1.0), pytest.approx(0.5)]
+    # priced by the selection part alone, a pair it never shows ends at the worst return its rewards
+    # allow (0), however often the policy goes there
+    assert fitting.pessimistic_values([bold, safe, half], select, seed=0) == [
+        pytest.approx(0.0), pytest.approx(0.5), pytest.approx(0.25)]
+
+
 def test_fit_decides_writes_its_evidence_and_resumes(tmp_path, capsys, known_coverage):
     ds = bandit(150)
     out = tmp_path / "fit"
@@ -159,6 +182,13 @@ def test_fit_decides_writes_its_evidence_and_resumes(tmp_path, capsys, known_cov
     (spibb,) = [r for r in saved["candidates"] if r.get("candidate") == "spibb-n_wedge10"]
     assert spibb["algo"] == "spibb" and spibb["options"] == {"n_wedge": 10} and spibb["kind"] == "rl"
     assert spibb["usable"] and spibb["value"] == pytest.approx(1.0) and spibb["lower"] == pytest.approx(1.0)
+    # the count model decides, so each finalist is the largest pessimistic value of its kind
+    estimated = [r for r in saved["candidates"] if "policy" in r]
+    assert all(isinstance(r["pessimistic"], float) for r in estimated)
+    for kind in ("rl", "bc"):
+        mine = [r for r in estimated if r["kind"] == kind and r["usable"]]
+        assert any(r["candidate"] == saved["chosen" if kind == "rl" else "bc"]["candidate"]
+                   and r["pessimistic"] == max(m["pessimistic"] for m in mine) for r in mine)
     assert (out / "report.html").read_text().count(result.reason.split(":")[0]) >= 1
     # SPIBB is planned, not trained: it has no run folder
     assert sorted(p.name for p in (out / "candidates").iterdir()) == ["bc", "cql-alpha0.1"]

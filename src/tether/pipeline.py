@@ -31,7 +31,7 @@ from tether.data.dataset import Dataset, fingerprint
 from tether.errors import ConfigError, DatasetError
 
 DECISIONS = ("deploy", "bc", "behavior")
-SPLIT = (0.5, 0.1, 0.4)  # train, select, test: shares of the episodes (the decision needs the most)
+SPLIT = (0.7, 0.1, 0.2)  # train, select, test: shares of the episodes (docs/fit.md says why these)
 MIN_EPISODES = 30  # below this the evaluation parts are too small to decide anything
 DECISION_FILE, SPLIT_FILE, REPORT_FILE = "decision.json", "split.json", "report.html"
 TRAIN_FILE = "train-part.parquet"  # the training part as a file, for candidates trained on Ray
@@ -381,6 +381,19 @@ def selection_confidence(candidates: int, confidence: float) -> float:
     return min(0.999, 1.0 - (1.0 - confidence) / max(candidates, 1))
 
 
+def pessimistic_values(policies, part: Dataset, seed: int) -> list[float]:
+    """What the finalists are chosen by on tabular data: each policy's count-model value on `part`
+    alone, every pair `part` never shows ending its episode at the lowest return the rewards allow,
+    however often the policy reaches one (model.estimate_many with no fallback and no limit on
+    the unseen visits). A ranking, not an estimate: no interval is drawn. Filled from the training
+    part's counts instead, the pairs a table was planned toward are priced by the very counts that
+    planned it, which flatters the tables that trust the most pairs."""
+    from tether.ope import model
+
+    found = model.estimate_many(policies, part, bootstrap=0, seed=seed, unseen="worst", max_unseen=float("inf"))
+    return [e.value if e.value is not None else e.details.get("unsupported_value", float("-inf")) for e in found]
+
+
 def estimate(policies, names, kinds, part: Dataset, method: str, budget: Budget, seed: int, support=None,
              confidence: float | None = None, fallback: Dataset | None = None, choosing: bool = False):
     """Every policy's estimate on one part of the data, with the gate's checks per candidate and
@@ -588,11 +601,16 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
                        choosing=True)
     for row, role, (name, algo, options, _, s) in zip(rows, kinds, sources, strict=True):
         row.update(candidate=name, algo=algo, options=options, seed=s, kind=role, confidence=chooser)
+    if method == "model":  # the count model decides: choose by what the selection part alone shows
+        for row, value in zip(rows, pessimistic_values(policies, select, seed), strict=True):
+            row["pessimistic"] = value
 
-    def best(kind):  # the surest gain: the largest lower end of its paired gain's 95% interval on the
-        # selection part (else the largest lower bound of its estimate at the chooser's level)
+    def best(kind):  # the largest pessimistic value where there is one, else the surest gain: the
+        # largest lower end of its paired gain's 95% interval on the selection part (else the
+        # largest lower bound of its estimate at the chooser's level)
         usable = [i for i, r in enumerate(rows) if r["kind"] == kind and r.get("usable")]
-        return max(usable, key=lambda i: rows[i].get("gain_lower_95", rows[i]["lower"]), default=None)
+        return max(usable, key=lambda i: rows[i].get("pessimistic", rows[i].get("gain_lower_95", rows[i]["lower"])),
+                   default=None)
 
     finalists = [i for i in (best("rl"), best("bc")) if i is not None]
     say(f"5/5 deciding on the test part: {', '.join(names[i] for i in finalists) or 'no usable candidate'}")
