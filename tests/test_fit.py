@@ -190,6 +190,7 @@ def test_fit_decides_writes_its_evidence_and_resumes(tmp_path, capsys, known_cov
         assert any(r["candidate"] == saved["chosen" if kind == "rl" else "bc"]["candidate"]
                    and r["pessimistic"] == max(m["pessimistic"] for m in mine) for r in mine)
     assert (out / "report.html").read_text().count(result.reason.split(":")[0]) >= 1
+    assert "with the largest pessimistic value" in (out / "report.html").read_text()
     # SPIBB is planned, not trained: it has no run folder
     assert sorted(p.name for p in (out / "candidates").iterdir()) == ["bc", "cql-alpha0.1"]
     # on this bandit, valuing the data (CQL, SPIBB) finds the action cloning never picks; of the

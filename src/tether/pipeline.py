@@ -8,7 +8,8 @@ a second, and decide on a third that nothing was trained or chosen on:
 - **use BC** when no offline-RL candidate does that but BC beats the behaviour so;
 - **keep the behaviour** policy otherwise.
 
-On tabular data the candidates include Π_b-SPIBB planned from the training part's counts. The
+On tabular data the candidates include Π_b-SPIBB planned from the training part's counts, and
+the finalists are ranked by what the selection part alone shows (pessimistic_values). The
 deciding estimator is one calibrated for the data's kind (tether.ope.calibration). The folder it
 writes holds decision.json, report.html (and its markdown twin), the candidates' run folders,
 split.json, and the chosen policy as policy.npz (and policy.onnx where the onnx extra is
@@ -403,7 +404,7 @@ def estimate(policies, names, kinds, part: Dataset, method: str, budget: Budget,
     `fallback` the counts the model estimator uses for pairs `part` never shows (a pair neither
     shows counts as the worst value the rewards allow, within model.MAX_UNSEEN_VISITS);
     `choosing`: each row also gets gain_lower_95, its gain's lower end at 95 %, which the
-    finalists are chosen by; otherwise (the test part) gain_bound, the gain's one-sided lower
+    finalists are chosen by where the count model does not decide (pessimistic_values); otherwise (the test part) gain_bound, the gain's one-sided lower
     bound at the level (ope.core.paired_bound), which the decision tests."""
     from tether.ope.core import DEFAULT_CONFIDENCE, paired_bound, paired_gain
     from tether.ope.evaluate import evaluate
@@ -778,20 +779,29 @@ def _write_report(result: Fit, ds: Dataset, budget: str, method: str, simulator:
         doc.heading("What weakens the evidence")
         doc.bullets(result.warnings)
     levels = {r["confidence"] for r in result.candidates if "confidence" in r}
+    ranked = any("pessimistic" in r for r in result.candidates)
     doc.heading("Candidates on the selection part")
     if levels:
-        doc.para(f"Intervals at {100 * max(levels):.4g}%: the 95% level corrected (Bonferroni) for choosing "
-                 "among the candidates, which favours a candidate whose estimate is precise.")
-    header = (["policy", method, "interval", "gain over the behaviour", "fqe", "usable"]
-              + (["true value (simulator)"] if simulator else []))
+        doc.para(f"Intervals at {100 * max(levels):.4g}%: the 95% level corrected (Bonferroni) for the number "
+                 "of candidates" + ("." if ranked else ", which the finalists are chosen by; the correction "
+                                    "favours a candidate whose estimate is precise."))
+    if ranked:
+        doc.para("The finalists are the usable offline-RL and BC policies with the largest pessimistic value: "
+                 "the count model of the selection part alone, every state-action pair it never shows "
+                 "ending the episode at the lowest return the rewards allow. The estimates beside it take "
+                 "such pairs from the training part's counts, which is what planned the SPIBB tables.")
+    header = (["policy", method, "interval", "gain over the behaviour", "fqe"] + (["pessimistic"] if ranked else [])
+              + ["usable"] + (["true value (simulator)"] if simulator else []))
     table = []
     for r in result.candidates:
         if "policy" not in r:
-            table.append([r["candidate"], "—", "—", "—", "—", r["why"]] + (["—"] if simulator else []))
+            table.append([r["candidate"], "—", "—", "—", "—"] + (["—"] if ranked else []) + [r["why"]]
+                         + (["—"] if simulator else []))
             continue
         table.append([r["policy"], _fmt(r["value"]), f"[{_fmt(r['lower'])}, {_fmt(r['upper'])}]",
-                      _gain(r, "gain") if r.get("gain") is not None else "—",
-                      _fmt(r.get("fqe")), "yes" if r.get("usable") else r.get("why", "no")]
+                      _gain(r, "gain") if r.get("gain") is not None else "—", _fmt(r.get("fqe"))]
+                     + ([_fmt(r.get("pessimistic"))] if ranked else [])
+                     + ["yes" if r.get("usable") else r.get("why", "no")]
                      + ([_fmt(r.get("true_value"))] if simulator else []))
     doc.table(header, table)
     doc.heading("Training curves and divergence monitors")
