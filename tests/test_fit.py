@@ -164,6 +164,23 @@ def test_the_finalists_on_tabular_data_are_ranked_by_what_the_selection_part_alo
         pytest.approx(0.0), pytest.approx(0.5), pytest.approx(0.25)]
 
 
+def test_the_finalist_is_the_most_pessimistic_value_of_those_estimated_to_gain():
+    def r(name, gain, lo95, pessimistic=None, kind="rl", usable=True):
+        row = {"policy": name, "kind": kind, "usable": usable, "gain": gain, "gain_lower_95": lo95, "lower": 0.0}
+        return row if pessimistic is None else {**row, "pessimistic": pessimistic}
+
+    # as on ICU-Sepsis log seed 0: a greedy clone keeps to shown pairs but gains nothing, the
+    # aggressive table has the surest gain, the conservative table the best pessimistic value
+    rows = [r("clone", -0.04, -0.10, 0.74), r("n_wedge5", 0.092, 0.017, 0.29), r("n_wedge20", 0.029, -0.007, 0.48),
+            r("unusable", 0.5, 0.4, 0.99, usable=False), r("bc", -0.03, -0.09, 0.75, kind="bc")]
+    assert rows[fitting.finalist(rows, "rl")]["policy"] == "n_wedge20"
+    # nothing of a kind gains: the surest gain, as where no count model decides
+    assert rows[fitting.finalist(rows, "bc")]["policy"] == "bc"
+    plain = [{k: v for k, v in row.items() if k != "pessimistic"} for row in rows]
+    assert plain[fitting.finalist(plain, "rl")]["policy"] == "n_wedge5"
+    assert fitting.finalist([rows[3]], "rl") is None
+
+
 def test_fit_decides_writes_its_evidence_and_resumes(tmp_path, capsys, known_coverage):
     ds = bandit(150)
     out = tmp_path / "fit"
@@ -182,13 +199,11 @@ def test_fit_decides_writes_its_evidence_and_resumes(tmp_path, capsys, known_cov
     (spibb,) = [r for r in saved["candidates"] if r.get("candidate") == "spibb-n_wedge10"]
     assert spibb["algo"] == "spibb" and spibb["options"] == {"n_wedge": 10} and spibb["kind"] == "rl"
     assert spibb["usable"] and spibb["value"] == pytest.approx(1.0) and spibb["lower"] == pytest.approx(1.0)
-    # the count model decides, so each finalist is the largest pessimistic value of its kind
+    # the count model decides, so every row has the pessimistic value the finalists are chosen by
     estimated = [r for r in saved["candidates"] if "policy" in r]
     assert all(isinstance(r["pessimistic"], float) for r in estimated)
-    for kind in ("rl", "bc"):
-        mine = [r for r in estimated if r["kind"] == kind and r["usable"]]
-        assert any(r["candidate"] == saved["chosen" if kind == "rl" else "bc"]["candidate"]
-                   and r["pessimistic"] == max(m["pessimistic"] for m in mine) for r in mine)
+    for kind, chosen in (("rl", saved["chosen"]), ("bc", saved["bc"])):
+        assert estimated[fitting.finalist(estimated, kind)]["policy"] == chosen["policy"]
     assert (out / "report.html").read_text().count(result.reason.split(":")[0]) >= 1
     assert "with the largest pessimistic value" in (out / "report.html").read_text()
     # SPIBB is planned, not trained: it has no run folder

@@ -383,16 +383,31 @@ def selection_confidence(candidates: int, confidence: float) -> float:
 
 
 def pessimistic_values(policies, part: Dataset, seed: int) -> list[float]:
-    """What the finalists are chosen by on tabular data: each policy's count-model value on `part`
-    alone, every pair `part` never shows ending its episode at the lowest return the rewards allow,
+    """What the finalists are chosen by on tabular data, among the candidates estimated to gain on
+    the selection part: each policy's count-model value on `part` alone, every pair `part` never shows ending its episode at the lowest return the rewards allow,
     however often the policy reaches one (model.estimate_many with no fallback and no limit on
     the unseen visits). A ranking, not an estimate: no interval is drawn. Filled from the training
     part's counts instead, the pairs a table was planned toward are priced by the very counts that
-    planned it, which flatters the tables that trust the most pairs."""
+    planned it, which flatters the tables that trust the most pairs. Only among those estimated
+    to gain: a policy that keeps to the pairs the data shows most (a greedy clone of the behaviour)
+    has the highest value here whether or not it improves on anything."""
     from tether.ope import model
 
     found = model.estimate_many(policies, part, bootstrap=0, seed=seed, unseen="worst", max_unseen=float("inf"))
     return [e.value if e.value is not None else e.details.get("unsupported_value", float("-inf")) for e in found]
+
+
+def finalist(rows: list[dict], kind: str) -> int | None:
+    """The index of the selection-part row of `kind` (rl, bc) that goes on to the test part, of the
+    usable ones: of those whose estimated gain over the behaviour is positive, the largest
+    pessimistic value where the rows have one (pessimistic_values); else the surest gain, the
+    largest lower end of the paired gain's 95 % interval (else of the estimate's interval at the
+    chooser's level). None when no row of that kind is usable."""
+    usable = [i for i, r in enumerate(rows) if r["kind"] == kind and r.get("usable")]
+    gaining = [i for i in usable if "pessimistic" in rows[i] and (rows[i].get("gain") or 0.0) > 0]
+    if gaining:
+        return max(gaining, key=lambda i: rows[i]["pessimistic"])
+    return max(usable, key=lambda i: rows[i].get("gain_lower_95", rows[i]["lower"]), default=None)
 
 
 def estimate(policies, names, kinds, part: Dataset, method: str, budget: Budget, seed: int, support=None,
@@ -606,14 +621,7 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
         for row, value in zip(rows, pessimistic_values(policies, select, seed), strict=True):
             row["pessimistic"] = value
 
-    def best(kind):  # the largest pessimistic value where there is one, else the surest gain: the
-        # largest lower end of its paired gain's 95% interval on the selection part (else the
-        # largest lower bound of its estimate at the chooser's level)
-        usable = [i for i, r in enumerate(rows) if r["kind"] == kind and r.get("usable")]
-        return max(usable, key=lambda i: rows[i].get("pessimistic", rows[i].get("gain_lower_95", rows[i]["lower"])),
-                   default=None)
-
-    finalists = [i for i in (best("rl"), best("bc")) if i is not None]
+    finalists = [i for i in (finalist(rows, "rl"), finalist(rows, "bc")) if i is not None]
     say(f"5/5 deciding on the test part: {', '.join(names[i] for i in finalists) or 'no usable candidate'}")
     test_rows = {}
     behavior_ev = None
@@ -786,10 +794,12 @@ def _write_report(result: Fit, ds: Dataset, budget: str, method: str, simulator:
                  "of candidates" + ("." if ranked else ", which the finalists are chosen by; the correction "
                                     "favours a candidate whose estimate is precise."))
     if ranked:
-        doc.para("The finalists are the usable offline-RL and BC policies with the largest pessimistic value: "
-                 "the count model of the selection part alone, every state-action pair it never shows "
-                 "ending the episode at the lowest return the rewards allow. The estimates beside it take "
-                 "such pairs from the training part's counts, which is what planned the SPIBB tables.")
+        doc.para("Of the usable offline-RL and BC policies whose estimated gain over the behaviour is positive, "
+                 "the finalists are those with the largest pessimistic value: the count model of the selection "
+                 "part alone, every state-action pair it never shows ending the episode at the lowest return "
+                 "the rewards allow. The estimates beside it take such pairs from the training part's counts, "
+                 "which is what planned the SPIBB tables. Where no policy of a kind gains, its finalist has "
+                 "the largest lower end of its gain's interval.")
     header = (["policy", method, "interval", "gain over the behaviour", "fqe"] + (["pessimistic"] if ranked else [])
               + ["usable"] + (["true value (simulator)"] if simulator else []))
     table = []
