@@ -13,10 +13,10 @@ fit's own functions and seeds:
 
 That takes about 45 s a log. Then each rule is applied to the same numbers:
 
-- choosers: `pessimistic`, fit's rule since the split became 70/10/20
-  (pipeline.pessimistic_values), picks the largest count-model value on the selection part with
-  no fallback, every pair it never shows ending the episode at the lowest return (with no limit
-  on how often: a ranking, not an estimate); `surest`, fit's rule before, picks the largest lower
+- choosers: `pessimistic`, fit's rule since the split became 70/10/20 (pipeline.finalist), picks,
+  of the tables whose estimated gain on the selection part is positive, the largest count-model
+  value on that part with no fallback, every pair it never shows ending the episode at the lowest
+  return (with no limit on how often: a ranking, not an estimate); `surest`, fit's rule before, picks the largest lower
   end of the gain's two-sided 95 % interval on the selection part; `bound` picks the largest
   one-sided 95 % bound; `largest` picks the largest gain;
 - deciding tests: `two-sided` needs the 2.5 % quantile of the test part's gain above 0 (fit's
@@ -104,7 +104,7 @@ def replay(seed: int, shares: tuple[float, float, float], folds: int = 0) -> dic
     if folds:
         row["cross_fitted"], done = {}, {}
         for chooser in CROSS_FITTED:
-            i = max(range(len(planned)), key=lambda j: chosen_on[j][CHOOSERS[chooser]])
+            i = choose(chosen_on, chooser)
             if i not in done:
                 done[i] = {"candidate": planned[i].name, "folds": folds,
                            **cross_fitted(ds, parts, planned[i].options, folds, support, truth, seed)}
@@ -143,12 +143,22 @@ def cross_fitted(ds, parts: dict, options: dict, folds: int, support, truth, see
             "lo90": float(np.nanquantile(g, 0.05)), "fallback_visits": [p[2] for p in points]}
 
 
+def choose(select: list[dict], chooser: str) -> int:
+    """The index of the candidate a chooser picks from their selection-part numbers; `pessimistic`
+    through fit's own pipeline.finalist (of those estimated to gain, the largest pessimistic value)."""
+    if chooser == "pessimistic":
+        from tether.pipeline import finalist
+
+        return finalist([{"kind": "rl", "usable": True, "gain_lower_95": s["lo95"], **s} for s in select], "rl")
+    return max(range(len(select)), key=lambda j: select[j][CHOOSERS[chooser]])
+
+
 def outcome(row: dict, chooser: str | None, test: str) -> dict:
     """What a rule recommends on one log: the chosen N∧ (chooser None: N∧ = 10), deployed or not,
     its true value, and whether the reported interval covers it."""
     cands = row["candidates"]
     c = (next(c for c in cands if c["name"] == "spibb-n_wedge10") if chooser is None else
-         max(cands, key=lambda c: c["select"][CHOOSERS[chooser]]))
+         cands[choose([c["select"] for c in cands], chooser)])
     deploy = c["test"][TESTS[test]] > 0
     true = c["true"] if deploy else row["behaviour_true"]
     return {"choice": c["name"], "deploy": deploy, "true": true,

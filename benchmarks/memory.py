@@ -1,14 +1,16 @@
 """Where a training process's memory goes: resident memory after each stage of `tether train`'s
 path on one dataset, in a fresh process per measurement, with the heavy modules each stage
-imported, the peak, and the training speed.
+imported, the peak, the training speed, and the XLA compilations with the highest RSS while
+each ran (sampled every 5 ms).
 
     .venv/bin/python benchmarks/memory.py --out benchmarks/results/memory
     .venv/bin/python benchmarks/memory.py --dataset hopper-medium-replay-v0 --algo iql
 
 Stages (cumulative, RSS from /proc/self/statm): the interpreter; `import tether` and the engine;
 the dataset loaded (Parquet → Arrow → NumPy); the training run's first chunk (device copy of the
-data, the XLA programs compiled, the optimiser states); the end of --updates updates. The peak is
-ru_maxrss at the end. By default the dataset is a generated one like the design's reference:
+data, the XLA programs compiled, the optimiser states); the end of --updates updates; the same
+after glibc's malloc_trim(0), which hands back freed heap the allocator kept (what is left is
+live). The peak is ru_maxrss at the end. By default the dataset is a generated one like the design's reference:
 1 000 000 steps of 17-dim float32 observations and 6-dim actions in 1 000 episodes.
 """
 
@@ -27,9 +29,25 @@ HEAVY = ("matplotlib", "gymnasium", "mujoco", "onnx", "onnxruntime", "scipy", "p
          "minari", "h5py", "rich", "pyarrow", "flax", "optax", "jax", "click", "PIL")
 
 WORKER = r"""
-import json, os, resource, sys, time
+import ctypes, json, logging, os, resource, sys, threading, time
 def rss():
     return int(open("/proc/self/statm").read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+samples = []  # (time, RSS) every 5 ms: where between two events the peak fell
+def sample():
+    while True:
+        samples.append((time.perf_counter(), rss()))
+        time.sleep(0.005)
+threading.Thread(target=sample, daemon=True).start()
+compiles = []  # each XLA compilation: its program, seconds, RSS before, highest RSS while it ran
+class Compiles(logging.Handler):
+    def emit(self, record):
+        text = record.getMessage()
+        if text.startswith("Compiling "):
+            compiles.append({{"program": text.split()[1], "start": time.perf_counter(), "rss_before_mb": round(rss(), 1)}})
+        elif text.startswith("Finished XLA compilation") and compiles:
+            c = compiles[-1]
+            c["seconds"] = round(time.perf_counter() - c["start"], 2)
+            c["peak_during_mb"] = round(max([r for t, r in samples if t >= c["start"]] + [rss()]), 1)
 heavy = {heavy!r}
 def loaded():
     return sorted(m for m in heavy if m in sys.modules)
@@ -40,6 +58,10 @@ stage("interpreter")
 import tether
 from tether.engine import train
 stage("import tether, tether.engine")
+import jax
+jax.config.update("jax_log_compiles", True)
+logging.getLogger("jax").addHandler(Compiles())
+logging.getLogger("jax").propagate = False  # the log lines are data here, not output
 ds = tether.load({data!r})
 stage("dataset loaded")
 times = []
@@ -61,6 +83,9 @@ out["stages"].append({{"stage": "first chunk trained (device data, compiled prog
                        "rss_mb": round(first["rss"], 1), "modules": loaded()}})
 stage("end of training")
 out["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+ctypes.CDLL("libc.so.6").malloc_trim(0)  # freed heap the allocator kept, handed back
+stage("end of training, after malloc_trim")
+out["compiles"] = [{{k: v for k, v in c.items() if k != "start"}} for c in compiles if "seconds" in c]
 gaps = [b - a for a, b in zip(times, times[1:])]
 out["steps_per_s"] = round({chunk} / sorted(gaps)[len(gaps) // 2], 1) if gaps else None
 out["dataset"] = {{"steps": int(ds.num_steps), "obs_dim": int(ds.obs_dim),
@@ -106,6 +131,12 @@ def table(result: dict, label: str) -> list[str]:
         lines.append(f"| {s['stage']} | {s['rss_mb']:.0f} | {s['rss_mb'] - before:+.0f} | "
                      f"{', '.join(s['modules']) or '—'} |")
         before = s["rss_mb"]
+    heavy = sorted(result.get("compiles", []), key=lambda c: -c["seconds"])[:3]
+    if heavy:
+        lines += ["", "| XLA compilation (the longest) | seconds | RSS before (MB) | highest RSS while it ran (MB) |",
+                  "|---|---|---|---|"]
+        lines += [f"| {c['program']} | {c['seconds']:.1f} | {c['rss_before_mb']:.0f} | {c['peak_during_mb']:.0f} |"
+                  for c in heavy]
     d = result["dataset"]
     lines += ["", f"Peak RSS {result['peak_rss_mb']:.0f} MB; {result['steps_per_s']} steps/s (median chunk); "
               f"the dataset: {d['steps']:,} steps, {d['obs_dim']}-dim observations "

@@ -32,6 +32,7 @@ import dataclasses
 import json
 import os
 import resource
+import shutil
 import statistics
 import subprocess
 import sys
@@ -154,6 +155,10 @@ def configs(algo: str, hidden: tuple[int, ...], gamma: float, batch_size: int,
 def tether_worker(a: argparse.Namespace) -> dict:
     from importlib.metadata import version
 
+    if a.xla_cache:  # as the `tether` command does (tether.xla), in a folder of the orchestrator's
+        from tether.xla import use_compilation_cache
+
+        use_compilation_cache(a.xla_cache)
     import jax
 
     import tether
@@ -268,6 +273,10 @@ def main() -> None:
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="ALGO.KEY=VALUE",
                    help="one tether option, e.g. --set iql.weight_init=torch (repeatable); d3rlpy's "
                         "arguments follow where they are derived from it, and the output lists the rest")
+    p.add_argument("--xla-cache", metavar="DIR",
+                   help="tether's worker uses DIR as its compilation cache, as the `tether` command uses "
+                        "~/.cache/tether/xla: it runs once to fill a fresh DIR (its peak RSS kept as the "
+                        "cold one) and again, measured, loading its programs from there")
     p.add_argument("--merge", nargs="+", metavar="FILE",
                    help="join runs of different --seed into one table of scores over seeds (no training)")
     p.add_argument("--worker", choices=["tether"], help=argparse.SUPPRESS)
@@ -334,6 +343,7 @@ def main() -> None:
         "steps": a.steps, "window": a.window, "batch_size": a.batch_size, "hidden": list(hidden),
         "seed": a.seed, "eval_episodes": a.episodes, "eval_seed": a.eval_seed,
         "algos": algos, "sets": sets or None, "load_average_before": load_before,
+        "xla_cache": bool(a.xla_cache),
         "common_differences": COMMON_DIFFERENCES,
         "results": results,
     }
@@ -343,9 +353,19 @@ def main() -> None:
                   "--env-id", env_id, "--episodes", str(a.episodes), "--eval-seed", str(a.eval_seed)]
         load0 = os.getloadavg()
         t_json = work / f"{algo}-tether.json"
-        mine = run_worker([sys.executable, __file__, "--worker", "tether", "--dataset", a.dataset,
-                           "--batch-size", str(a.batch_size), "--overrides", json.dumps(cfg["tether_overrides"]),
-                           "--json-out", str(t_json), *common], t_json, f"tether {algo}")
+        t_cmd = [sys.executable, __file__, "--worker", "tether", "--dataset", a.dataset, "--batch-size",
+                 str(a.batch_size), "--overrides", json.dumps(cfg["tether_overrides"]), "--json-out", str(t_json),
+                 *common]
+        cold = None
+        if a.xla_cache:
+            cache = Path(a.xla_cache) / algo
+            if cache.exists():
+                shutil.rmtree(cache)
+            t_cmd += ["--xla-cache", str(cache)]
+            cold = run_worker(t_cmd, t_json, f"tether {algo} (filling the compilation cache)")
+        mine = run_worker(t_cmd, t_json, f"tether {algo}")
+        if cold is not None:
+            mine.update(cold_peak_rss_mb=cold["peak_rss_mb"], cold_steps_per_s=cold["steps_per_s"])
         load1 = os.getloadavg()
         d_json = work / f"{algo}-d3rlpy.json"
         peer_cmd = [a.peer_python, str(PEER_SCRIPT), "--data", str(data_file), "--config", json.dumps(cfg["d3rlpy"]),
@@ -409,6 +429,9 @@ def markdown(doc: dict) -> str:
         f"{v_d.get('torch')}, {v_d.get('torch_threads')} threads, gymnasium {v_d.get('gymnasium')}, "
         f"mujoco {v_d.get('mujoco')}).",
         "",
+        *(["tether's worker ran twice per algorithm with a fresh compilation cache (`--xla-cache`), as the "
+           "`tether` command keeps one: the first run compiled and filled it (its peak RSS is the cold one), "
+           "the second, measured, loaded its programs from it.", ""] if doc.get("xla_cache") else []),
         "| algorithm | tether steps/s | d3rlpy steps/s | tether / d3rlpy | target | peak RSS tether / d3rlpy (MB) "
         "| return tether | return d3rlpy | normalized tether / d3rlpy | load avg during |",
         "|---|---|---|---|---|---|---|---|---|---|",
@@ -419,7 +442,8 @@ def markdown(doc: dict) -> str:
         lb_ = r["load_average"]
         lines.append(
             f"| `{r['algo']}` | {fmt(t['steps_per_s'])} | {fmt(d['steps_per_s'])} | {fmt(r['ratio'], '.2f')} "
-            f"| ≥ {r['target_ratio']:g} ({met}) | {t['peak_rss_mb']:.0f} / {d['peak_rss_mb']:.0f} "
+            f"| ≥ {r['target_ratio']:g} ({met}) | {t['peak_rss_mb']:.0f} / {d['peak_rss_mb']:.0f}"
+            + (f" (cold cache: {t['cold_peak_rss_mb']:.0f})" if t.get("cold_peak_rss_mb") else "") + " "
             f"| {t['return_mean']:.1f} ± {t['return_std']:.1f} | {d['return_mean']:.1f} ± {d['return_std']:.1f} "
             f"| {fmt(t['normalized_mean'])} / {fmt(d['normalized_mean'])} "
             f"| {lb_['before'][0]:.2f} → {lb_['between'][0]:.2f} → {lb_['after'][0]:.2f} |")
