@@ -2,7 +2,9 @@
 one line, the three decisions follow their rule, a fit writes its decision, report and policy,
 and a resumed fit reuses what finished."""
 
+import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -164,21 +166,24 @@ def test_the_finalists_on_tabular_data_are_ranked_by_what_the_selection_part_alo
         pytest.approx(0.0), pytest.approx(0.5), pytest.approx(0.25)]
 
 
-def test_the_finalist_is_the_most_pessimistic_value_of_those_estimated_to_gain():
+def test_a_spibb_finalist_is_the_most_pessimistic_value_of_the_tables_estimated_to_gain():
     def r(name, gain, lo95, pessimistic=None, kind="rl", usable=True):
         row = {"policy": name, "kind": kind, "usable": usable, "gain": gain, "gain_lower_95": lo95, "lower": 0.0}
         return row if pessimistic is None else {**row, "pessimistic": pessimistic}
 
-    # as on ICU-Sepsis log seed 0: a greedy clone keeps to shown pairs but gains nothing, the
+    # as on ICU-Sepsis: a trained network (no pessimistic value: not a table) gains a little, the
     # aggressive table has the surest gain, the conservative table the best pessimistic value
-    rows = [r("clone", -0.04, -0.10, 0.74), r("n_wedge5", 0.092, 0.017, 0.29), r("n_wedge20", 0.029, -0.007, 0.48),
-            r("unusable", 0.5, 0.4, 0.99, usable=False), r("bc", -0.03, -0.09, 0.75, kind="bc")]
-    assert rows[fitting.finalist(rows, "rl")]["policy"] == "n_wedge20"
-    # nothing of a kind gains: the surest gain, as where no count model decides
+    rows = [r("iql", 0.004, -0.03), r("n_wedge5", 0.092, 0.017, 0.29), r("n_wedge20", 0.029, -0.007, 0.48),
+            r("n_wedge50", -0.01, -0.05, 0.60), r("unusable", 0.5, 0.4, 0.99, usable=False),
+            r("bc", -0.03, -0.09, kind="bc")]
+    assert rows[fitting.finalist(rows, "rl")]["policy"] == "n_wedge20"  # n_wedge50 does not gain
     assert rows[fitting.finalist(rows, "bc")]["policy"] == "bc"
+    # no table gains: the surest gain of all, as where no count model decides
+    losing = [{**row, "gain": -0.01} if "pessimistic" in row else row for row in rows]
+    assert losing[fitting.finalist(losing, "rl")]["policy"] == "n_wedge5"
     plain = [{k: v for k, v in row.items() if k != "pessimistic"} for row in rows]
     assert plain[fitting.finalist(plain, "rl")]["policy"] == "n_wedge5"
-    assert fitting.finalist([rows[3]], "rl") is None
+    assert fitting.finalist([rows[4]], "rl") is None
 
 
 def test_fit_decides_writes_its_evidence_and_resumes(tmp_path, capsys, known_coverage):
@@ -199,19 +204,20 @@ def test_fit_decides_writes_its_evidence_and_resumes(tmp_path, capsys, known_cov
     (spibb,) = [r for r in saved["candidates"] if r.get("candidate") == "spibb-n_wedge10"]
     assert spibb["algo"] == "spibb" and spibb["options"] == {"n_wedge": 10} and spibb["kind"] == "rl"
     assert spibb["usable"] and spibb["value"] == pytest.approx(1.0) and spibb["lower"] == pytest.approx(1.0)
-    # the count model decides, so every row has the pessimistic value the finalists are chosen by
+    # the count model decides, so the table has the pessimistic value a SPIBB finalist is chosen by
     estimated = [r for r in saved["candidates"] if "policy" in r]
-    assert all(isinstance(r["pessimistic"], float) for r in estimated)
+    assert [r["candidate"] for r in estimated if "pessimistic" in r] == ["spibb-n_wedge10"]
+    assert isinstance(spibb["pessimistic"], float)
     for kind, chosen in (("rl", saved["chosen"]), ("bc", saved["bc"])):
         assert estimated[fitting.finalist(estimated, kind)]["policy"] == chosen["policy"]
     assert (out / "report.html").read_text().count(result.reason.split(":")[0]) >= 1
-    assert "with the largest pessimistic value" in (out / "report.html").read_text()
+    assert "the one with the largest pessimistic value" in (out / "report.html").read_text()
     # SPIBB is planned, not trained: it has no run folder
     assert sorted(p.name for p in (out / "candidates").iterdir()) == ["bc", "cql-alpha0.1"]
-    # on this bandit, valuing the data (CQL, SPIBB) finds the action cloning never picks; of the
-    # equal lower bounds (1) the first listed, the trained run, is chosen
+    # on this bandit, valuing the data (CQL, SPIBB) finds the action cloning never picks; a table
+    # estimated to gain is preferred to the trained run
     assert result.decision == "deploy", result.reason
-    assert saved["chosen"]["candidate"] == "cql-alpha0.1" and result.policy is not None
+    assert saved["chosen"]["candidate"] == "spibb-n_wedge10" and result.policy is not None
     obs = ds.observations[:10]
     assert np.all(result.policy.act(obs) == 1)
     from tether.export_loader import Policy
@@ -228,6 +234,19 @@ def test_fit_decides_writes_its_evidence_and_resumes(tmp_path, capsys, known_cov
     # another seed's split is other data as far as this folder is concerned
     with pytest.raises(ConfigError, match="another seed"):
         fitting.fit(ds, budget=TINY, out=out, resume=True, seed=1, progress=False, quiet=True)
+
+
+def test_with_no_table_a_trained_run_is_deployed_and_exported(tmp_path, known_coverage):
+    ds = bandit(150)
+    budget = dataclasses.replace(TINY, grid={**TINY.grid, "tabular": []})
+    result = fitting.fit(ds, budget=budget, out=tmp_path / "fit", progress=False, quiet=True)
+    assert result.decision == "deploy" and result.chosen["candidate"] == "cql-alpha0.1", result.reason
+    assert result.chosen["run"] == str(Path("candidates") / "cql-alpha0.1")
+    from tether.export_loader import Policy
+
+    obs = ds.observations[:10]
+    assert np.all(result.policy.act(obs) == 1)
+    assert np.array_equal(Policy(tmp_path / "fit" / "policy.npz").act(obs), result.policy.act(obs))
 
 
 def test_fit_without_a_calibrated_method_keeps_the_behaviour_and_says_why(tmp_path, monkeypatch):

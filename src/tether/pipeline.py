@@ -9,7 +9,8 @@ a second, and decide on a third that nothing was trained or chosen on:
 - **keep the behaviour** policy otherwise.
 
 On tabular data the candidates include Π_b-SPIBB planned from the training part's counts, and
-the finalists are ranked by what the selection part alone shows (pessimistic_values). The
+a table estimated to gain is the offline-RL finalist, the one the selection part alone supports
+best (finalist, pessimistic_values). The
 deciding estimator is one calibrated for the data's kind (tether.ope.calibration). The folder it
 writes holds decision.json, report.html (and its markdown twin), the candidates' run folders,
 split.json, and the chosen policy as policy.npz (and policy.onnx where the onnx extra is
@@ -383,14 +384,13 @@ def selection_confidence(candidates: int, confidence: float) -> float:
 
 
 def pessimistic_values(policies, part: Dataset, seed: int) -> list[float]:
-    """What the finalists are chosen by on tabular data, among the candidates estimated to gain on
-    the selection part: each policy's count-model value on `part` alone, every pair `part` never shows ending its episode at the lowest return the rewards allow,
-    however often the policy reaches one (model.estimate_many with no fallback and no limit on
-    the unseen visits). A ranking, not an estimate: no interval is drawn. Filled from the training
-    part's counts instead, the pairs a table was planned toward are priced by the very counts that
-    planned it, which flatters the tables that trust the most pairs. Only among those estimated
-    to gain: a policy that keeps to the pairs the data shows most (a greedy clone of the behaviour)
-    has the highest value here whether or not it improves on anything."""
+    """What a SPIBB finalist is chosen by, among the tables estimated to gain on the selection
+    part: each policy's count-model value on `part` alone, every pair `part` never shows ending its
+    episode at the lowest return the rewards allow, however often the policy reaches one
+    (model.estimate_many with no fallback and no limit on the unseen visits). A ranking, not an
+    estimate: no interval is drawn. Filled from the training part's counts instead, the pairs a
+    table was planned toward are priced by the very counts that planned it, which flatters the
+    tables that trust the most pairs."""
     from tether.ope import model
 
     found = model.estimate_many(policies, part, bootstrap=0, seed=seed, unseen="worst", max_unseen=float("inf"))
@@ -399,10 +399,11 @@ def pessimistic_values(policies, part: Dataset, seed: int) -> list[float]:
 
 def finalist(rows: list[dict], kind: str) -> int | None:
     """The index of the selection-part row of `kind` (rl, bc) that goes on to the test part, of the
-    usable ones: of those whose estimated gain over the behaviour is positive, the largest
-    pessimistic value where the rows have one (pessimistic_values); else the surest gain, the
-    largest lower end of the paired gain's 95 % interval (else of the estimate's interval at the
-    chooser's level). None when no row of that kind is usable."""
+    usable ones: of those with a pessimistic value (the SPIBB tables, where the count model
+    decides; pessimistic_values) whose estimated gain over the behaviour is positive, the largest
+    pessimistic value; else the surest gain, the largest lower end of the paired gain's 95 %
+    interval (else of the estimate's interval at the chooser's level). None when no row of that
+    kind is usable."""
     usable = [i for i, r in enumerate(rows) if r["kind"] == kind and r.get("usable")]
     gaining = [i for i in usable if "pessimistic" in rows[i] and (rows[i].get("gain") or 0.0) > 0]
     if gaining:
@@ -418,16 +419,18 @@ def estimate(policies, names, kinds, part: Dataset, method: str, budget: Budget,
     (tabular data); `confidence` of the intervals (default: tether.ope.core.DEFAULT_CONFIDENCE);
     `fallback` the counts the model estimator uses for pairs `part` never shows (a pair neither
     shows counts as the worst value the rewards allow, within model.MAX_UNSEEN_VISITS);
-    `choosing`: each row also gets gain_lower_95, its gain's lower end at 95 %, which the
-    finalists are chosen by where the count model does not decide (pessimistic_values); otherwise (the test part) gain_bound, the gain's one-sided lower
-    bound at the level (ope.core.paired_bound), which the decision tests."""
+    `choosing` (the selection part, half the budget's resamples): each row also gets
+    gain_lower_95, its gain's lower end at 95 %, which the finalists are chosen by where no SPIBB
+    table is (finalist); otherwise (the test part) gain_bound, the gain's one-sided lower bound at
+    the level (ope.core.paired_bound), which the decision tests."""
     from tether.ope.core import DEFAULT_CONFIDENCE, paired_bound, paired_gain
     from tether.ope.evaluate import evaluate
     from tether.ope.gate import decide
 
     level = DEFAULT_CONFIDENCE if confidence is None else confidence
     methods = [method] if method == "fqe" else [method, "fqe"]  # FQE's value is shown beside the method's
-    ev = evaluate(policies, part, methods, names=names, bootstrap=budget.bootstrap, seed=seed,
+    ev = evaluate(policies, part, methods, names=names, seed=seed,
+                  bootstrap=budget.bootstrap // 2 if choosing else budget.bootstrap,  # they rank; the test decides
                   fqe_steps=budget.fqe_steps, fqe_bootstrap=None if method == "fqe" else 0,
                   behavior="auto" if support is None else support(part), confidence=level,
                   model_fallback=fallback, model_unseen="worst")
@@ -617,9 +620,10 @@ def fit(data, *, budget: str | Budget = "standard", out: str | Path | None = Non
                        choosing=True)
     for row, role, (name, algo, options, _, s) in zip(rows, kinds, sources, strict=True):
         row.update(candidate=name, algo=algo, options=options, seed=s, kind=role, confidence=chooser)
-    if method == "model":  # the count model decides: choose by what the selection part alone shows
-        for row, value in zip(rows, pessimistic_values(policies, select, seed), strict=True):
-            row["pessimistic"] = value
+    if method == "model":  # the count model decides: a SPIBB table by what the selection part alone shows
+        tables = [i for i, src in enumerate(sources) if isinstance(src[3], TableCandidate)]
+        for i, value in zip(tables, pessimistic_values([policies[i] for i in tables], select, seed), strict=True):
+            rows[i]["pessimistic"] = value
 
     finalists = [i for i in (finalist(rows, "rl"), finalist(rows, "bc")) if i is not None]
     say(f"5/5 deciding on the test part: {', '.join(names[i] for i in finalists) or 'no usable candidate'}")
@@ -794,12 +798,12 @@ def _write_report(result: Fit, ds: Dataset, budget: str, method: str, simulator:
                  "of candidates" + ("." if ranked else ", which the finalists are chosen by; the correction "
                                     "favours a candidate whose estimate is precise."))
     if ranked:
-        doc.para("Of the usable offline-RL and BC policies whose estimated gain over the behaviour is positive, "
-                 "the finalists are those with the largest pessimistic value: the count model of the selection "
-                 "part alone, every state-action pair it never shows ending the episode at the lowest return "
-                 "the rewards allow. The estimates beside it take such pairs from the training part's counts, "
-                 "which is what planned the SPIBB tables. Where no policy of a kind gains, its finalist has "
-                 "the largest lower end of its gain's interval.")
+        doc.para("The offline-RL finalist is, of the SPIBB tables whose estimated gain over the behaviour is "
+                 "positive, the one with the largest pessimistic value: the count model of the selection part "
+                 "alone, every state-action pair it never shows ending the episode at the lowest return the "
+                 "rewards allow. The estimates beside it take such pairs from the training part's counts, which "
+                 "is what planned the tables. Where no table gains, and for BC, the finalist has the largest "
+                 "lower end of its gain's 95% interval.")
     header = (["policy", method, "interval", "gain over the behaviour", "fqe"] + (["pessimistic"] if ranked else [])
               + ["usable"] + (["true value (simulator)"] if simulator else []))
     table = []
