@@ -10,11 +10,11 @@ a second, and decide on a third that nothing was trained or chosen on:
 
 On tabular data the candidates include Π_b-SPIBB planned from the training part's counts, and
 a table estimated to gain is the offline-RL finalist, the one the selection part alone supports
-best (finalist, pessimistic_values). The
-deciding estimator is one calibrated for the data's kind (tether.ope.calibration). The folder it
-writes holds decision.json, report.html (and its markdown twin), the candidates' run folders,
-split.json, and the chosen policy as policy.npz (and policy.onnx where the onnx extra is
-installed). `resume=True` reuses every candidate that finished and continues the rest.
+best (finalist, pessimistic_values). The deciding estimator is one calibrated for the data's
+kind (tether.ope.calibration). The folder it writes holds decision.json, report.html (and its
+markdown twin), the candidates' run folders, split.json, and the chosen policy as policy.npz
+(and policy.onnx where the onnx extra is installed). `resume=True` reuses every candidate that
+finished and continues the rest.
 """
 
 from __future__ import annotations
