@@ -10,7 +10,7 @@ Stages (cumulative, RSS from /proc/self/statm): the interpreter; `import tether`
 the dataset loaded (Parquet → Arrow → NumPy); the training run's first chunk (device copy of the
 data, the XLA programs compiled, the optimiser states); the end of --updates updates; the same
 after glibc's malloc_trim(0), which hands back freed heap the allocator kept (what is left is
-live). The peak is ru_maxrss at the end. By default the dataset is a generated one like the design's reference:
+live). The peak is VmHWM at the end. By default the dataset is a generated one like the design's reference:
 1 000 000 steps of 17-dim float32 observations and 6-dim actions in 1 000 episodes.
 """
 
@@ -29,7 +29,7 @@ HEAVY = ("matplotlib", "gymnasium", "mujoco", "onnx", "onnxruntime", "scipy", "p
          "minari", "h5py", "rich", "pyarrow", "flax", "optax", "jax", "click", "PIL")
 
 WORKER = r"""
-import ctypes, json, logging, os, resource, sys, threading, time
+import ctypes, json, logging, os, sys, threading, time
 def rss():
     return int(open("/proc/self/statm").read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 samples = []  # (time, RSS) every 5 ms: where between two events the peak fell
@@ -82,7 +82,8 @@ run = train(ds, {algo!r}, {{"hidden": (256, 256)}}, steps={updates}, seeds=1, ba
 out["stages"].append({{"stage": "first chunk trained (device data, compiled programs)",
                        "rss_mb": round(first["rss"], 1), "modules": loaded()}})
 stage("end of training")
-out["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+with open("/proc/self/status") as f:  # VmHWM, not ru_maxrss: execve keeps the parent's ru_maxrss
+    out["peak_rss_mb"] = round(next(int(x.split()[1]) for x in f if x.startswith("VmHWM:")) / 1024, 1)
 ctypes.CDLL("libc.so.6").malloc_trim(0)  # freed heap the allocator kept, handed back
 stage("end of training, after malloc_trim")
 out["compiles"] = [{{k: v for k, v in c.items() if k != "start"}} for c in compiles if "seconds" in c]

@@ -31,7 +31,6 @@ import argparse
 import dataclasses
 import json
 import os
-import resource
 import shutil
 import statistics
 import subprocess
@@ -187,11 +186,15 @@ def tether_worker(a: argparse.Namespace) -> dict:
     run = engine.train(ds, a.algo, overrides, steps=a.steps, seed=a.seed, batch_size=a.batch_size,
                        chunk_size=a.window, progress=False)
     t_end = time.perf_counter()
-    peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # before the rollouts
+    sys.path.insert(0, str(PEER_SCRIPT.parent))
+    from peers_d3rlpy import (  # the same as the d3rlpy side's, run in this venv
+        env_check,
+        peak_rss_mb,
+    )
+
+    peak_mb = peak_rss_mb()  # before the rollouts
     windows = [(s1 - s0) / (t1 - t0_) for (s0, t0_), (s1, t1) in zip(marks[1:], marks[2:], strict=False)]
     returns = evaluate(run, a.env_id, episodes=a.episodes, seed=a.eval_seed).returns[0]
-    sys.path.insert(0, str(PEER_SCRIPT.parent))
-    from peers_d3rlpy import env_check  # the same check as the d3rlpy side, run in this venv
 
     return {
         "library": "tether", "algo": a.algo, "steps": run.step,
@@ -199,7 +202,7 @@ def tether_worker(a: argparse.Namespace) -> dict:
         "steps_per_s": statistics.median(windows) if windows else None,
         "setup_s": t_train - t0, "fit_s": t_end - t_train,
         "first_window_s": marks[1][1] - marks[0][1] if len(marks) > 1 else None,
-        "peak_rss_mb": peak_kb / 1024, "transitions": int(ds.num_steps),
+        "peak_rss_mb": peak_mb, "transitions": int(ds.num_steps),
         "returns": returns.tolist(), "env_check": env_check(a.env_id, a.eval_seed),
         "versions": {"tether": tether.__version__, "jax": jax.__version__, "flax": version("flax"),
                      "optax": version("optax"), "gymnasium": version("gymnasium"),

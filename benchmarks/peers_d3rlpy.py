@@ -8,7 +8,6 @@ import argparse
 import hashlib
 import json
 import os
-import resource
 import statistics
 import time
 
@@ -39,6 +38,14 @@ def build(algo: str, cfg: dict, hidden: list[int], scaler: dict | None, action_b
     config = {"iql": d3rlpy.algos.IQLConfig, "cql": d3rlpy.algos.CQLConfig,
               "td3bc": d3rlpy.algos.TD3PlusBCConfig}[algo]
     return config(**cfg, **common).create(device="cpu:0")
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory: VmHWM, the high-water mark of its own address space.
+    Not ru_maxrss, which execve keeps from the forked parent: a worker started by an orchestrator
+    that holds a large dataset would report the orchestrator's peak."""
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmHWM:")) / 1024
 
 
 def dataset(path: str):
@@ -142,7 +149,7 @@ def main() -> None:
     algo.fit(data, n_steps=a.steps, n_steps_per_epoch=a.steps, logger_adapter=NoopAdapterFactory(),
              show_progress=False, save_interval=a.steps + 1, callback=callback)
     t_end = time.perf_counter()
-    peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # before the rollouts
+    peak_mb = peak_rss_mb()  # before the rollouts
     # window i spans marks[i-1] → marks[i]; the first window (from fit's start) is warm-up
     windows = [(s1 - s0) / (t1 - t0_) for (s0, t0_), (s1, t1) in zip(marks, marks[1:], strict=False)]
     returns = rollouts(algo.predict, a.env_id, a.episodes, a.eval_seed)
@@ -152,7 +159,7 @@ def main() -> None:
         "steps_per_s": statistics.median(windows) if windows else None,
         "setup_s": t_fit - t0, "fit_s": t_end - t_fit,
         "first_window_s": marks[0][1] - t_fit if marks else None,
-        "peak_rss_mb": peak_kb / 1024,
+        "peak_rss_mb": peak_mb,
         "transitions": int(data.transition_count), "episodes_in_buffer": len(data.episodes),
         "returns": returns, "env_check": env_check(a.env_id, a.eval_seed),
         "versions": versions(), "pid": os.getpid(),
