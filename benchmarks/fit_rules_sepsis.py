@@ -16,9 +16,9 @@ That takes about 45 s a log. Then each rule is applied to the same numbers:
 - choosers: `pessimistic`, fit's rule since the split became 70/10/20 (pipeline.finalist), picks,
   of the tables whose estimated gain on the selection part is positive, the largest count-model
   value on that part with no fallback, every pair it never shows ending the episode at the lowest
-  return (with no limit on how often: a ranking, not an estimate); `surest`, fit's rule before, picks the largest lower
-  end of the gain's two-sided 95 % interval on the selection part; `bound` picks the largest
-  one-sided 95 % bound; `largest` picks the largest gain;
+  return (with no limit on how often: a ranking, not an estimate); `surest`, fit's rule before,
+  picks the largest lower end of the gain's two-sided 95 % interval on the selection part;
+  `bound` picks the largest one-sided 95 % bound; `largest` picks the largest gain;
 - deciding tests: `two-sided` needs the 2.5 % quantile of the test part's gain above 0 (fit's
   rule until c6171c1), `one-sided` its 5 % quantile (fit's rule since).
 
@@ -28,9 +28,9 @@ behaviour does; in fit-sepsis-paired, every deployed SPIBB's one-sided bound ove
 choose BC.
 
 `--folds K` also replays a design fit does not have, for the N∧ the surest and the pessimistic
-choosers choose: the test
-part cut into K folds, the table planned K times, each on everything but one fold (the training,
-selection and other test folds), and estimated on that fold with its planning data as fallback.
+choosers choose: the test part cut into K folds, the table planned K times, each on everything
+but one fold (the training, selection and other test folds), and estimated on that fold with its
+planning data as fallback.
 The policy it would deploy draws one of the K tables uniformly at the start of each episode; that
 mixture's value is the mean of the K values, estimated by the mean of the folds' estimates (the
 folds are disjoint, so their resamples combine one by one). Each table is planned on (1 − s/K)

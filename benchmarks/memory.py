@@ -10,8 +10,9 @@ Stages (cumulative, RSS from /proc/self/statm): the interpreter; `import tether`
 the dataset loaded (Parquet → Arrow → NumPy); the training run's first chunk (device copy of the
 data, the XLA programs compiled, the optimiser states); the end of --updates updates; the same
 after glibc's malloc_trim(0), which hands back freed heap the allocator kept (what is left is
-live). The peak is VmHWM at the end. By default the dataset is a generated one like the design's reference:
-1 000 000 steps of 17-dim float32 observations and 6-dim actions in 1 000 episodes.
+live). The peak is VmHWM at the end (peers_d3rlpy.peak_rss_mb). By default the dataset is a
+generated one like the design's reference: 1 000 000 steps of 17-dim float32 observations and
+6-dim actions in 1 000 episodes.
 """
 
 from __future__ import annotations
@@ -82,8 +83,9 @@ run = train(ds, {algo!r}, {{"hidden": (256, 256)}}, steps={updates}, seeds=1, ba
 out["stages"].append({{"stage": "first chunk trained (device data, compiled programs)",
                        "rss_mb": round(first["rss"], 1), "modules": loaded()}})
 stage("end of training")
-with open("/proc/self/status") as f:  # VmHWM, not ru_maxrss: execve keeps the parent's ru_maxrss
-    out["peak_rss_mb"] = round(next(int(x.split()[1]) for x in f if x.startswith("VmHWM:")) / 1024, 1)
+sys.path.insert(0, {here!r})
+from peers_d3rlpy import peak_rss_mb  # VmHWM, not ru_maxrss, which execve keeps from the parent
+out["peak_rss_mb"] = round(peak_rss_mb(), 1)
 ctypes.CDLL("libc.so.6").malloc_trim(0)  # freed heap the allocator kept, handed back
 stage("end of training, after malloc_trim")
 out["compiles"] = [{{k: v for k, v in c.items() if k != "start"}} for c in compiles if "seconds" in c]
@@ -117,7 +119,8 @@ def synthetic(path: Path, steps: int, obs_dim: int, act_dim: int, episode: int =
 
 
 def measure(data: str, algo: str, updates: int, chunk: int) -> dict:
-    code = WORKER.format(heavy=HEAVY, data=data, algo=algo, updates=updates, chunk=chunk)
+    code = WORKER.format(heavy=HEAVY, data=data, algo=algo, updates=updates, chunk=chunk,
+                         here=str(Path(__file__).resolve().parent))
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     if proc.returncode != 0:
         raise SystemExit(proc.stderr[-3000:])

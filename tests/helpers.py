@@ -63,6 +63,20 @@ def assert_one_line_error(proc, *fragments) -> None:
         assert f in lines[0], lines[0]
 
 
+def one_state(actions, rewards, origin: str):
+    """One-step episodes from one state, the behaviour's probabilities (0.5 each) logged."""
+    import numpy as np
+
+    from tether.data import Dataset, Discrete
+
+    n = len(actions)
+    obs = np.tile(np.asarray([[1.0, 0.0]], np.float32), (n, 1))
+    return Dataset.from_transitions(obs, np.asarray(actions, np.int64), np.asarray(rewards, np.float32),
+                                    np.zeros_like(obs), np.ones(n, bool), np.zeros(n, bool), Discrete(2),
+                                    behavior_probs=np.full(n, 0.5, np.float32), metadata={"gamma": 0.9},
+                                    origin=origin)
+
+
 def every_algorithm() -> list:
     """Every Algorithm whose config goes through make_config: the registry's, both action kinds,
     and the models off-policy evaluation trains on the engine."""

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helpers import assert_one_line_error, run_cli
+from helpers import assert_one_line_error, one_state, run_cli
 from tether import pipeline as fitting
 from tether.data import Dataset, DatasetError, Discrete
 from tether.errors import ConfigError
@@ -143,16 +143,9 @@ def test_the_one_sided_bound_is_the_lower_quantile_of_the_paired_differences():
     assert paired_bound(e, b, 0.95) > np.quantile(d, 0.025)
 
 
-def test_the_finalists_on_tabular_data_are_ranked_by_what_the_selection_part_alone_shows():
+def test_the_pessimistic_value_prices_what_the_selection_part_never_shows_at_the_worst():
     from tether.ope import model
     from tether.ope.core import TabularPolicy
-
-    def one_state(actions, rewards, origin):
-        n = len(actions)
-        obs = np.tile(np.asarray([[1.0, 0.0]], np.float32), (n, 1))
-        return Dataset.from_transitions(obs, np.asarray(actions, np.int64), np.asarray(rewards, np.float32),
-                                        np.zeros_like(obs), np.ones(n, bool), np.zeros(n, bool), Discrete(2),
-                                        metadata={"gamma": 0.99}, origin=origin)
 
     train = one_state([0] * 20 + [1] * 20, [0.5] * 20 + [1.0] * 20, "train")  # action 1 pays more here
     select = one_state([0] * 30, [0.0, 1.0] * 15, "select")  # ... and is never shown here
@@ -207,9 +200,8 @@ def test_fit_decides_writes_its_evidence_and_resumes(tmp_path, capsys, known_cov
     # the count model decides, so the table has the pessimistic value a SPIBB finalist is chosen by
     estimated = [r for r in saved["candidates"] if "policy" in r]
     assert [r["candidate"] for r in estimated if "pessimistic" in r] == ["spibb-n_wedge10"]
-    assert isinstance(spibb["pessimistic"], float)
-    for kind, chosen in (("rl", saved["chosen"]), ("bc", saved["bc"])):
-        assert estimated[fitting.finalist(estimated, kind)]["policy"] == chosen["policy"]
+    assert isinstance(spibb["pessimistic"], float) and spibb["gain"] > 0  # a gaining table: the finalist
+    assert saved["chosen"]["policy"] == spibb["policy"]
     assert (out / "report.html").read_text().count(result.reason.split(":")[0]) >= 1
     assert "the one with the largest pessimistic value" in (out / "report.html").read_text()
     # SPIBB is planned, not trained: it has no run folder

@@ -4,6 +4,7 @@ seeded random MDPs (unbiasedness over many datasets, convergence with more data,
 import numpy as np
 import pytest
 
+from helpers import one_state
 from tether.algos import tabular
 from tether.envs import two_state as ts
 from tether.ope import (
@@ -210,22 +211,10 @@ def test_estimate_entry_point_and_json(two_state_data):
     assert e.to_dict()["value"] is None and e.to_dict()["unsupported"]
 
 
-def _one_state(actions, rewards, origin):
-    """One-step episodes from one state, the behaviour's probabilities (0.5 each) logged."""
-    from tether.data import Dataset, Discrete
-
-    n = len(actions)
-    obs = np.tile(np.asarray([[1.0, 0.0]], np.float32), (n, 1))
-    return Dataset.from_transitions(obs, np.asarray(actions, np.int64), np.asarray(rewards, np.float32),
-                                    np.zeros_like(obs), np.ones(n, bool), np.zeros(n, bool), Discrete(2),
-                                    behavior_probs=np.full(n, 0.5, np.float32), metadata={"gamma": 0.9},
-                                    origin=origin)
-
-
 def test_the_count_model_takes_the_pairs_a_part_lacks_from_its_fallback():
     rng = np.random.default_rng(0)
-    part = _one_state(np.zeros(40), rng.random(40) < 0.3, "part")  # only action 0 shown
-    other = _one_state(np.r_[np.zeros(30), np.ones(30)], np.r_[np.ones(30), rng.random(30) < 0.6], "other")
+    part = one_state(np.zeros(40), rng.random(40) < 0.3, "part")  # only action 0 shown
+    other = one_state(np.r_[np.zeros(30), np.ones(30)], np.r_[np.ones(30), rng.random(30) < 0.6], "other")
     mixed = TabularPolicy(np.array([[0.5, 0.5]]))
     assert "never shows" in model.estimate(mixed, part).unsupported
     e = model.estimate(mixed, part, fallback=other, bootstrap=200)
@@ -240,7 +229,7 @@ def test_the_count_model_takes_the_pairs_a_part_lacks_from_its_fallback():
     assert model.estimate(zero, part, fallback=other).value == pytest.approx(model.estimate(zero, part).value)
     assert model.estimate(zero, part, fallback=other).details["fallback_visits"] == 0.0
     # a pair neither shows is refused
-    only_zero = _one_state(np.zeros(10), np.ones(10), "zeros")
+    only_zero = one_state(np.zeros(10), np.ones(10), "zeros")
     assert "neither the data nor its fallback" in model.estimate(mixed, part, fallback=only_zero).unsupported
 
 
@@ -248,7 +237,7 @@ def test_a_paired_gain_cancels_the_noise_two_estimates_share():
     from tether.ope.core import paired_gain
 
     rng = np.random.default_rng(1)
-    d = _one_state(rng.random(80) < 0.5, rng.random(80) < 0.5, "coin")
+    d = one_state(rng.random(80) < 0.5, rng.random(80) < 0.5, "coin")
     base = behavior_value(d, bootstrap=300, seed=3)
     inp = prepare(TabularPolicy(np.array([[0.5, 0.5]])), d)  # the behaviour itself: every weight is 1
     same = importance.from_inputs("is", inp, bootstrap=300, seed=3)
@@ -285,7 +274,7 @@ def test_with_gamma_1_a_loop_the_counts_never_leave_earns_its_rewards():
 
 def test_a_pair_no_count_shows_can_count_as_the_worst_value_when_it_is_rarely_reached():
     rng = np.random.default_rng(2)
-    part = _one_state(np.zeros(60), rng.random(60) < 0.5, "part")  # only action 0 shown, rewards 0 or 1
+    part = one_state(np.zeros(60), rng.random(60) < 0.5, "part")  # only action 0 shown, rewards 0 or 1
     rare = TabularPolicy(np.array([[0.995, 0.005]]))
     assert "never shows" in model.estimate(rare, part).unsupported  # the default refuses
     e = model.estimate(rare, part, unseen="worst", bootstrap=100)
