@@ -1,5 +1,6 @@
 """The engine: reproducibility, resume, vmapped seeds, run folders and refusals."""
 
+import dataclasses
 import json
 import shutil
 
@@ -187,21 +188,26 @@ def test_refusals(data, tmp_path):
 
 
 def test_on_the_cpu_the_dataset_is_held_once_and_its_device_copy_reused(tiny_continuous, tmp_path):
-    """The device's buffers are host memory on the CPU backend: after a run the Dataset's large
-    arrays are read-only views of them, a second run reuses them, and replacing an array of the
-    Dataset builds them anew. A Parquet file's observations and final observations load as the
-    two halves of one array, which the device copy takes without concatenating."""
+    """The device's buffers are host memory on the CPU backend: the Parquet reader's arrays are
+    aligned so that the device takes them as its buffers with no copy (observations and final
+    observations as the two halves of one array), the Dataset's large arrays are then read-only
+    views of them, as is any reference a caller kept, a second run reuses them, and replacing an
+    array of the Dataset builds them anew."""
+    from tether.data import host
     from tether.data.dataset import load_file
     from tether.engine.device import DeviceData, _with_finals
 
     ds = load_file(tiny_continuous.save(tmp_path / "d.parquet"))
-    assert _with_finals(ds) is ds.observations.base and ds.final_observations.base is ds.observations.base
+    kept = {name: getattr(ds, name) for name in ("observations", "final_observations", "actions", "rewards")}
+    assert all(host.aligned(a) for name, a in kept.items() if name != "final_observations")
+    joint = _with_finals(ds)
+    assert joint.ctypes.data == ds.observations.ctypes.data and len(joint) == ds.num_steps + ds.num_episodes
     first = train(ds, "bc", {"hidden": (8,)}, steps=4, chunk_size=2, batch_size=4, progress=False)
     data = DeviceData.from_dataset(ds)
-    for name, device in (("observations", data.observations), ("actions", data.actions),
-                         ("rewards", data.rewards)):
-        host = getattr(ds, name)
-        assert np.shares_memory(host, np.asarray(device)) and not host.flags.writeable, name
+    device = {"observations": data.observations, "actions": data.actions, "rewards": data.rewards}
+    for name, buffer in device.items():
+        assert np.asarray(buffer).ctypes.data == kept[name].ctypes.data, f"{name} was copied"
+        assert not getattr(ds, name).flags.writeable and not kept[name].flags.writeable, name
     assert np.shares_memory(ds.final_observations, np.asarray(data.observations))
     np.testing.assert_array_equal(ds.observations, tiny_continuous.observations)  # the same values
     again = train(ds, "bc", {"hidden": (8,)}, steps=4, chunk_size=2, batch_size=4, progress=False)
@@ -210,6 +216,22 @@ def test_on_the_cpu_the_dataset_is_held_once_and_its_device_copy_reused(tiny_con
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     ds.rewards = ds.rewards * 2.0
     assert DeviceData.from_dataset(ds) is not data
+
+
+def test_a_dataset_built_in_memory_is_copied_to_the_device_and_the_callers_arrays_stay_writable(tiny_continuous):
+    """An array the device could not take as it is (not aligned as tether.data.host makes them)
+    is copied, and the caller's own array is left as it was."""
+    from tether.data import host
+    from tether.engine.device import DeviceData
+
+    src = tiny_continuous.observations
+    obs = host.empty(src.nbytes + 16, np.uint8)[16:].view(src.dtype).reshape(src.shape)  # 16 bytes off
+    obs[...] = src
+    ds = dataclasses.replace(tiny_continuous, observations=obs)
+
+    data = DeviceData.from_dataset(ds)
+    assert not np.shares_memory(obs, np.asarray(data.observations)) and obs.flags.writeable
+    np.testing.assert_array_equal(np.asarray(data.observations)[:len(obs)], obs)
 
 
 def test_a_box_built_from_lists_is_hashable_and_equal_to_its_tuple_twin():

@@ -181,7 +181,9 @@ def _checker(algorithm: Algorithm, cfg, spec: Spec):
         if algorithm.values and not discrete:
             def q_of(actions):
                 return algorithm.q(state, probe.observations, actions, cfg, spec)
-            q_other = jnp.concatenate([jax.vmap(q_of)(random_acts), q_of(a)[None]])  # [R + 1, P]
+            # one random action set at a time (lax.map): vmapped, the R sets' activations were held
+            # at once, 50 MB above the process at every check on a 256×256 critic
+            q_other = jnp.concatenate([jax.lax.map(q_of, random_acts), q_of(a)[None]])  # [R + 1, P]
             q_log = q_of(probe.actions)
             out.update(q_report(q_log, q_other.max(axis=0), jnp.concatenate([q_other, q_log[None]])))
         if discrete:

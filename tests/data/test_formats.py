@@ -9,7 +9,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from tether.data import Dataset, DatasetError, Discrete, load_file
+from tether.data import Dataset, DatasetError, Discrete, host, load_file
 from tether.data.formats import npz, parquet, save
 
 ARRAYS = (*npz.ARRAYS, "behavior_probs")
@@ -117,6 +117,35 @@ def test_parquet_with_many_row_groups_reads_back_exactly(tmp_path, tiny_discrete
     pq.write_table(table, tmp_path / "many.parquet", row_group_size=2)
     assert pq.ParquetFile(tmp_path / "many.parquet").num_row_groups == 4
     assert_identical(load_file(tmp_path / "many.parquet"), tiny_discrete)
+
+
+def test_parquet_columns_load_aligned_for_the_device(tmp_path, tiny_continuous):
+    """Every array the reader allocates starts on host.ALIGN bytes, the alignment at which the CPU
+    backend takes a buffer without copying it; observations and final observations share one."""
+    ds = load_file(tiny_continuous.save(tmp_path / "c.parquet"))
+    for name in ("observations", "actions", "rewards", "terminals", "timeouts"):
+        assert host.aligned(getattr(ds, name)), name
+    assert ds.final_observations.base is ds.observations.base
+    assert ds.final_observations.ctypes.data == ds.observations.ctypes.data + ds.observations.nbytes
+
+
+@pytest.mark.parametrize("shape", [(0,), (0, 3), (1,), (7, 3), (5, 17)])
+def test_host_arrays_are_aligned_and_as_aligned_copies_only_what_it_must(shape):
+    for dtype in (np.float32, np.int64, bool):
+        a = host.empty(shape, dtype)
+        assert a.shape == shape and a.dtype == dtype and host.aligned(a)
+    a = host.empty(shape, np.float32)
+    a[...] = np.arange(a.size, dtype=np.float32).reshape(shape)
+    assert host.as_aligned(a) is a
+    converted = host.as_aligned(a, np.int32)
+    assert converted.dtype == np.int32 and host.aligned(converted)
+    np.testing.assert_array_equal(converted, a.astype(np.int32))
+    off = host.empty(a.nbytes + 16, np.uint8)[16:].view(np.float32).reshape(shape)  # 16 bytes past
+    off[...] = a
+    assert not host.aligned(off) or off.size == 0
+    copied = host.as_aligned(off)
+    assert host.aligned(copied) and (copied is not off) == (off.size > 0)
+    np.testing.assert_array_equal(copied, a)
 
 
 def test_parquet_episode_numbers_need_not_be_contiguous(tmp_path, tiny_discrete):

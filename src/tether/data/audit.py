@@ -20,27 +20,33 @@ AUDIT_STATES = 2_000  # states at which state-conditional coverage is measured
 NEIGHBOUR_POOL = 200_000  # at most this many logged steps are searched for neighbours
 RARE_SHARE = 0.05  # an action below this share of a state's neighbours is "rarely taken there"
 RARE_ACTION = 0.01  # an action below this share of all steps gets a warning of its own
-_BLOCK = 4_096  # dataset rows per distance block: bounds memory at a few P × _BLOCK floats
-# (at 16 384 rows the 1 024 probe states' search peaked 450 MB above the process: the divergence
-# monitor's start set a training run's peak)
+_BLOCK = 1_024  # dataset rows per distance block: bounds memory at a few P × _BLOCK floats
+# (the divergence monitor's start set a training run's peak: the 1 024 probe states' search of
+# 200 000 rows peaked 450 MB above the process at 16 384 rows, 100 MB at 4 096 and 60 MB at
+# 1 024, in about the same time)
 
 
 def standardize(obs: np.ndarray, reference: np.ndarray) -> np.ndarray:
     """Observations scaled per dimension by the reference's mean and std (constant dims kept at 0).
-    The statistics are taken in blocks of rows (two passes, float64), so a reference of every
-    logged step costs no copy of it: pass only the rows to scale as `obs`."""
+    The statistics are taken in blocks of rows (two passes, float64), and the rows are scaled
+    in blocks too, so a reference of every logged step costs no copy of it and the float64
+    intermediates stay at one block: pass only the rows to scale as `obs`."""
     n, block = len(reference), 1 << 16
     mean = sum(reference[i:i + block].sum(axis=0, dtype=np.float64) for i in range(0, n, block)) / n
     var = sum(np.square(reference[i:i + block] - mean).sum(axis=0) for i in range(0, n, block)) / n
     std = np.sqrt(var)
-    return ((obs - mean) / np.where(std > 0, std, 1.0)).astype(np.float32)
+    std = np.where(std > 0, std, 1.0)
+    out = np.empty(obs.shape, np.float32)
+    for i in range(0, len(obs), block):
+        out[i:i + block] = (obs[i:i + block] - mean) / std
+    return out
 
 
 def neighbours(ds: Dataset, rows: np.ndarray, k: int) -> np.ndarray:
     """[len(rows), k] the logged steps nearest each queried step, among reference_rows, in
     observations standardized by every logged step's statistics (the step itself counts)."""
     ref = reference_rows(ds.num_steps)
-    scaled = standardize(np.concatenate([ds.observations[rows], ds.observations[ref]]), ds.observations)
+    scaled = standardize(ds.observations[np.concatenate([rows, ref])], ds.observations)
     return ref[nearest(scaled[:len(rows)], scaled[len(rows):], k)]
 
 

@@ -397,7 +397,7 @@ def fingerprint(ds: Dataset) -> str:
     h = hashlib.sha256()
     for arr in (ds.observations, ds.actions, ds.rewards, ds.terminals, ds.timeouts,
                 ds.episode_starts, ds.final_observations):
-        h.update(np.ascontiguousarray(arr).tobytes())
+        h.update(np.ascontiguousarray(arr).data)  # the buffer itself: tobytes() copied every array
     return h.hexdigest()
 
 

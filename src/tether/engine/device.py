@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tether.algos.core import Algorithm, Batch, Spec
+from tether.data import host
 from tether.data.dataset import Dataset
 from tether.engine.record import Settings
 
@@ -26,21 +27,30 @@ class DeviceData(NamedTuple):
 
     @classmethod
     def from_dataset(cls, ds: Dataset) -> DeviceData:
-        """The dataset on the device, once per Dataset on the CPU backend: there the device's
-        buffers are host memory, so the Dataset's observations, final observations, continuous
-        actions and rewards become read-only views of them (one copy of the data in memory, not
-        two) and every later run on the same Dataset reuses them."""
+        """The dataset on the device, once per Dataset on the CPU backend. There the device's
+        buffers are host memory, and an array aligned as tether.data.host makes it (the Parquet
+        reader's) becomes the device buffer itself, with no copy. The Dataset's observations,
+        final observations, continuous actions and rewards then become read-only views of the
+        device's buffers (one copy of the data in memory, not two), and every later run on the
+        same Dataset reuses them. An array the device took as its buffer is made read-only, so
+        that no reference a caller kept can change the data under it."""
         cached = getattr(ds, _CACHE, None)
         if cached is not None and all(a is b for a, b in zip(cached[0], _arrays(ds), strict=True)):
             return cached[1]
-        actions = ds.actions.astype(np.int32) if ds.discrete else ds.actions
-        # device_put, not jnp.asarray: on the CPU backend asarray's transfer peaks at twice the
-        # array (650 MB above the host copy for a 325 MB array), device_put's at once
+        cpu = jax.default_backend() == "cpu"
+        # device_put, not jnp.asarray: on the CPU backend asarray's transfer copies even an
+        # aligned array, and peaked at twice the array (650 MB above the host copy for 325 MB)
+        cast = host.as_aligned if cpu else np.asarray
         data = cls(*(jax.device_put(a) for a in (
-            _with_finals(ds), actions, ds.rewards, ds.terminals.astype(np.float32),
-            ds.next_index.astype(np.int32))))
-        if jax.default_backend() == "cpu":
+            _with_finals(ds), cast(ds.actions, np.int32 if ds.discrete else np.float32), ds.rewards,
+            cast(ds.terminals, np.float32), cast(ds.next_index, np.int32))))
+        if cpu:
             n = ds.num_steps
+            shared = ((ds.observations, data.observations), (ds.final_observations, data.observations),
+                      (ds.actions, data.actions), (ds.rewards, data.rewards))
+            for held, device in shared:  # a caller's reference to an array the device now uses
+                if np.may_share_memory(held, np.asarray(device)):
+                    held.flags.writeable = False
             joint = np.asarray(data.observations)  # zero-copy on CPU: the device buffer itself
             ds.observations, ds.final_observations = joint[:n], joint[n:]
             if not ds.discrete:
@@ -93,15 +103,17 @@ def _arrays(ds: Dataset) -> tuple:
 
 
 def _with_finals(ds: Dataset) -> np.ndarray:
-    """[N + E, d]: every step's observation, then each episode's final one; the Dataset's own
-    buffer where its observations and final observations are the two halves of one array (as
-    the Parquet reader gives them), else a concatenation."""
+    """[N + E, d]: every step's observation, then each episode's final one; a view of the
+    Dataset's own buffer where its observations and final observations are the two halves of one
+    array (as the Parquet reader gives them), else a concatenation."""
     obs, fin = ds.observations, ds.final_observations
-    base = obs.base
-    if (base is not None and fin.base is base and base.ndim == 2 and base.shape[0] == len(obs) + len(fin)
-            and base.dtype == obs.dtype and base.flags.c_contiguous and obs.ctypes.data == base.ctypes.data
+    if (obs.base is not None and fin.base is obs.base and obs.ndim == fin.ndim == 2
+            and obs.shape[1] == fin.shape[1] and obs.dtype == fin.dtype
+            and obs.flags.c_contiguous and fin.flags.c_contiguous
             and fin.ctypes.data == obs.ctypes.data + obs.nbytes):
-        return base
+        # one buffer: obs runs straight into fin, so the rows past obs's end are fin's
+        return np.lib.stride_tricks.as_strided(obs, (len(obs) + len(fin), obs.shape[1]), obs.strides,
+                                               writeable=False)
     return np.concatenate([obs, fin])
 
 

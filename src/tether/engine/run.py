@@ -226,14 +226,15 @@ def train(
 
         feed = Feed(dataset, settings.seed) if streamed else None
         data = feed.window_at(done // settings.chunk_size) if streamed else DeviceData.from_dataset(dataset)
-        if streamed:  # the opening pass and the window's first blocks left freed heap behind
-            jax.block_until_ready(data)
-            release_freed_heap()
         chunk_fn = chunk_runner(algorithm, cfg, spec, settings.batch_size)
         # a streamed dataset's probe is drawn from its sample of whole episodes, under its own bound
         monitor = (diag.make_monitor(algorithm, cfg, spec, dataset.sample() if streamed else dataset,
                                      whole=dataset if streamed else None) if diagnostics else None)
         alarm = diag.Alarm(monitor.scale) if monitor else None
+        # the initialiser's and the monitor's compilations (and a stream's opening pass and first
+        # blocks) left freed heap behind: handed back before the chunk compiles on top of it
+        jax.block_until_ready((carry, data))
+        release_freed_heap()
         for line in metrics if alarm else ():  # a resumed run's alarm, rebuilt from its metrics
             alarm.observe(line)
         stopped, trimmed = None, False

@@ -9,6 +9,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from tether.data import host
 from tether.data.formats.header import header_json, parse_header
 from tether.data.spaces import Discrete
 from tether.errors import DatasetError
@@ -86,7 +87,8 @@ def read(path: Path) -> dict:
     """The Dataset's fields stored in a Parquet file."""
     origin = path.name
     try:
-        with pq.ParquetFile(path, page_checksum_verification=True) as pf:
+        # pre_buffer off: reading a column's row groups ahead held 110 MB more on a 2M x 17 set
+        with pq.ParquetFile(path, page_checksum_verification=True, pre_buffer=False) as pf:
             return _read(pf, origin)
     except (pa.ArrowException, OSError) as e:
         raise unreadable(origin, e) from None
@@ -133,7 +135,7 @@ def _column(
     rows = int(present.sum())
     dtype = DTYPES[t.value_type if vector else t]
     shape = (rows, t.list_size) if vector else (rows,)
-    out = into if into is not None and into.shape == shape and into.dtype == dtype else np.empty(shape, dtype)
+    out = into if into is not None and into.shape == shape and into.dtype == dtype else host.empty(shape, dtype)
     row = filled = 0
     for batch in pf.iter_batches(batch_size=BATCH_ROWS, columns=[name]):
         arr = batch.column(0)
@@ -150,6 +152,7 @@ def _column(
         out[filled : filled + k] = values.reshape(out[filled : filled + k].shape)
         row += len(arr)
         filled += k
+    pa.default_memory_pool().release_unused()  # the batches' pages, before the next column's
     return out
 
 
@@ -191,10 +194,10 @@ def _read(pf: pq.ParquetFile, origin: str) -> dict:
     if "behavior_prob" in pf.schema_arrow.names:
         probs = _column(pf, "behavior_prob", pa.float32(), origin)
     discrete = isinstance(space, Discrete)
-    # observations and final observations as the two halves of one array: the engine's device
-    # copy takes it as it is, with no concatenated copy on the host
+    # observations and final observations as the two halves of one aligned array (tether.data.host):
+    # the CPU backend takes it as its device buffer, with no copy on the host
     t = pf.schema_arrow.field("observation").type if "observation" in pf.schema_arrow.names else None
-    joint = (np.empty((n + len(starts), t.list_size), np.float32)
+    joint = (host.empty((n + len(starts), t.list_size), np.float32)
              if t is not None and pa.types.is_fixed_size_list(t) and t.value_type == pa.float32() else None)
     observations = _column(pf, "observation", VECTOR, origin, into=None if joint is None else joint[:n])
     return dict(
