@@ -79,7 +79,8 @@ def on_chunk(step, lines, written):
     if not first:
         first["rss"] = rss()
 run = train(ds, {algo!r}, {{"hidden": (256, 256)}}, steps={updates}, seeds=1, batch_size=256,
-            chunk_size={chunk}, diagnostics=False, progress=True, on_chunk=on_chunk)
+            chunk_size={chunk}, diagnostics=False, progress=True, on_chunk=on_chunk,
+            keep_programs=False)  # as `tether train` runs it
 out["stages"].append({{"stage": "first chunk trained (device data, compiled programs)",
                        "rss_mb": round(first["rss"], 1), "modules": loaded()}})
 stage("end of training")

@@ -1,6 +1,7 @@
 """tether against d3rlpy 2.8.1: the same IQL, CQL and TD3+BC on the same dataset, in one run.
 
-For each algorithm, tether (this venv, `tether.engine.train`) and then d3rlpy (its own venv,
+For each algorithm, tether (this venv, `tether.engine.train` with keep_programs=False, as the
+`tether train` command runs one run per process) and then d3rlpy (its own venv,
 .venv-peers, through benchmarks/peers_d3rlpy.py) each train in a fresh subprocess for --steps
 updates of batch 256 with 256×256 networks, one after the other, never at the same time. Reported
 per side: steps/s as the median of the timed windows of --window updates after the first (the
@@ -184,7 +185,7 @@ def tether_worker(a: argparse.Namespace) -> dict:
     overrides["hidden"] = tuple(overrides["hidden"])
     t_train = time.perf_counter()
     run = engine.train(ds, a.algo, overrides, steps=a.steps, seed=a.seed, batch_size=a.batch_size,
-                       chunk_size=a.window, progress=False)
+                       chunk_size=a.window, progress=False, keep_programs=False)  # as `tether train`
     t_end = time.perf_counter()
     sys.path.insert(0, str(PEER_SCRIPT.parent))
     from peers_d3rlpy import (  # the same as the d3rlpy side's, run in this venv

@@ -238,3 +238,23 @@ def test_a_box_built_from_lists_is_hashable_and_equal_to_its_tuple_twin():
     box = Box([-1, 0], np.array([1.0, 2.0]))
     assert box == Box((-1.0, 0.0), (1.0, 2.0)) and hash(box) == hash(Box((-1.0, 0.0), (1.0, 2.0)))
     assert box.low == (-1.0, 0.0) and all(isinstance(x, float) for x in box.high)
+
+
+def test_keep_programs_false_drops_the_initialiser_and_the_search_once_used(tiny_continuous):
+    """`tether train` (one run per process) drops the compiled programs only a run's start uses;
+    by default they are kept for the next run in the process."""
+    from tether import algos
+    from tether.algos.core import Spec
+    from tether.data import audit
+    from tether.engine import device
+
+    algorithm, cfg, _ = algos.configure("bc", {"hidden": (8,)}, "continuous")
+    spec = Spec(tiny_continuous.obs_dim, tiny_continuous.action_space)
+    initializer = device._initializer(algorithm, spec, cfg)
+    kept = train(tiny_continuous, "bc", {"hidden": (8,)}, steps=2, chunk_size=2, batch_size=4, progress=False)
+    assert initializer._cache_size() == 1 and audit._merge_jit._cache_size() >= 1
+    dropped = train(tiny_continuous, "bc", {"hidden": (8,)}, steps=2, chunk_size=2, batch_size=4, progress=False,
+                    keep_programs=False)
+    assert initializer._cache_size() == 0 and audit._merge_jit._cache_size() == 0
+    for a, b in zip(jax.tree.leaves(kept.state), jax.tree.leaves(dropped.state), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -425,7 +425,8 @@ def train(algo, dataset_path, steps, seeds, seed, out, resume, batch_size, chunk
                        checkpoint_every=checkpoint_every, out=out, resume=resume,
                        dataset_path=str(Path(dataset_path).resolve())
                        if Path(dataset_path).exists() else dataset_path,
-                       diagnostics=not no_diagnostics, stop_on_divergence=stop_on_divergence)
+                       diagnostics=not no_diagnostics, stop_on_divergence=stop_on_divergence,
+                       keep_programs=False)  # one run in this process
     last = {m["seed"]: m for m in run.metrics}
     keys = [k for k in ("loss", "q_data", "q_ood", "td_error", "accuracy", "ood_gap", "q_above_bound",
                         "policy_unsupported") if k in next(iter(last.values()))]

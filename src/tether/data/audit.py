@@ -93,6 +93,13 @@ def _merge_block(q, block, best_d, best_i, start, valid, k):
 _merge_jit = None
 
 
+def release_search() -> None:
+    """Drop the neighbour search's compiled program from memory (the next search compiles or
+    loads it again): a process that searches once need not hold it while it trains."""
+    if _merge_jit is not None:
+        _merge_jit.clear_cache()
+
+
 def neighbour_action_shares(ds: Dataset, rows: np.ndarray, k: int = NEIGHBOURS) -> np.ndarray:
     """[len(rows), n]: per queried step, the share of each action among its k nearest logged steps
     (standardized observations; the step itself counts as one of them). Discrete only."""

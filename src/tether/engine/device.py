@@ -156,10 +156,17 @@ def chunk_runner(algorithm: Algorithm, cfg, spec: Spec, batch_size: int, data_ax
     return lambda carry, data, length: run(carry, data, length)
 
 
-def init_states(algorithm: Algorithm, spec: Spec, cfg, settings: Settings):
-    """Every seed's initial state, stacked on a leading axis."""
+def init_states(algorithm: Algorithm, spec: Spec, cfg, settings: Settings, keep_program: bool = True):
+    """Every seed's initial state, stacked on a leading axis; `keep_program` False drops the
+    compiled initialiser from memory once it ran (a later run of the same algorithm, config and
+    spec compiles it, or loads it from the compilation cache, again)."""
     keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(s), 0) for s in settings.seed_values])
-    return _initializer(algorithm, spec, cfg)(keys)
+    initializer = _initializer(algorithm, spec, cfg)
+    states = initializer(keys)
+    if not keep_program:
+        jax.block_until_ready(states)
+        initializer.clear_cache()
+    return states
 
 
 @lru_cache(maxsize=64)

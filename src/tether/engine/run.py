@@ -16,6 +16,7 @@ import numpy as np
 from tether import algos
 from tether import diagnostics as diag
 from tether.algos.core import Algorithm, Spec, normalizer, observation_stats, reward_scale
+from tether.data.audit import release_search
 from tether.data.dataset import Dataset, metadata_gamma
 from tether.engine.device import (
     DeviceData,
@@ -181,6 +182,7 @@ def train(
     diagnostics: bool = True,
     stop_on_divergence: bool = False,
     on_chunk=None,
+    keep_programs: bool = True,
 ) -> Run:
     """Train `seeds` independent runs of `algo` on `dataset` for `steps` updates each.
 
@@ -196,6 +198,10 @@ def train(
     checkpoint)` is called after each chunk with its metric lines (one per seed) and the path of
     the checkpoint written for it (None when none was), once the folder holds them: the hook a
     scheduler (tether.trials on Ray Tune) reports progress and checkpoints through.
+    `keep_programs` False drops the programs only a run's start uses (the initialiser, the
+    monitor's neighbour search) from memory once they ran, instead of keeping them for a later
+    run in the same process: the command line's `tether train`, one run per process, does so
+    (about 25 MB less held while training IQL 256×256).
     """
     streamed = getattr(dataset, "streamed", False)  # tether.data.stream, read a block at a time
     if not isinstance(dataset, Dataset) and not streamed:
@@ -216,7 +222,7 @@ def train(
     record = RunConfig(algorithm, cfg, settings, spec, DatasetRef.of(dataset, dataset_path),
                        bool(diagnostics), bool(stop_on_divergence))
 
-    carry = init_states(algorithm, spec, cfg, settings), init_keys(settings)
+    carry = init_states(algorithm, spec, cfg, settings, keep_program=keep_programs), init_keys(settings)
     done, metrics = 0, []
     folder = RunFolder(out) if out is not None else None
     # one writer per run folder, for the run's whole life: a second is refused with our PID
@@ -231,6 +237,8 @@ def train(
         monitor = (diag.make_monitor(algorithm, cfg, spec, dataset.sample() if streamed else dataset,
                                      whole=dataset if streamed else None) if diagnostics else None)
         alarm = diag.Alarm(monitor.scale) if monitor else None
+        if monitor is not None and not keep_programs:
+            release_search()
         # the initialiser's and the monitor's compilations (and a stream's opening pass and first
         # blocks) left freed heap behind: handed back before the chunk compiles on top of it
         jax.block_until_ready((carry, data))
