@@ -6,6 +6,7 @@ relative, and a string that names a tether module (an importlib.import_module ta
 from __future__ import annotations
 
 import ast
+import functools
 import json
 import os
 import subprocess
@@ -99,7 +100,10 @@ def _owner(target: str) -> str | None:
     return target or None
 
 
-def _graph() -> dict[str, dict[str, int]]:
+@functools.cache
+def graph() -> dict[str, dict[str, int]]:
+    """Every tether module's imports of other tether modules, with a line of each (built on first
+    use: both test workers collect this file, one runs it)."""
     graph: dict[str, dict[str, int]] = {}
     for name, path in MODULES.items():
         edges: dict[str, int] = {}
@@ -112,8 +116,6 @@ def _graph() -> dict[str, dict[str, int]]:
         graph[name] = edges
     return graph
 
-
-GRAPH = _graph()
 
 
 def _layer(module: str) -> int:
@@ -132,10 +134,10 @@ def _where(module: str, line: int) -> str:
 
 def test_the_graph_is_seen():
     # a parser that sees nothing passes every rule: these edges exist, one of each kind
-    assert "tether.data.dataset" in GRAPH["tether.engine.run"]  # module level, absolute
-    assert "tether.rollouts" in GRAPH["tether.lesson"]  # function-local
-    assert "tether.report.lesson" in GRAPH["tether.report"]  # relative or absolute in a package
-    assert "tether.data.formats.parquet" in GRAPH["tether.data.formats"]  # importlib by name
+    assert "tether.data.dataset" in graph()["tether.engine.run"]  # module level, absolute
+    assert "tether.rollouts" in graph()["tether.lesson"]  # function-local
+    assert "tether.report.lesson" in graph()["tether.report"]  # relative or absolute in a package
+    assert "tether.data.formats.parquet" in graph()["tether.data.formats"]  # importlib by name
     assert len(MODULES) > 60
 
 
@@ -150,17 +152,17 @@ def test_no_cycles():
     def visit(m):  # depth first; a grey node met again closes a cycle
         state[m] = "grey"
         stack.append(m)
-        for nxt in sorted(GRAPH[m]):
+        for nxt in sorted(graph()[m]):
             if state.get(nxt) == "grey":
                 chain = stack[stack.index(nxt):] + [nxt]
-                cycles.append(" → ".join(f"{a} ({_where(a, GRAPH[a][b])})"
+                cycles.append(" → ".join(f"{a} ({_where(a, graph()[a][b])})"
                                          for a, b in zip(chain, chain[1:], strict=False)) + f" → {nxt}")
             elif nxt not in state:
                 visit(nxt)
         stack.pop()
         state[m] = "black"
 
-    for m in sorted(GRAPH):
+    for m in sorted(graph()):
         if m not in state:
             visit(m)
     assert not cycles, "import cycles:\n" + "\n".join(cycles)
@@ -168,7 +170,7 @@ def test_no_cycles():
 
 def test_no_import_reaches_up_the_stack():
     upward = []
-    for module, edges in sorted(GRAPH.items()):
+    for module, edges in sorted(graph().items()):
         for target, line in sorted(edges.items()):
             low, high = _layer(module), _layer(target)
             if high > low:
