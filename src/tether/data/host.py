@@ -16,7 +16,7 @@ ALIGN = 64  # bytes: the alignment at which the CPU client aliases a host buffer
 def empty(shape: int | tuple[int, ...], dtype) -> np.ndarray:
     """An uninitialised C-contiguous array whose data start on an ALIGN-byte boundary."""
     dtype = np.dtype(dtype)
-    shape = (shape,) if isinstance(shape, int) else tuple(shape)
+    shape = (int(shape),) if np.ndim(shape) == 0 else tuple(int(n) for n in shape)
     nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
     raw = np.empty(nbytes + ALIGN, np.uint8)
     start = -raw.ctypes.data % ALIGN
