@@ -1,5 +1,7 @@
 """The online ε-greedy loop around the same update (the lesson's "off-policy is not offline")."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -154,7 +156,9 @@ def test_finetune_continues_a_run_folder_into_a_new_one(tmp_path):
     assert run_cli("evaluate", tmp_path / "tuned", "--env", "Pendulum-v1", "--episodes", "1").returncode == 0
     # options of the tabular path, a second run into the same folder, another log: one line each
     assert_one_line_error(run_cli("finetune", tmp_path / "run", "--env", "Pendulum-v1", "--budget", "10",
-                                  "--stages", "2", "--out", tmp_path / "x"), "--stages apply to a fit folder")
+                                  "--blocks", "2", "--out", tmp_path / "x"), "--blocks apply to a fit folder")
+    assert_one_line_error(run_cli("finetune", tmp_path / "run", "--env", "Pendulum-v1", "--budget", "10",
+                                  "--stages", "2", "--out", tmp_path / "x"), "0 chunks of 500 steps, fewer than the 2")
     assert_one_line_error(run_cli("finetune", tmp_path / "run", "--env", "Pendulum-v1", "--budget", "10"),
                           "give --out")
     assert_one_line_error(run_cli("finetune", tmp_path / "run", "--env", "Pendulum-v1", "--budget", "10",
@@ -168,3 +172,60 @@ def test_finetune_continues_a_run_folder_into_a_new_one(tmp_path):
                                   "--data", tmp_path / "log.parquet", "--out", tmp_path / "z"),
                           "CartPole-v1 does not match the run")
     assert not (tmp_path / "z").exists()
+
+
+def test_a_staged_finetune_of_a_run_rolls_a_falling_seed_back_and_keeps_a_holding_one(tmp_path):
+    """`tether finetune RUN --stages K`: in each stage a seed whose realised return falls below
+    its floor (the log's behaviour in stage 1) by more than the margin is restored to the stage's
+    start, and the stage stops; one that holds keeps what it learned. The log's rewards set the
+    floor: 0 per step, which Pendulum never reaches, makes every seed fall; −100 per step, which
+    it always beats, makes none."""
+    import dataclasses
+
+    import jax
+
+    import tether
+    from helpers import assert_one_line_error, run_cli
+    from tether.online import STAGES_FILE, finetune_run
+
+    log = _pendulum_log(600)
+    log.save(tmp_path / "log.parquet")
+    trained = run_cli("train", "--algo", "iql", "--dataset", tmp_path / "log.parquet", "--steps", "100", "--seeds", "2",
+                      "--chunk-size", "100", "--set", "hidden=16,16", "--out", tmp_path / "run", "--no-diagnostics")
+    assert trained.returncode == 0, trained.stderr
+    offline = tether.load_run(tmp_path / "run")
+    for reward, falls in ((0.0, True), (-100.0, False)):
+        same = dataclasses.replace(log, rewards=np.full_like(log.rewards, reward))
+        tuned = finetune_run(tmp_path / "run", "Pendulum-v1", 1000, tmp_path / f"tuned{reward}", data=same,
+                             chunk_size=50, stages=2, margin=1.0, progress=False)
+        record = json.loads((tmp_path / f"tuned{reward}" / STAGES_FILE).read_text())
+        rows = record["rows"]
+        assert [(r["stage"], r["seed"]) for r in rows] == [(1, 0), (1, 1), (2, 0), (2, 1)]
+        assert record["behavior"]["mean"] == pytest.approx(200 * reward)  # three 200-step episodes
+        assert rows[0]["floor"] == pytest.approx(200 * reward - 1.0)  # the behaviour's bound, less the margin
+        assert record["rollbacks"] == sum(r["rolled_back"] for r in rows)
+        leaves = zip(jax.tree.leaves(tuned.state), jax.tree.leaves(offline.state), strict=True)
+        if falls:
+            # episodes end at steps 199 and 400: the rule fires after the 9th chunk of 10, in each stage
+            assert all(r["rolled_back"] and r["episodes"] == 2 and r["steps"] == 450 for r in rows)
+            assert all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in leaves)  # the start, restored
+        else:
+            assert not any(r["rolled_back"] for r in rows[:2]) and all(r["steps"] == 500 for r in rows[:2])
+            assert all(r["episodes"] == 2 and r["realised"] > r["floor"] for r in rows[:2])
+            assert not all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in leaves)
+            # stage 2's floor is each seed's own stage-1 bound, less the margin
+            assert [r["floor"] for r in rows[2:]] == pytest.approx([r["realised_lower"] - 1.0 for r in rows[:2]])
+        assert tuned.step == rows[0]["steps"] + rows[2]["steps"]
+        assert sorted({m["stage"] for m in tuned.metrics}) == [1, 2]
+        steps = [m["step"] for m in tuned.metrics if m["seed"] == 0]
+        assert steps == sorted(steps) and steps[-1] == tuned.step
+    assert_one_line_error(run_cli("finetune", tmp_path / "run", "--env", "Pendulum-v1", "--budget", "400",
+                                  "--margin", "1", "--out", tmp_path / "m"), "--margin applies to a staged")
+    # the command, on the log whose behaviour no seed reaches: each stage is one chunk, rolled back at its end
+    dataclasses.replace(log, rewards=np.zeros_like(log.rewards)).save(tmp_path / "perfect.parquet")
+    proc = run_cli("finetune", tmp_path / "run", "--env", "Pendulum-v1", "--budget", "1000", "--stages", "2",
+                   "--data", tmp_path / "perfect.parquet", "--out", tmp_path / "cli")
+    assert proc.returncode == 0, proc.stderr
+    said = [line for line in proc.stdout.splitlines() if line.startswith("stage ")]
+    assert len(said) == 4 and all(line.endswith("rolled back to the stage's start") for line in said), said
+    assert (tmp_path / "cli" / STAGES_FILE).is_file()

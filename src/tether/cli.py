@@ -706,12 +706,14 @@ def fit_command(data, mapping, budget, out, resume, seed, method, ray) -> None:
 @click.option("--budget", type=_range("budget_episodes"), required=True,
               help="Online episodes in all (a fit), or environment steps per seed (a run).")
 @click.option("--stages", type=_range("stages"), default=4, show_default=True,
-              help="Stages the budget is released in; each after the first opens with a gate.")
+              help="Stages the budget is released in (a fit: each after the first opens with a gate; "
+                   "a run: 1 unless given, a rollback rule in each).")
 @click.option("--blocks", type=_range("blocks"), default=5, show_default=True,
               help="Blocks per stage: the realised return is checked against the rollback rule after each.")
 @click.option("--margin", type=_range("rollback_margin"), default=None,
               help="Roll a new policy back when its realised mean falls below the previous policy's lower "
-                   "bound by more than this (units of return) [default: 5% of the log's range of returns].")
+                   "bound by more than this (units of return) [default: 5% of the log's range of returns; "
+                   "a run: staged only].")
 @click.option("--n-wedge", "n_wedge", type=_range("n_wedge"), default=None,
               help="N∧ of the stages' SPIBB re-planning [default: the fit's SPIBB table's, else 10].")
 @click.option("--data", default=None, help="The log the fit was given [default: what its decision.json names].")
@@ -734,25 +736,41 @@ def finetune_command(fit_dir, env_id, budget, stages, blocks, margin, n_wedge, d
     (episodes/*.parquet).
 
     A run folder (`tether train`'s --out): every seed acts online in ENV_ID for --budget steps,
-    updating on batches drawn --offline-share from its log and the rest from its own episodes
-    (no stages or gate); OUT (required) is the new run folder."""
+    updating on batches drawn --offline-share from its log and the rest from its own episodes;
+    OUT (required) is the new run folder. With --stages K (2 or more) the steps come in K stages,
+    and a seed whose realised return in a stage falls below its floor by more than --margin (the
+    behaviour's lower bound in stage 1, then its own last stage's) is rolled back to the stage's
+    start, and the stage stops; OUT/finetune.json says so per stage and seed (no gate before a
+    stage on a run)."""
     if (Path(fit_dir) / "config.json").is_file():  # a run folder's record (engine.folder.CONFIG_FILE, not
         # imported: the engine brings JAX, which a fit's finetune never needs)
         ctx = click.get_current_context()
-        fit_only = [f"--{name.replace('_', '-')}" for name in ("stages", "blocks", "margin", "n_wedge", "scratch",
-                                                               "resume", "seed")
-                    if ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE]
+        given = {name for name in ("stages", "blocks", "margin", "n_wedge", "scratch", "resume", "seed")
+                 if ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE}
+        fit_only = [f"--{name.replace('_', '-')}" for name in ("blocks", "n_wedge", "scratch", "resume", "seed")
+                    if name in given]
         if fit_only:
             raise click.UsageError(f"{', '.join(fit_only)} apply to a fit folder; {fit_dir} is a run folder")
         if out is None:
             raise click.UsageError("a run folder is continued into a new one: give --out")
-        from tether.online import finetune_run
+        stages = stages if "stages" in given else 1  # a run goes online in one stage unless told
+        if "margin" in given and stages == 1:
+            raise click.UsageError("--margin applies to a staged fine-tune of a run: give --stages 2 or more")
+        from tether.online import STAGES_FILE, finetune_run
 
-        tuned = finetune_run(fit_dir, env_id, budget, out, data=data, offline_share=offline_share)
+        tuned = finetune_run(fit_dir, env_id, budget, out, data=data, offline_share=offline_share,
+                             stages=stages, margin=margin)
         last = {m["seed"]: m.get("episode_return") for m in tuned.metrics}
         shown = ", ".join(f"seed {s}: {'—' if r is None else f'{r:.4g}'}" for s, r in last.items())
         print(f"{tuned.algo.name}: {tuned.step:,} online steps × {len(tuned.seeds)} seeds in {env_id}, "
               f"{100 * offline_share:g} % of each batch from the log")
+        if stages > 1:
+            record = json.loads((tuned.path / STAGES_FILE).read_text())
+            for row in record["rows"]:
+                said = "—" if row["realised"] is None else f"{row['realised']:.4g}"
+                print(f"stage {row['stage']}, seed {row['seed']}: {row['steps']:,} steps, {row['episodes']} episodes, "
+                      f"realised {said} (floor {row['floor']:.4g})"
+                      + (": rolled back to the stage's start" if row["rolled_back"] else ""))
         print(f"last chunk's episode return: {shown}")
         print(f"run: {tuned.path}")
         return

@@ -196,6 +196,8 @@ STREAM_BLOCK_ROWS = 16_384
 # The numeric arguments of the public functions, by name: one name means one thing everywhere
 # (tether.train's seed and tether.evaluate's seed are both SEED). The engine's Settings check
 # theirs here too, so a run record read back is held to the same rule.
+ROLLBACK_MARGIN_SHARE = 0.05  # rollback_margin's default: this share of the range of the log's returns
+
 ARGUMENTS: dict[str, Domain] = {
     "steps": COUNT,
     "seeds": COUNT,
@@ -217,7 +219,7 @@ ARGUMENTS: dict[str, Domain] = {
     "budget_episodes": COUNT,  # tether finetune's online budget
     "stages": COUNT,
     "blocks": COUNT,  # checks of a stage's realised return
-    "rollback_margin": Maybe(Real(0.0)),  # in units of return; none: a share of the log's range
+    "rollback_margin": Maybe(Real(0.0)),  # in units of return; none: ROLLBACK_MARGIN_SHARE of the log's range
     "n_wedge": Maybe(Real(0.0)),  # SPIBB's N∧: 0 bootstraps nothing; none: the fit's
     "gate_bootstrap": Int(20),  # resamples behind a gate's interval: fewer give no 95% tail
     "offline_share": SHARE,  # of each fine-tuning batch drawn from the logged data

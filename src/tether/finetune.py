@@ -32,11 +32,12 @@ import numpy as np
 
 from tether.atomic import atomic_write
 from tether.data.dataset import Dataset, fingerprint, load_file
+from tether.data.summary import mean_interval
+from tether.domains import ROLLBACK_MARGIN_SHARE
 from tether.errors import ConfigError
 
 STATE_FILE, REPORT_FILE = "finetune.json", "report.html"
 PLAN_SHARE = 0.6  # of each stage's online episodes: to the planning pool; the rest to the held-out one
-MARGIN_SHARE = 0.05  # the default margin: this share of the range of the log's returns
 DEFAULT_N_WEDGE = 10.0  # N∧ of the re-planning where the fit deployed no SPIBB table to take it from
 START = "the fit's recommendation"
 VERSION = 1
@@ -242,13 +243,6 @@ def _sizes(total: int, parts: int) -> list[int]:
     return [total // parts + (1 if i < total % parts else 0) for i in range(parts)]
 
 
-def _interval(returns: np.ndarray) -> tuple[float, float, float]:
-    """The mean and its normal 95% interval."""
-    m = float(returns.mean())
-    half = 1.96 * float(returns.std(ddof=1)) / np.sqrt(len(returns)) if len(returns) > 1 else float("nan")
-    return m, m - half, m + half
-
-
 # ---------------------------------------------------------------------- the whole job
 
 
@@ -259,7 +253,7 @@ def finetune(fit_dir, env: str, budget: int, *, stages: int = 4, blocks: int = 5
     """Continue the fit in `fit_dir` online in `env` (a gymnasium id whose spaces are the log's)
     for `budget` episodes in `stages` stages of `blocks` blocks; see the module's docstring.
     `data` the log (default: what decision.json names); `margin` in units of return (default
-    MARGIN_SHARE of the log's range of returns); `n_wedge` the re-planning's N∧ (default: the
+    ROLLBACK_MARGIN_SHARE of the log's range of returns); `n_wedge` the re-planning's N∧ (default: the
     fit's SPIBB table's, else DEFAULT_N_WEDGE); `out` (default: finetune-<fit folder>)."""
     from tether.data.registry import load_any
     from tether.domains import argument, arguments
@@ -289,7 +283,7 @@ def finetune(fit_dir, env: str, budget: int, *, stages: int = 4, blocks: int = 5
     check_env(env, log)
     gamma = dataset_gamma(log, None)
     returns = log.discounted_returns(gamma)
-    margin = MARGIN_SHARE * float(returns.max() - returns.min()) if margin is None else margin
+    margin = ROLLBACK_MARGIN_SHARE * float(returns.max() - returns.min()) if margin is None else margin
     n_wedge = said["n_wedge"] if n_wedge is None else n_wedge
 
     folder = Path(out) if out is not None else Path(f"finetune-{fit_dir.resolve().name}")
@@ -380,7 +374,7 @@ def finetune(fit_dir, env: str, budget: int, *, stages: int = 4, blocks: int = 5
                 say(f"{track} stage {k}: realised {stage_returns[:stop].mean():.4g} after {stop} episodes fell below "
                     f"the previous policy's lower bound {previous_lower:.4g} by more than {margin:.4g}: "
                     f"{acting.name} restored")
-            mean, lo, hi = _interval(stage_returns)
+            mean, lo, hi = mean_interval(stage_returns)
             row.update(episodes=int(len(stage_returns)), realised=mean, realised_lower=lo, realised_upper=hi,
                        rolled_back_after=stop, deployed_after=acting.name,
                        true_value_after=true_of(acting))

@@ -10,6 +10,8 @@ suite's continuous behaviour policies with SAC, and it continues an offline run 
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
@@ -21,9 +23,10 @@ import numpy as np
 
 from tether import algos
 from tether.algos.core import Batch, Spec
+from tether.atomic import atomic_write
 from tether.data.dataset import Dataset
 from tether.data.spaces import Discrete, space_from_gymnasium
-from tether.domains import argument
+from tether.domains import ROLLBACK_MARGIN_SHARE, argument
 from tether.engine import (
     DeviceData,
     Run,
@@ -96,6 +99,7 @@ class Chunk(NamedTuple):
     valid: np.ndarray  # [seeds, chunk] False on the steps spent resetting (not transitions)
     truncated: np.ndarray  # [seeds, chunk] the time limit cut the episode (not a termination)
     lines: list[dict]  # the metric lines written for the chunk
+    finished: list[list[float]]  # per seed, the return of each episode that ended in the chunk
 
 
 def train_online(
@@ -117,6 +121,7 @@ def train_online(
     start: Run | None = None,
     offline: Dataset | None = None,
     offline_share: float = 0.5,
+    salt: int = 0,
 ) -> Run:
     """`steps` environment steps per seed, one update per step once `learning_starts` have passed.
 
@@ -129,7 +134,9 @@ def train_online(
     sample (SAC's tanh-Gaussian), after `learning_starts` steps of uniformly random actions.
     The run's metrics add `episode_return` (mean of the episodes finished in each chunk) and, for
     ε-greedy, `epsilon` to the algorithm's own. Time-limit truncations are stored as
-    non-terminal: the update bootstraps from the observation the limit cut at.
+    non-terminal: the update bootstraps from the observation the limit cut at. A `salt` other
+    than 0 draws other environment resets and exploration for the same seeds (the stages of a
+    fine-tune, each a call of its own).
     """
     if chunk_size < 2:
         raise ConfigError(f"chunk_size must be at least 2 for online training, got {chunk_size}")
@@ -180,7 +187,8 @@ def train_online(
     if discrete:
         policy = per_seed(algorithm.greedy, cfg, spec)
     else:
-        explore_base = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(s), 2)
+        explore_base = jnp.stack([jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(s), 2), salt)
+                                  if salt else jax.random.fold_in(jax.random.PRNGKey(s), 2)
                                   for s in range(seed, seed + seeds)])
 
         @jax.jit
@@ -194,8 +202,10 @@ def train_online(
     offline_rows = round(offline_share * batch_size) if logged is not None else 0
     axis = Mixed(None, 0, offline_rows) if logged is not None else 0  # the log is shared by the seeds
     learn = chunk_runner(algorithm, cfg, spec, batch_size, data_axis=axis)
-    rng = np.random.default_rng(seed)
-    obs, _ = env.reset(seed=[seed * 1000 + i for i in range(seeds)])
+    rng = np.random.default_rng([seed, salt] if salt else seed)
+    resets = ([seed * 1000 + i for i in range(seeds)] if not salt else
+              [int(np.random.SeedSequence([seed, salt, i]).generate_state(1)[0]) for i in range(seeds)])
+    obs, _ = env.reset(seed=resets)
     just_reset = np.zeros(seeds, dtype=bool)
     episode_return = np.zeros(seeds)
     size, done, metrics, run_state = 0, 0, [], (state, key)
@@ -251,7 +261,8 @@ def train_online(
                     line["episode_return"] = float(np.mean(finished[i])) if finished[i] else None
                 metrics.extend(lines)
                 if on_chunk is not None:
-                    on_chunk(Chunk(done, run_state[0], chunk_rows, mask, np.stack(cut, axis=1), lines))
+                    on_chunk(Chunk(done, run_state[0], chunk_rows, mask, np.stack(cut, axis=1), lines,
+                                   [[float(r) for r in f] for f in finished]))
                 advance(chunk_size)
     finally:
         env.close()
@@ -278,7 +289,7 @@ def _fill_invalid(rows: Replay, mask: np.ndarray) -> Replay:
 def finetune_online(run: Run, env_id: str, *, steps: int, offline: Dataset | None = None,
                     offline_share: float = 0.5, batch_size: int = 256, chunk_size: int = 500,
                     epsilon: float = 0.0, progress: bool = True,
-                    on_chunk: Callable[[Chunk], None] | None = None) -> Run:
+                    on_chunk: Callable[[Chunk], None] | None = None, salt: int = 0) -> Run:
     """An offline run continued online for `steps` environment steps per seed, every seed in its
     own environment: it acts with its policy (continuous: its own sampler; discrete: greedy, or
     ε-greedy with `epsilon`), collects one chunk, then updates once per step on batches that draw
@@ -290,15 +301,98 @@ def finetune_online(run: Run, env_id: str, *, steps: int, offline: Dataset | Non
     return train_online(env_id, steps=steps, batch_size=batch_size, chunk_size=chunk_size,
                         learning_starts=chunk_size, epsilon_start=epsilon, epsilon_end=epsilon,
                         epsilon_decay_steps=1, progress=progress, on_chunk=on_chunk, start=run,
-                        offline=offline, offline_share=offline_share)
+                        offline=offline, offline_share=offline_share, salt=salt)
+
+
+MIN_EPISODES = 2  # the rollback rule waits for this many episodes of a seed in a stage
+STAGES_FILE = "finetune.json"  # a staged fine-tune's stages, in its run folder
+
+
+class _Fell(Exception):
+    """Raised from a stage's chunk hook: these seeds' realised return fell through their floor."""
+
+    def __init__(self, seeds: list[int]):
+        self.seeds = seeds
+
+
+def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, margin: float | None = None,
+           offline_share: float = 0.5, batch_size: int = 256, chunk_size: int = 500,
+           progress: bool = True) -> tuple[Run, dict]:
+    """`run` continued online for `steps` environment steps per seed, released in `stages` stages
+    (whole chunks each), with the rollback rule: while a stage runs, once a seed has finished
+    MIN_EPISODES episodes in it, a mean return of those below its floor minus `margin` stops the
+    stage, and that seed's state (parameters and optimiser) goes back to the stage's start, the
+    policy deployed before. The other seeds keep what they learned up to that chunk. A seed's
+    floor is the lower end of the 95 % interval of the log's episode returns (the behaviour) in
+    stage 1, then of its own realised returns in its last stage that was not rolled back.
+    `margin` (units of return) defaults to ROLLBACK_MARGIN_SHARE of the range of the log's returns.
+    Each stage acts from resets of its own (finetune_online's salt). Returns the run, its
+    metric lines numbered by step across the stages and marked with their stage, and the record
+    of the stages (what finetune.json holds)."""
+    from tether.data.summary import mean_interval
+
+    chunks = int(steps) // chunk_size
+    if stages > chunks:
+        raise ConfigError(f"--budget {steps} is {chunks} chunks of {chunk_size} steps, fewer than the {stages} "
+                          "stages: every stage needs at least one")
+    sizes = np.diff(np.linspace(0, chunks, stages + 1).round().astype(int)) * chunk_size
+    returns = log.episode_returns
+    margin = ROLLBACK_MARGIN_SHARE * float(returns.max() - returns.min()) if margin is None else float(margin)
+    behaviour = mean_interval(returns)
+    n_seeds = len(run.seeds)
+    floors = [behaviour[1]] * n_seeds
+    state, metrics, rows, done = run.state, [], [], 0
+    for k, n in enumerate(sizes, start=1):
+        seen, last, lines = [[] for _ in range(n_seeds)], [], []
+
+        def hook(chunk: Chunk, seen=seen, last=last, lines=lines) -> None:
+            last[:] = [chunk]
+            lines.extend(chunk.lines)
+            for i, finished in enumerate(chunk.finished):
+                seen[i].extend(finished)
+            fell = [i for i in range(n_seeds) if len(seen[i]) >= MIN_EPISODES and np.isfinite(floors[i])
+                    and np.mean(seen[i]) < floors[i] - margin]
+            if fell:
+                raise _Fell(fell)
+
+        fell: list[int] = []
+        try:
+            finetune_online(dataclasses.replace(run, state=state), env_id, steps=int(n), offline=log,
+                            offline_share=offline_share, batch_size=batch_size, chunk_size=chunk_size,
+                            progress=progress, on_chunk=hook, salt=k)
+        except _Fell as stop:
+            fell = stop.seeds
+        kept = np.array([i not in fell for i in range(n_seeds)])
+        state = jax.tree.map(lambda new, old, kept=kept: jnp.where(kept.reshape((-1,) + (1,) * (new.ndim - 1)),
+                                                                   new, old), last[0].state, state)
+        acted = last[0].step
+        for line in lines:
+            line.update(step=line["step"] + done, stage=k)
+        metrics += lines
+        for i in range(n_seeds):
+            mean, lower, upper = mean_interval(seen[i]) if seen[i] else (None, None, None)
+            rows.append({"stage": k, "seed": run.seeds[i], "steps": int(acted), "episodes": len(seen[i]),
+                         "realised": mean, "realised_lower": lower, "realised_upper": upper,
+                         "floor": floors[i] - margin, "rolled_back": i in fell})
+            if i not in fell and len(seen[i]) >= MIN_EPISODES:
+                floors[i] = lower
+        done += acted
+    record = {"stages": int(stages), "margin": margin, "min_episodes": MIN_EPISODES,
+              "behavior": dict(zip(("mean", "lower", "upper"), behaviour, strict=True)),
+              "rollbacks": sum(r["rolled_back"] for r in rows), "rows": rows}
+    settings = dataclasses.replace(run.settings, steps=int(done), chunk_size=chunk_size, batch_size=batch_size)
+    return Run(run.algo, run.config, run.spec, settings, state, int(done), metrics), record
 
 
 def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_share: float = 0.5,
-                 batch_size: int = 256, chunk_size: int = 500, progress: bool = True) -> Run:
+                 batch_size: int = 256, chunk_size: int = 500, stages: int = 1, margin: float | None = None,
+                 progress: bool = True) -> Run:
     """`tether finetune RUN`: the run folder `run_dir` continued online (finetune_online) for
-    `steps` environment steps per seed, with the dataset it was trained on (or `data`) as the
-    offline half of the replay; the result is a new run folder `out` (config.json, metrics.jsonl
-    with each chunk's episode_return, params.msgpack) that evaluate, export and ope read."""
+    `steps` environment steps per seed, with the dataset it was trained on (or `data`, a path
+    or a Dataset) as the offline half of the replay; the result is a new run folder `out` (config.json, metrics.jsonl
+    with each chunk's episode_return, params.msgpack) that evaluate, export and ope read. With
+    `stages` above 1 the steps are released in stages under the rollback rule (`staged`), and
+    `out` holds finetune.json, each stage's realised return and rollback per seed."""
     from tether.data.dataset import fingerprint
     from tether.data.registry import load_any
     from tether.engine import DatasetRef, RunFolder, load_run
@@ -314,17 +408,28 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
     source = data if data is not None else (ref.path if ref is not None else None)
     if source is None:
         raise ConfigError(f"{run_dir} does not record the path of the dataset it was trained on; give it with --data")
-    log = load_any(source)
+    log = source if isinstance(source, Dataset) else load_any(source)
     if data is None and ref.sha256 and fingerprint(log) != ref.sha256:
         raise ConfigError(f"{source} is not the dataset {run_dir} was trained on (its SHA-256 differs); "
                           f"give the log to use with --data")
+    stages = argument("stages", stages)
+    if stages == 1 and margin is not None:
+        raise ConfigError("a rollback margin applies to a staged fine-tune: give 2 or more stages")
     settings = Settings(int(steps), len(run.seeds), run.settings.seed, int(batch_size), int(chunk_size))
-    record = RunConfig(run.algo, run.config, settings, run.spec, DatasetRef.of(log, str(source)))
+    record = RunConfig(run.algo, run.config, settings, run.spec,
+                       DatasetRef.of(log, None if isinstance(source, Dataset) else str(source)))
     try:
         with folder.lock():
             folder.start(record, None, resume=False)
-            tuned = finetune_online(run, env_id, steps=steps, offline=log, offline_share=offline_share,
-                                    batch_size=batch_size, chunk_size=chunk_size, progress=progress)
+            if stages == 1:
+                tuned = finetune_online(run, env_id, steps=steps, offline=log, offline_share=offline_share,
+                                        batch_size=batch_size, chunk_size=chunk_size, progress=progress)
+            else:
+                tuned, stages_record = staged(run, env_id, steps, log, stages=stages,
+                                              margin=argument("rollback_margin", margin),
+                                              offline_share=offline_share, batch_size=batch_size,
+                                              chunk_size=chunk_size, progress=progress)
+                atomic_write(folder.path / STAGES_FILE, json.dumps(stages_record, indent=1).encode())
             folder.append_metrics(tuned.metrics)
             folder.write_params(tuned.step, (tuned.state, init_keys(settings)))
     except BaseException:  # nothing half-written: a stopped or refused fine-tune leaves no run behind

@@ -14,6 +14,15 @@ from tether.data.dataset import Dataset
 MAX_ACTIONS_SHOWN = 20  # beyond this the histogram stops being readable in a terminal
 
 
+def mean_interval(values) -> tuple[float, float, float]:
+    """The mean of `values` and its normal 95 % interval (NaN ends for fewer than two values):
+    how the online stages state a realised return."""
+    values = np.asarray(values, np.float64)
+    m = float(values.mean())
+    half = 1.96 * float(values.std(ddof=1)) / np.sqrt(len(values)) if len(values) > 1 else float("nan")
+    return m, m - half, m + half
+
+
 class Moments:
     """Count, mean, spread, min and max of each column of rows added block by block, in float64
     (blocks merged as Chan, Golub and LeVeque's pairwise update): one block gives NumPy's own
