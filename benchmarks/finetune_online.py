@@ -9,7 +9,10 @@ greedy policy scored over --eval-episodes episodes from env seeds 1 000 000 onwa
 then --online-steps environment steps per seed (one update per step after the first chunk, batches
 half from the log, half from the seed's own episodes, as RLPD), scored the same way ("after").
 The dip: how far the mean return of the episodes finished in a chunk, acting with IQL's own
-exploring (stochastic) policy, fell below "before" at its lowest; 0 where it never did.
+exploring (stochastic) policy, fell below "before" at its lowest; 0 where it never did. With
+--stages K (2 or more) the online steps run through tether.online.staged instead, in K stages under
+its rollback rule, and the output adds each stage's realised return and rollback per seed
+(files named SET-stagesK).
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ sys.path.insert(0, str(ROOT / "src"))
 import tether  # noqa: E402
 from scores import machine  # noqa: E402  (benchmarks/ is the script's folder)
 from tether.envs.suite import normalized_score  # noqa: E402
-from tether.online import finetune_online  # noqa: E402
+from tether.online import finetune_online, staged  # noqa: E402
 
 EVAL_SEED = 1_000_000
 
@@ -43,6 +46,8 @@ def main() -> None:
     p.add_argument("--offline-share", type=float, default=0.5)
     p.add_argument("--chunk", type=int, default=1_000)
     p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--stages", type=int, default=1, help="2 or more: tether.online.staged, with its rollback rule")
+    p.add_argument("--margin", type=float, default=None, help="the rollback margin (default: staged's)")
     p.add_argument("--out", type=Path)
     a = p.parse_args()
     ds = tether.load(a.dataset)
@@ -53,8 +58,15 @@ def main() -> None:
     before = tether.evaluate(offline, env_id, episodes=a.eval_episodes, seed=EVAL_SEED)
     chunks = []
     t0 = time.perf_counter()
-    tuned = finetune_online(offline, env_id, steps=a.online_steps, offline=ds, offline_share=a.offline_share,
-                            chunk_size=a.chunk, progress=False, on_chunk=chunks.append)
+    stages = None
+    if a.stages > 1:
+        tuned, stages = staged(offline, env_id, a.online_steps, ds, stages=a.stages, margin=a.margin,
+                               offline_share=a.offline_share, chunk_size=a.chunk, progress=False)
+        lines_of = [[m for m in tuned.metrics if m["seed"] == s] for s in offline.seeds]
+    else:
+        tuned = finetune_online(offline, env_id, steps=a.online_steps, offline=ds, offline_share=a.offline_share,
+                                chunk_size=a.chunk, progress=False, on_chunk=chunks.append)
+        lines_of = [[c.lines[i] for c in chunks] for i in range(len(offline.seeds))]
     t_on = time.perf_counter() - t0
     after = tether.evaluate(tuned, env_id, episodes=a.eval_episodes, seed=EVAL_SEED)
 
@@ -63,7 +75,7 @@ def main() -> None:
 
     rows = []
     for i, s in enumerate(offline.seeds):
-        online = [line["episode_return"] for c in chunks for line in c.lines[i:i + 1]]
+        online = [line["episode_return"] for line in lines_of[i]]
         curve = [None if r is None else round(float(score(r)), 2) for r in online]
         start = float(score(before.mean[i]))
         low = min((c for c in curve if c is not None), default=start)
@@ -75,18 +87,23 @@ def main() -> None:
                "improved_seeds": int(sum(r["after"] > r["before"] for r in rows)), "seeds": len(rows),
                "dip_mean": round(float(np.mean([r["dip"] for r in rows])), 2),
                "offline_minutes": round(t_off / 60, 1), "online_minutes": round(t_on / 60, 1)}
-    print(json.dumps({"summary": summary, "rows": rows}, indent=1), flush=True)
+    if stages is not None:
+        summary["rollbacks"] = stages["rollbacks"]
+        summary["online_steps_acted"] = int(tuned.step)
+    print(json.dumps({"summary": summary, "rows": rows, "stages": stages}, indent=1), flush=True)
     if a.out is None:
         return
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                             cwd=ROOT).stdout.strip()
     command = (f"benchmarks/finetune_online.py --dataset {a.dataset} --seeds {a.seeds} --offline-steps "
                f"{a.offline_steps} --online-steps {a.online_steps} --offline-share {a.offline_share} "
-               f"--chunk {a.chunk} --eval-episodes {a.eval_episodes}")
+               f"--chunk {a.chunk} --eval-episodes {a.eval_episodes}"
+               + (f" --stages {a.stages}" + ("" if a.margin is None else f" --margin {a.margin}") if stages else ""))
+    name = a.dataset if stages is None else f"{a.dataset}-stages{a.stages}"
     doc = {"command": command, "commit": commit, "date": time.strftime("%Y-%m-%d"),
-           "machine": machine(), "env_id": env_id, "summary": summary, "rows": rows}
+           "machine": machine(), "env_id": env_id, "summary": summary, "rows": rows, "stages": stages}
     a.out.mkdir(parents=True, exist_ok=True)
-    (a.out / f"{a.dataset}.json").write_text(json.dumps(doc, indent=1))
+    (a.out / f"{name}.json").write_text(json.dumps(doc, indent=1))
     lines = [f"# Offline IQL fine-tuned online on {a.dataset}", "",
              f"`{command}` at {commit}, {doc['date']}, {doc['machine']}. Normalized scores of each seed's greedy "
              f"policy over {a.eval_episodes} episodes (env seeds {EVAL_SEED:,} on) in {env_id}; the dip is the "
@@ -96,7 +113,17 @@ def main() -> None:
     lines += ["", f"Mean {summary['before_mean']:.1f} → {summary['after_mean']:.1f}; above the start in "
                   f"{summary['improved_seeds']} of {summary['seeds']} seeds; mean dip {summary['dip_mean']:.1f}. "
                   f"Offline training {summary['offline_minutes']} min, online {summary['online_minutes']} min.", ""]
-    (a.out / f"{a.dataset}.md").write_text("\n".join(lines))
+    if stages is not None:
+        lines += [f"In {a.stages} stages under the rollback rule (margin {stages['margin']:.4g} in return; the "
+                  f"behaviour's episode returns {stages['behavior']['mean']:.4g}, lower bound "
+                  f"{stages['behavior']['lower']:.4g}): {stages['rollbacks']} rollbacks, "
+                  f"{int(tuned.step):,} of {a.online_steps:,} steps per seed acted.", "",
+                  "| stage | seed | steps | episodes | realised return | floor | rolled back |", "|---|---|---|---|---|---|---|"]
+        lines += [f"| {r['stage']} | {r['seed']} | {r['steps']:,} | {r['episodes']} | "
+                  + ("—" if r["realised"] is None else f"{r['realised']:.1f}") + f" | {r['floor']:.1f} | "
+                  + ("yes" if r["rolled_back"] else "no") + " |" for r in stages["rows"]]
+        lines.append("")
+    (a.out / f"{name}.md").write_text("\n".join(lines))
 
 
 if __name__ == "__main__":
