@@ -18,11 +18,9 @@ $(VENV)/.installed: $(BIN)/python pyproject.toml
 	$(BIN)/pip install --quiet --no-deps icu-sepsis==2.0.1
 	touch $@
 
-# --no-compile: byte-compiling every installed package (JAX, SciPy, Ray, ...) took 42 s of an 84 s
-# install here; the modules a test imports are compiled when first imported, and kept.
 $(STAMP): $(BIN)/python pyproject.toml
-	$(BIN)/pip install --quiet --no-compile -e '.[dev]'
-	$(BIN)/pip install --quiet --no-compile --no-deps icu-sepsis==2.0.1
+	$(BIN)/pip install --quiet -e '.[dev]'
+	$(BIN)/pip install --quiet --no-deps icu-sepsis==2.0.1
 	touch $@ $(VENV)/.installed
 
 # tether fit on the clinicians' log of ICU-Sepsis at the standard budget (minutes); --resume reuses
