@@ -203,14 +203,15 @@ def test_a_staged_finetune_of_a_run_rolls_a_falling_seed_back_and_keeps_a_holdin
         assert [(r["stage"], r["seed"]) for r in rows] == [(1, 0), (1, 1), (2, 0), (2, 1)]
         assert record["behavior"]["mean"] == pytest.approx(200 * reward)  # three 200-step episodes
         assert rows[0]["floor"] == pytest.approx(200 * reward - 1.0)  # the behaviour's bound, less the margin
-        assert record["rollbacks"] == sum(r["rolled_back"] for r in rows)
         leaves = zip(jax.tree.leaves(tuned.state), jax.tree.leaves(offline.state), strict=True)
         if falls:
             # episodes end at steps 199 and 400: the rule fires after the 9th chunk of 10, in each stage
             assert all(r["rolled_back"] and r["episodes"] == 2 and r["steps"] == 450 for r in rows)
+            assert record["rollbacks"] == 4
             assert all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in leaves)  # the start, restored
         else:
             assert not any(r["rolled_back"] for r in rows[:2]) and all(r["steps"] == 500 for r in rows[:2])
+            assert record["rollbacks"] == rows[2]["rolled_back"] + rows[3]["rolled_back"]  # stage 1 held
             assert all(r["episodes"] == 2 and r["realised"] > r["floor"] for r in rows[:2])
             assert not all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in leaves)
             # stage 2's floor is each seed's own stage-1 bound, less the margin

@@ -767,9 +767,9 @@ def finetune_command(fit_dir, env_id, budget, stages, blocks, margin, n_wedge, d
         if stages > 1:
             record = json.loads((tuned.path / STAGES_FILE).read_text())
             for row in record["rows"]:
-                said = "—" if row["realised"] is None else f"{row['realised']:.4g}"
+                said, floor = ("—" if row[k] is None else f"{row[k]:.4g}" for k in ("realised", "floor"))
                 print(f"stage {row['stage']}, seed {row['seed']}: {row['steps']:,} steps, {row['episodes']} episodes, "
-                      f"realised {said} (floor {row['floor']:.4g})"
+                      f"realised {said} (floor {floor})"
                       + (": rolled back to the stage's start" if row["rolled_back"] else ""))
         print(f"last chunk's episode return: {shown}")
         print(f"run: {tuned.path}")

@@ -373,7 +373,9 @@ def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, marg
             mean, lower, upper = mean_interval(seen[i]) if seen[i] else (None, None, None)
             rows.append({"stage": k, "seed": run.seeds[i], "steps": int(acted), "episodes": len(seen[i]),
                          "realised": mean, "realised_lower": lower, "realised_upper": upper,
-                         "floor": floors[i] - margin, "rolled_back": i in fell})
+                         # None where no floor holds (a log of one episode has no interval)
+                         "floor": floors[i] - margin if np.isfinite(floors[i]) else None,
+                         "rolled_back": i in fell})
             if i not in fell and len(seen[i]) >= MIN_EPISODES:
                 floors[i] = lower
         done += acted
