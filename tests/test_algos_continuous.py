@@ -42,12 +42,13 @@ def fixed_batch(n=32, seed=0) -> Batch:
         terminals=jnp.asarray(rng.random(n) < 0.1, jnp.float32),
         next_actions=jnp.asarray(rng.uniform(low, high, (n, 2)), jnp.float32),
         has_next_action=jnp.asarray(rng.random(n) > 0.1, jnp.float32),
+        mc_returns=jnp.asarray(rng.normal(size=n), jnp.float32),  # read by Cal-QL only
     )
 
 
 def tiny_config(name: str, **extra) -> dict:
     cfg = {"hidden": (16, 16), **extra}
-    cfg.update({"cql": {"num_samples": 3}, "bcq": {"vae_hidden": (16, 16), "num_samples": 3},
+    cfg.update({"cql": {"num_samples": 3}, "calql": {"num_samples": 3}, "bcq": {"vae_hidden": (16, 16), "num_samples": 3},
                 "sacn": {"num_critics": 3}, "edac": {"num_critics": 3}}.get(name, {}))
     return cfg
 
@@ -109,8 +110,8 @@ def test_log_probs_exact():
                                rtol=1e-3, atol=1e-3)
 
 
-STOCHASTIC = {"iql": "clip", "awac": "clip", "bc": "clip", "sac": "tanh", "cql": "tanh", "sacn": "tanh",
-              "edac": "tanh"}
+STOCHASTIC = {"iql": "clip", "awac": "clip", "bc": "clip", "sac": "tanh", "cql": "tanh", "calql": "tanh",
+              "sacn": "tanh", "edac": "tanh"}
 
 
 @pytest.mark.parametrize("name", CONTINUOUS)
@@ -216,6 +217,31 @@ def test_td3bc_lambda_and_cql_penalty_exact():
     penalty = jax.jit(lambda p: cql.conservative_penalty(p, jnp.zeros((2, 8)), batch, ccfg, SPEC,
                                                          jax.random.PRNGKey(1)))(params)
     np.testing.assert_allclose([float(penalty.loss), float(penalty.metrics["cql_gap"])], [0.0, 0.0], atol=1e-5)
+
+
+def test_calql_floors_the_policys_samples_at_the_monte_carlo_return():
+    from tether.algos.continuous import calql, cql
+
+    ccfg = algos.get("calql", "continuous").make_config({"hidden": (4,), "num_samples": 4,
+                                                         "importance_sample": False})
+    params = jax.jit(lambda k: calql.init(k, SPEC, ccfg))(jax.random.PRNGKey(0)).params
+    params = {**params, "critic": jax.tree.map(jnp.zeros_like, params["critic"])}  # Q = 0 everywhere
+    batch = fixed_batch(8)
+
+    def both(returns):
+        b = batch._replace(mc_returns=jnp.full(8, returns, jnp.float32))
+        key = jax.random.PRNGKey(1)
+        return (calql.calibrated_penalty(params, jnp.zeros((2, 8)), b, ccfg, SPEC, key),
+                cql.conservative_penalty(params, jnp.zeros((2, 8)), b, ccfg, SPEC, key))
+
+    below, plain = jax.jit(both)(-1.0)  # the floor under every Q: CQL's penalty exactly
+    assert float(below.metrics["bound_rate"]) == 0.0 and "bound_rate" not in plain.metrics
+    np.testing.assert_allclose(float(below.loss), float(plain.loss), atol=1e-6)
+    above, _ = jax.jit(both)(2.0)  # 4 uniform samples at Q = 0 and 8 policy samples lifted to 2
+    assert float(above.metrics["bound_rate"]) == 1.0
+    gap = np.log((4 + 8 * np.exp(2.0)) / 12)  # logsumexp over the 12 less log 12, less Q at the data (0)
+    np.testing.assert_allclose(float(above.metrics["cql_gap"]), gap, rtol=1e-5)
+    np.testing.assert_allclose(float(above.loss), 5.0 * 2 * gap, rtol=1e-5)  # α = 5, two critics
 
 
 def test_edac_diversity_of_identical_critics_is_exact():

@@ -98,6 +98,29 @@ def test_mixed_replay_draws_its_share_from_the_log():
         from_log = np.asarray(batch.observations[:, 0]) == 7.0
         assert from_log.sum() == rows and np.all(np.asarray(batch.rewards)[from_log] == 1.0)
         assert np.all(np.asarray(batch.has_next_action)[~from_log] == 0.0)  # no logged next action online
+        assert batch.mc_returns is None  # only for an algorithm that reads them
+    # with Monte-Carlo returns (Cal-QL's): the log's rows carry their return to go, online rows theirs
+    to_go = log.returns_to_go(0.9)
+    batch = Mixed(DeviceData.from_dataset(log).with_returns(log, 0.9),
+                  Filled(online, jnp.int32(10), jnp.full(10, -2.0)), 5).sample(jax.random.PRNGKey(1), 16)
+    got = np.asarray(batch.mc_returns)
+    assert np.all(got[5:] == -2.0)
+    assert all(np.isclose(to_go, g, rtol=1e-6).any() for g in got[:5]) and len(set(got[:5])) > 1
+
+
+def test_online_returns_to_go_are_written_when_each_episode_ends():
+    from tether.online import ReturnsToGo
+
+    to_go = ReturnsToGo(2, 8, gamma=0.5)
+    # seed 0: rows 0-2 an episode that ends, row 3 its reset step, rows 4-5 an episode still running;
+    # seed 1: rows 0-4 one episode that ends, row 5 its reset step
+    steps = [([1, 1], [0, 0], [0, 0]), ([2, 1], [0, 0], [0, 0]), ([4, 1], [0, 0], [1, 0]),
+             ([9, 1], [1, 0], [0, 0]), ([1, 8], [0, 0], [0, 1]), ([1, 9], [0, 1], [0, 0])]
+    for row, (rewards, resetting, ended) in enumerate(steps):
+        to_go.step(row, np.array(rewards, float), np.array(resetting, bool), np.array(ended, bool))
+    inf = -np.inf
+    np.testing.assert_array_equal(to_go.values[0], [3.0, 4.0, 4.0, inf, inf, inf, inf, inf])
+    np.testing.assert_array_equal(to_go.values[1], [2.375, 2.75, 3.5, 5.0, 8.0, inf, inf, inf])
 
 
 def test_an_offline_run_goes_on_online_from_its_own_parameters():
@@ -132,6 +155,25 @@ def test_an_offline_run_goes_on_online_from_its_own_parameters():
             np.zeros(4), tether.Discrete(2)), **kw)
     with pytest.raises(ConfigError, match="offline_share must be"):
         finetune_online(offline, "Pendulum-v1", offline=log, offline_share=1.5, **kw)
+
+
+def test_calql_goes_online_with_the_online_episodes_monte_carlo_returns():
+    import tether
+    from tether.online import finetune_online
+
+    log = _pendulum_log(400)
+    # γ = 0.01: a row's Monte-Carlo return is about its reward, which the critic (at a fast rate)
+    # learns within these updates, and the penalty pushes the policy's samples below it
+    cfg = {"hidden": (16, 16), "num_samples": 2, "gamma": 0.01, "critic_learning_rate": 3e-3}
+    offline = tether.train(log, "calql", cfg, steps=100, seeds=1, chunk_size=50, batch_size=32,
+                           progress=False, diagnostics=False)
+    assert 0.0 < offline.metrics[-1]["bound_rate"] <= 1.0  # the log's returns lift some of its samples
+    # the online half alone: a floor there can only come from the online episodes' own returns,
+    # known once the first 200-step episode ended within the first chunk
+    tuned = finetune_online(offline, "Pendulum-v1", offline=log, offline_share=0.0, steps=400, chunk_size=250,
+                            batch_size=32, progress=False)
+    rates = [m["bound_rate"] for m in tuned.metrics]
+    assert len(rates) == 2 and all(0.0 < r <= 1.0 for r in rates) and np.isfinite(tuned.metrics[-1]["loss"])
 
 
 def test_finetune_continues_a_run_folder_into_a_new_one(tmp_path):

@@ -155,6 +155,10 @@ def test_a_streamed_run_resumes_bit_identically_and_refuses_another_window(folde
         tether.train(open_stream(path, window=800, block=100), "td3bc", {"hidden": (32, 32)},
                      out=tmp_path / "cut", resume=True, **kw)
     assert whole.metrics[-1]["step"] == 400 and np.isfinite(whole.metrics[-1]["loss"])
+    # Cal-QL reads each row's return to its episode's end, which a window of the stream does not hold
+    with pytest.raises(tether.ConfigError, match="calql reads each row's Monte-Carlo return.*is streamed"):
+        tether.train(streamed, "calql", {"hidden": (32, 32)}, out=tmp_path / "calql", **kw)
+    assert not (tmp_path / "calql").exists()
 
 
 def test_the_commands_read_a_folder_as_a_stream(folder, tmp_path):

@@ -72,17 +72,11 @@ class Probe(NamedTuple):
 def discounted_returns(ds: Dataset, gamma: float) -> tuple[np.ndarray, np.ndarray]:
     """Per step, the discounted return to the episode's end, and whether it is the whole return:
     true in terminating episodes, and in cut ones where γ^(steps left) ≤ RETURN_TAIL."""
-    g = np.zeros(ds.num_steps)
     known = np.zeros(ds.num_steps, dtype=bool)
-    ends = np.append(ds.episode_starts[1:], ds.num_steps)
-    for start, end in zip(ds.episode_starts, ends, strict=True):
-        acc = 0.0
-        for t in range(end - 1, start - 1, -1):
-            acc = float(ds.rewards[t]) + gamma * acc
-            g[t] = acc
+    for start, end in zip(ds.episode_starts, ds.episode_ends, strict=True):
         left = np.arange(end - start, 0, -1)
         known[start:end] = True if ds.terminals[end - 1] else gamma ** left <= RETURN_TAIL
-    return g, known
+    return ds.returns_to_go(gamma), known
 
 
 def _probe_rows(num_steps: int, size: int) -> np.ndarray:

@@ -54,14 +54,45 @@ class Replay(NamedTuple):
 
 
 class Filled(NamedTuple):
-    """The first `size` rows of a seed's replay buffer, as the engine's chunk runner samples them."""
+    """The first `size` rows of a seed's replay buffer, as the engine's chunk runner samples them;
+    with `returns`, each row's Monte-Carlo return (ReturnsToGo) for an algorithm that reads it."""
 
     buffer: Replay
     size: jax.Array
+    returns: jax.Array | None = None
 
     def sample(self, key: jax.Array, batch_size: int) -> Batch:
         idx = jax.random.randint(key, (batch_size,), 0, self.size)
-        return Batch(*(x[idx] for x in self.buffer))
+        return Batch(*(x[idx] for x in self.buffer),
+                     mc_returns=None if self.returns is None else self.returns[idx])
+
+
+class ReturnsToGo:
+    """Each online row's discounted return to the end of its episode, [seeds, capacity] on the
+    host, written when the episode ends (Cal-QL's reference value for online rows, as for the
+    logged ones). Until then, and on the steps spent resetting, a row holds −inf: no floor."""
+
+    def __init__(self, seeds: int, capacity: int, gamma: float):
+        self.values = np.full((seeds, capacity), -np.inf, np.float32)
+        self.gamma = gamma
+        self.start = np.zeros(seeds, np.int64)  # each seed's running episode's first row
+        self.rewards: list[list[float]] = [[] for _ in range(seeds)]
+
+    def step(self, row: int, rewards: np.ndarray, resetting: np.ndarray, ended: np.ndarray) -> None:
+        """Buffer row `row` of every seed: its reward, whether it was a reset step (the next
+        episode starts at the next row) and whether its transition ended the episode."""
+        for i in range(len(rewards)):
+            if resetting[i]:
+                self.start[i] = row + 1
+                continue
+            self.rewards[i].append(float(rewards[i]))
+            if ended[i]:
+                g, out = 0.0, np.empty(len(self.rewards[i]))
+                for k in range(len(out) - 1, -1, -1):
+                    g = self.rewards[i][k] + self.gamma * g
+                    out[k] = g
+                self.values[i, self.start[i]:row + 1] = out
+                self.rewards[i] = []
 
 
 @partial(jax.tree_util.register_dataclass, data_fields=["offline", "online"], meta_fields=["offline_rows"])
@@ -80,8 +111,10 @@ class Mixed:
         a = self.offline.sample(k_off, self.offline_rows)
         b = self.online.sample(k_on, batch_size - self.offline_rows)
         both = [jnp.concatenate([x, y]) for x, y in zip(a[:5], b[:5], strict=True)]
+        returns = None if b.mc_returns is None else jnp.concatenate([a.mc_returns, b.mc_returns])
         return Batch(*both, next_actions=jnp.concatenate([a.next_actions, b.actions]),
-                     has_next_action=jnp.concatenate([a.has_next_action, jnp.zeros_like(b.rewards)]))
+                     has_next_action=jnp.concatenate([a.has_next_action, jnp.zeros_like(b.rewards)]),
+                     mc_returns=returns)
 
 
 def _insert(buffer: Replay, rows: Replay, at: jax.Array) -> Replay:
@@ -199,6 +232,9 @@ def train_online(
         low, high = np.asarray(space.low, np.float32), np.asarray(space.high, np.float32)
     insert = jax.jit(jax.vmap(_insert, in_axes=(0, 0, None)), donate_argnums=0)
     logged = DeviceData.from_dataset(offline) if offline is not None else None
+    returns = ReturnsToGo(seeds, capacity, cfg.gamma) if algorithm.mc_returns else None
+    if returns is not None and logged is not None:
+        logged = logged.with_returns(offline, cfg.gamma)
     offline_rows = round(offline_share * batch_size) if logged is not None else 0
     axis = Mixed(None, 0, offline_rows) if logged is not None else 0  # the log is shared by the seeds
     learn = chunk_runner(algorithm, cfg, spec, batch_size, data_axis=axis)
@@ -235,6 +271,8 @@ def train_online(
                                                       terminated), strict=True):
                         rows[k].append(v)
                     ended = (terminated | truncated) & ~just_reset
+                    if returns is not None:
+                        returns.step(size + t, reward, just_reset, ended)
                     for i in np.flatnonzero(ended):
                         finished[i].append(episode_return[i])
                         episode_return[i] = 0.0
@@ -249,7 +287,8 @@ def train_online(
                 size += chunk_size
                 done += chunk_size
                 if done >= learning_starts:
-                    filled = Filled(buffer, jnp.full((seeds,), size, jnp.int32))
+                    filled = Filled(buffer, jnp.full((seeds,), size, jnp.int32),
+                                    None if returns is None else jnp.asarray(returns.values))
                     data = Mixed(logged, filled, offline_rows) if logged is not None else filled
                     run_state, m = learn(run_state, data, chunk_size)
                     lines = metric_lines(m, done, settings)

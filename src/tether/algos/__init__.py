@@ -30,6 +30,7 @@ _CONTINUOUS = {
     "awac": "tether.algos.continuous.awac",
     "bc": "tether.algos.continuous.bc",
     "bcq": "tether.algos.continuous.bcq",
+    "calql": "tether.algos.continuous.calql",
     "cql": "tether.algos.continuous.cql",
     "edac": "tether.algos.continuous.edac",
     "iql": "tether.algos.continuous.iql",

@@ -30,6 +30,10 @@ class Batch(NamedTuple):
     # An update that never reads them costs nothing: the gathers are dead code inside jit.
     next_actions: jax.Array | None = None  # [B] int32 or [B, act_dim] float32
     has_next_action: jax.Array | None = None  # [B] float32
+    # The discounted return the logging policy went on to get from the row (Dataset.returns_to_go:
+    # Cal-QL's reference value), −inf where it is not known yet (an online episode still running).
+    # Sampled only for an algorithm that reads it (Algorithm.mc_returns), else None.
+    mc_returns: jax.Array | None = None  # [B] float32
 
 
 @dataclass(frozen=True)
@@ -223,6 +227,7 @@ class Algorithm:
     explore: Callable[[Any, jax.Array, jax.Array, Any, Spec], jax.Array] | None = None
     action_dist: Callable[[Any, jax.Array, Any, Spec], tuple[jax.Array, jax.Array]] | None = None
     squash: str = "clip"  # how action_dist's Gaussian maps into [−1, 1]: SQUASHES
+    mc_returns: bool = False  # its batches carry Batch.mc_returns (at its config's gamma)
 
     def __post_init__(self):
         assert self.squash in SQUASHES, self.squash
@@ -367,13 +372,15 @@ def from_unit(unit: jax.Array, space: Box) -> jax.Array:
 def prepare(batch: Batch, spec: Spec) -> Batch:
     """The batch as an algorithm's update sees it: normalised observations, continuous actions in
     [−1, 1], rewards times the spec's reward_scale. Without statistics, with discrete actions
-    and at a reward_scale of 1 each of these is the identity (× 1.0 is exact)."""
+    and at a reward_scale of 1 each of these is the identity (× 1.0 is exact). Monte-Carlo
+    returns, where the batch has them, are scaled as the rewards are."""
     actions, nxt = batch.actions, batch.next_actions
     if isinstance(spec.action_space, Box):
         actions = to_unit(actions, spec.action_space)
         nxt = None if nxt is None else to_unit(nxt, spec.action_space)
     return batch._replace(
         rewards=batch.rewards * spec.reward_scale,
+        mc_returns=None if batch.mc_returns is None else batch.mc_returns * spec.reward_scale,
         observations=spec.normalize(batch.observations),
         next_observations=spec.normalize(batch.next_observations),
         actions=actions,

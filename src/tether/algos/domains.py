@@ -74,6 +74,16 @@ SHARED: dict[str, Domain] = {
     "policy_freq": COUNT,
 }
 
+_CQL = {
+    "alpha": WEIGHT,
+    "cql_alpha": WEIGHT,
+    "temperature": POSITIVE,  # divides Q in the logsumexp
+    "importance_sample": FLAG,
+    "lagrange": FLAG,
+    "target_action_gap": Real(),
+    "bc_steps": Int(0),
+}
+
 OWN: dict[str, dict[str, Domain]] = {
     "awac": {"awac_lambda": POSITIVE},  # divides the advantage
     "bc": {"policy": Choice(("deterministic", "gaussian"))},  # continuous bc's POLICIES
@@ -84,15 +94,8 @@ OWN: dict[str, dict[str, Domain]] = {
         "lmbda": SHARE,
         "latent_clip": POSITIVE,
     },
-    "cql": {
-        "alpha": WEIGHT,
-        "cql_alpha": WEIGHT,
-        "temperature": POSITIVE,  # divides Q in the logsumexp
-        "importance_sample": FLAG,
-        "lagrange": FLAG,
-        "target_action_gap": Real(),
-        "bc_steps": Int(0),
-    },
+    "cql": _CQL,
+    "calql": _CQL,  # Cal-QL has CQL's options
     "edac": {"eta": WEIGHT},
     "iql": {
         "actor_log_std_init": Real(LOG_STD_MIN, LOG_STD_MAX),  # the actor clips its log std there

@@ -210,6 +210,19 @@ class Dataset:
             out[e] = float(np.sum(r * gamma ** np.arange(len(r))))
         return out
 
+    def returns_to_go(self, gamma: float) -> np.ndarray:
+        """Per step, the discounted return from that step to its episode's end (float64), with no
+        bootstrap where the episode was cut: the Monte-Carlo return of the logging policy."""
+        g = np.zeros(self.num_steps)
+        ends, lengths = self.episode_ends, self.episode_lengths
+        rewards = self.rewards.astype(np.float64)
+        # backwards through the steps, all episodes at once: row k from each episode's end
+        for k in range(int(lengths.max()) if self.num_steps else 0):
+            live = lengths > k
+            rows = ends[live] - 1 - k
+            g[rows] = rewards[rows] + (gamma * g[rows + 1] if k else 0.0)
+        return g
+
     def first_episodes(self, n: int) -> Dataset:
         """The dataset's first n episodes (all of them if it has fewer)."""
         n = min(int(n), self.num_episodes)

@@ -24,6 +24,7 @@ class DeviceData(NamedTuple):
     rewards: jax.Array
     terminals: jax.Array  # float32
     next_index: jax.Array  # int32 [N] into observations
+    mc_returns: jax.Array | None = None  # float32 [N], for an algorithm that reads them (with_returns)
 
     @classmethod
     def from_dataset(cls, ds: Dataset) -> DeviceData:
@@ -59,6 +60,11 @@ class DeviceData(NamedTuple):
             setattr(ds, _CACHE, (_arrays(ds), data))
         return data
 
+    def with_returns(self, ds: Dataset, gamma: float) -> DeviceData:
+        """These data with each row's Monte-Carlo return at `gamma` (Dataset.returns_to_go), which
+        every batch then carries (Batch.mc_returns): what Cal-QL's calibration reads."""
+        return self._replace(mc_returns=jax.device_put(ds.returns_to_go(gamma).astype(np.float32)))
+
     def sample(self, key: jax.Array, batch_size: int) -> Batch:
         n = self.next_index.shape[0]
         idx = jax.random.randint(key, (batch_size,), 0, n)
@@ -78,6 +84,7 @@ class DeviceData(NamedTuple):
             terminals=self.terminals[idx],
             next_actions=self.actions[jnp.where(has_next, nxt, idx)],
             has_next_action=has_next.astype(jnp.float32),
+            mc_returns=None if self.mc_returns is None else self.mc_returns[idx],
         )
 
 

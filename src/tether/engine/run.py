@@ -208,6 +208,9 @@ def train(
         raise ConfigError(f"train takes a tether Dataset (tether.load(PATH)) or a streamed one "
                           f"(tether.stream(PATH)), got {type(dataset).__name__}")
     algorithm, cfg, chosen = algos.configure(algo, config, dataset.action_space.kind, dataset.origin)
+    if algorithm.mc_returns and streamed:
+        raise ConfigError(f"{algorithm.name} reads each row's Monte-Carlo return, which needs whole episodes in "
+                          f"memory; {dataset.origin} is streamed: train on tether.load(PATH) instead")
     settings = Settings(steps, seeds, seed, batch_size, chunk_size, checkpoint_every)  # each in its domain
     hint = metadata_gamma(dataset.metadata, dataset.origin)
     if "gamma" not in chosen and hint is not None and hasattr(cfg, "gamma"):
@@ -232,6 +235,8 @@ def train(
 
         feed = Feed(dataset, settings.seed) if streamed else None
         data = feed.window_at(done // settings.chunk_size) if streamed else DeviceData.from_dataset(dataset)
+        if algorithm.mc_returns:
+            data = data.with_returns(dataset, cfg.gamma)
         chunk_fn = chunk_runner(algorithm, cfg, spec, settings.batch_size)
         # a streamed dataset's probe is drawn from its sample of whole episodes, under its own bound
         monitor = (diag.make_monitor(algorithm, cfg, spec, dataset.sample() if streamed else dataset,

@@ -42,8 +42,11 @@ def lagrange_multiplier(cfg: CQLConfig) -> dict[str, float]:
     return {"log_alpha_prime": cfg.log_alpha_prime_learning_rate}
 
 
-def conservative_penalty(params, q_data, b: Batch, cfg: CQLConfig, spec: Spec, key) -> sac.Penalty:
-    """α Σ_i E_s[τ·logsumexp_a(Q_i(s, a)/τ) − Q_i(s, a_data)] over the sampled actions."""
+def conservative_penalty(params, q_data, b: Batch, cfg: CQLConfig, spec: Spec, key,
+                         floor: jax.Array | None = None) -> sac.Penalty:
+    """α Σ_i E_s[τ·logsumexp_a(Q_i(s, a)/τ) − Q_i(s, a_data)] over the sampled actions. With a
+    `floor` [B] (Cal-QL's), the policy's samples enter as max(Q_i(s, a), floor(s)): the critic is
+    not pushed below it there (the uniform samples are left as they are)."""
     pi, q = sac.nets(spec, cfg)
     n, (bsz, dim) = cfg.num_samples, b.actions.shape
     k_rand, k_now, k_next = jax.random.split(key, 3)
@@ -58,6 +61,11 @@ def conservative_penalty(params, q_data, b: Batch, cfg: CQLConfig, spec: Spec, k
     a_next, logp_next = policy_samples(k_next, b.next_observations)
     actions = jnp.concatenate([a_rand, a_now, a_next])  # [3N, B, a], all at the current state s
     q_sampled = q.apply(params["critic"], *pairs(b.observations, actions))  # [critics, 3N, B]
+    bounded = {}
+    if floor is not None:
+        q_policy = q_sampled[:, n:]
+        bounded = {"bound_rate": (q_policy < floor).mean()}  # how often the floor lifted a sample
+        q_sampled = jnp.concatenate([q_sampled[:, :n], jnp.maximum(q_policy, floor)], axis=1)
     if cfg.importance_sample:
         log_unif = jnp.full((n, bsz), -dim * jnp.log(2.0))
         log_density = jnp.concatenate([log_unif, logp_now, logp_next])
@@ -65,7 +73,7 @@ def conservative_penalty(params, q_data, b: Batch, cfg: CQLConfig, spec: Spec, k
     else:
         lse = jax.nn.logsumexp(q_sampled / cfg.temperature, axis=1) - jnp.log(3.0 * n)
     gap = (cfg.temperature * lse).mean(axis=1) - q_data.mean(axis=1)  # [critics]
-    metrics = {"cql_gap": gap.mean(), "q_sampled": q_sampled.min(0).mean()}
+    metrics = {"cql_gap": gap.mean(), "q_sampled": q_sampled.min(0).mean(), **bounded}
     if not cfg.lagrange:
         penalty = cfg.cql_alpha * gap.sum()
         return sac.Penalty(penalty, penalty, {**metrics, "cql_penalty": penalty})
@@ -102,6 +110,7 @@ ALGORITHM = Algorithm(
     act=sac.act,
     export_graph=sac.export_graph,
     q_at=sac.q_at,
+    explore=sac.explore,  # fine-tuned online, it acts with SAC's tanh-Gaussian sampler
     action_dist=sac.action_dist,
     squash="tanh",
     summary="conservative Q-learning on SAC (sampled-action logsumexp, optional Lagrange α′)",
