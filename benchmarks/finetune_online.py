@@ -1,18 +1,19 @@
-"""Offline IQL continued online with a mixed replay (tether.online.finetune_online): the normalized
-score of every seed's greedy policy before and after, and the dip of the online episodes below
-the offline start, on one set of the continuous suite.
+"""An offline run (IQL by default; --algo cql or calql) continued online with a mixed replay
+(tether.online.finetune_online): the normalized score of every seed's greedy policy before and
+after, and the dip of the online episodes below the offline start, on one set of the continuous
+suite.
 
     .venv/bin/python benchmarks/finetune_online.py --dataset hopper-medium-replay-v0 --out benchmarks/results/finetune-online
 
-Per seed: offline IQL (its defaults, 256×256) for --offline-steps updates, all seeds vmapped; the
+Per seed: the offline algorithm (its defaults, 256×256) for --offline-steps updates, all seeds vmapped; the
 greedy policy scored over --eval-episodes episodes from env seeds 1 000 000 onwards ("before");
 then --online-steps environment steps per seed (one update per step after the first chunk, batches
 half from the log, half from the seed's own episodes, as RLPD), scored the same way ("after").
-The dip: how far the mean return of the episodes finished in a chunk, acting with IQL's own
+The dip: how far the mean return of the episodes finished in a chunk, acting with the algorithm's own
 exploring (stochastic) policy, fell below "before" at its lowest; 0 where it never did. With
 --stages K (2 or more) the online steps run through tether.online.staged instead, in K stages under
 its rollback rule, and the output adds each stage's realised return and rollback per seed
-(files named SET-stagesK).
+(files named SET-stagesK; another algorithm than IQL adds -ALGO).
 """
 
 from __future__ import annotations
@@ -40,6 +41,8 @@ EVAL_SEED = 1_000_000
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--dataset", default="hopper-medium-replay-v0")
+    p.add_argument("--algo", default="iql", choices=[n for n in tether.algos.names("continuous")
+                                                     if tether.algos.get(n, "continuous").explores])
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--offline-steps", type=int, default=20_000)
     p.add_argument("--online-steps", type=int, default=20_000)
@@ -53,7 +56,7 @@ def main() -> None:
     ds = tether.load(a.dataset)
     env_id = ds.metadata["env_id"]
     t0 = time.perf_counter()
-    offline = tether.train(ds, "iql", steps=a.offline_steps, seeds=a.seeds, progress=False, diagnostics=False)
+    offline = tether.train(ds, a.algo, steps=a.offline_steps, seeds=a.seeds, progress=False, diagnostics=False)
     t_off = time.perf_counter() - t0
     before = tether.evaluate(offline, env_id, episodes=a.eval_episodes, seed=EVAL_SEED)
     chunks = []
@@ -95,16 +98,17 @@ def main() -> None:
         return
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                             cwd=ROOT).stdout.strip()
-    command = (f"benchmarks/finetune_online.py --dataset {a.dataset} --seeds {a.seeds} --offline-steps "
+    command = (f"benchmarks/finetune_online.py --dataset {a.dataset}"
+               + ("" if a.algo == "iql" else f" --algo {a.algo}") + f" --seeds {a.seeds} --offline-steps "
                f"{a.offline_steps} --online-steps {a.online_steps} --offline-share {a.offline_share} "
                f"--chunk {a.chunk} --eval-episodes {a.eval_episodes}"
                + (f" --stages {a.stages}" + ("" if a.margin is None else f" --margin {a.margin}") if stages else ""))
-    name = a.dataset if stages is None else f"{a.dataset}-stages{a.stages}"
-    doc = {"command": command, "commit": commit, "date": time.strftime("%Y-%m-%d"),
+    name = (a.dataset if stages is None else f"{a.dataset}-stages{a.stages}") + ("" if a.algo == "iql" else f"-{a.algo}")
+    doc = {"command": command, "algo": a.algo, "commit": commit, "date": time.strftime("%Y-%m-%d"),
            "machine": machine(), "env_id": env_id, "summary": summary, "rows": rows, "stages": stages}
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / f"{name}.json").write_text(json.dumps(doc, indent=1))
-    lines = [f"# Offline IQL fine-tuned online on {a.dataset}", "",
+    lines = [f"# Offline {a.algo} fine-tuned online on {a.dataset}", "",
              f"`{command}` at {commit}, {doc['date']}, {doc['machine']}. Normalized scores of each seed's greedy "
              f"policy over {a.eval_episodes} episodes (env seeds {EVAL_SEED:,} on) in {env_id}; the dip is the "
              "lowest chunk mean of the exploring policy's online episodes below the offline start.", "",
