@@ -262,6 +262,35 @@ def test_a_staged_finetune_of_a_run_rolls_a_falling_seed_back_and_keeps_a_holdin
         assert sorted({m["stage"] for m in tuned.metrics}) == [1, 2]
         steps = [m["step"] for m in tuned.metrics if m["seed"] == 0]
         assert steps == sorted(steps) and steps[-1] == tuned.step
+    # each stage's online data, a Dataset per seed: 500 steps less the 2 spent resetting after the
+    # episodes that ended at steps 200 and 401; the third, cut by the stage's end, marked a timeout
+    for k in (1, 2):
+        part = tether.load(tmp_path / "tuned-100.0" / "online" / f"stage{k:02d}-seed1.parquet")
+        assert part.num_steps == 498 and part.num_episodes == 3 and part.timeouts.sum() == 3
+        assert part.metadata == {"stage": k, "seed": 1}
+
+    # stopped after stage 1 (here from the stage hook; a kill leaves the same files), then resumed:
+    # the same run as without the stop, and stage 1's online data were not collected again
+    def stop(stage):
+        raise KeyboardInterrupt
+
+    kw = dict(data=dataclasses.replace(log, rewards=np.full_like(log.rewards, -100.0)), chunk_size=50, stages=2,
+              margin=1.0, progress=False)
+    with pytest.raises(KeyboardInterrupt):
+        finetune_run(tmp_path / "run", "Pendulum-v1", 1000, tmp_path / "cut", on_stage=stop, **kw)
+    first = (tmp_path / "cut" / "online" / "stage01-seed0.parquet").stat().st_mtime_ns
+    assert not (tmp_path / "cut" / "online" / "stage02-seed0.parquet").exists()
+    with pytest.raises(ConfigError, match="cannot resume .*--stages 2, this command gives --stages 3"):
+        finetune_run(tmp_path / "run", "Pendulum-v1", 1000, tmp_path / "cut", resume=True, **{**kw, "stages": 3})
+    resumed = finetune_run(tmp_path / "run", "Pendulum-v1", 1000, tmp_path / "cut", resume=True, **kw)
+    whole = tether.load_run(tmp_path / "tuned-100.0")
+    for a, b in zip(jax.tree.leaves(resumed.state), jax.tree.leaves(whole.state), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert resumed.metrics == whole.metrics
+    assert json.loads((tmp_path / "cut" / STAGES_FILE).read_text()) == json.loads(
+        (tmp_path / "tuned-100.0" / STAGES_FILE).read_text())
+    assert (tmp_path / "cut" / "online" / "stage01-seed0.parquet").stat().st_mtime_ns == first
+
     assert_one_line_error(run_cli("finetune", tmp_path / "run", "--env", "Pendulum-v1", "--budget", "400",
                                   "--margin", "1", "--out", tmp_path / "m"), "--margin applies to a staged")
     # the command, on the log whose behaviour no seed reaches: each stage is one chunk, rolled back at its end

@@ -741,25 +741,27 @@ def finetune_command(fit_dir, env_id, budget, stages, blocks, margin, n_wedge, d
     and a seed whose realised return in a stage falls below its floor by more than --margin (the
     behaviour's lower bound in stage 1, then its own last stage's) is rolled back to the stage's
     start, and the stage stops; OUT/finetune.json says so per stage and seed (no gate before a
-    stage on a run)."""
+    stage on a run). Each stage's online data (OUT/online/*.parquet) and state are kept as it
+    ends, and --resume goes on after the last stage kept."""
     if (Path(fit_dir) / "config.json").is_file():  # a run folder's record (engine.folder.CONFIG_FILE, not
         # imported: the engine brings JAX, which a fit's finetune never needs)
         ctx = click.get_current_context()
         given = {name for name in ("stages", "blocks", "margin", "n_wedge", "scratch", "resume", "seed")
                  if ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE}
-        fit_only = [f"--{name.replace('_', '-')}" for name in ("blocks", "n_wedge", "scratch", "resume", "seed")
+        fit_only = [f"--{name.replace('_', '-')}" for name in ("blocks", "n_wedge", "scratch", "seed")
                     if name in given]
         if fit_only:
             raise click.UsageError(f"{', '.join(fit_only)} apply to a fit folder; {fit_dir} is a run folder")
         if out is None:
             raise click.UsageError("a run folder is continued into a new one: give --out")
         stages = stages if "stages" in given else 1  # a run goes online in one stage unless told
-        if "margin" in given and stages == 1:
-            raise click.UsageError("--margin applies to a staged fine-tune of a run: give --stages 2 or more")
+        for option in ("margin", "resume"):
+            if option in given and stages == 1:
+                raise click.UsageError(f"--{option} applies to a staged fine-tune of a run: give --stages 2 or more")
         from tether.online import STAGES_FILE, finetune_run
 
         tuned = finetune_run(fit_dir, env_id, budget, out, data=data, offline_share=offline_share,
-                             stages=stages, margin=margin)
+                             stages=stages, margin=margin, resume=resume)
         last = {m["seed"]: m.get("episode_return") for m in tuned.metrics}
         shown = ", ".join(f"seed {s}: {'—' if r is None else f'{r:.4g}'}" for s, r in last.items())
         print(f"{tuned.algo.name}: {tuned.step:,} online steps × {len(tuned.seeds)} seeds in {env_id}, "

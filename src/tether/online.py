@@ -78,10 +78,13 @@ class ReturnsToGo:
         self.start = np.zeros(seeds, np.int64)  # each seed's running episode's first row
         self.rewards: list[list[float]] = [[] for _ in range(seeds)]
 
-    def step(self, row: int, rewards: np.ndarray, resetting: np.ndarray, ended: np.ndarray) -> None:
-        """Buffer row `row` of every seed: its reward, whether it was a reset step (the next
-        episode starts at the next row) and whether its transition ended the episode."""
+    def step(self, row, rewards: np.ndarray, resetting: np.ndarray, ended: np.ndarray) -> None:
+        """Buffer row `row` (one for all seeds, or one per seed) of every seed: its reward,
+        whether it was a reset step (the next episode starts at the next row) and whether its
+        transition ended the episode."""
+        rows = np.broadcast_to(row, len(rewards))
         for i in range(len(rewards)):
+            row = int(rows[i])
             if resetting[i]:
                 self.start[i] = row + 1
                 continue
@@ -155,6 +158,8 @@ def train_online(
     offline: Dataset | None = None,
     offline_share: float = 0.5,
     salt: int = 0,
+    gathered: list[Dataset] | None = None,
+    reserve: int = 0,
 ) -> Run:
     """`steps` environment steps per seed, one update per step once `learning_starts` have passed.
 
@@ -169,7 +174,10 @@ def train_online(
     ε-greedy, `epsilon` to the algorithm's own. Time-limit truncations are stored as
     non-terminal: the update bootstraps from the observation the limit cut at. A `salt` other
     than 0 draws other environment resets and exploration for the same seeds (the stages of a
-    fine-tune, each a call of its own).
+    fine-tune, each a call of its own). `gathered`, one Dataset per seed, is online data the
+    seed collected before (a staged fine-tune's earlier stages): its replay starts with it, and the
+    seed's environment starts afresh. `reserve` rows at least are allocated for the replay, so
+    that calls with more data gathered each time (the stages) keep one shape and one compile.
     """
     if chunk_size < 2:
         raise ConfigError(f"chunk_size must be at least 2 for online training, got {chunk_size}")
@@ -208,7 +216,10 @@ def train_online(
     # a copy: the chunks donate their state, and the offline run keeps its own
     state = jax.tree.map(jnp.copy, start.state) if start is not None else init_states(algorithm, spec, cfg, settings)
     key = init_keys(settings)
-    capacity = -(-settings.steps // chunk_size) * chunk_size
+    before = np.array([d.num_steps for d in gathered] if gathered is not None else [0] * seeds, np.int64)
+    if len(before) != seeds:
+        raise ConfigError(f"gathered holds data for {len(before)} seeds, the run has {seeds}")
+    capacity = max(int(reserve), int(before.max()) + -(-settings.steps // chunk_size) * chunk_size)
     act_shape, act_dtype = ((), np.int32) if discrete else ((space.dim,), np.float32)
     buffer = Replay(
         jnp.zeros((seeds, capacity, obs_dim), jnp.float32),
@@ -230,9 +241,14 @@ def train_online(
                 s, o[None], jax.random.fold_in(k, t), cfg, spec)[0])(states, obs_rows, explore_base)
 
         low, high = np.asarray(space.low, np.float32), np.asarray(space.high, np.float32)
-    insert = jax.jit(jax.vmap(_insert, in_axes=(0, 0, None)), donate_argnums=0)
+    insert = jax.jit(jax.vmap(_insert), donate_argnums=0)  # at a row of each seed's own
     logged = DeviceData.from_dataset(offline) if offline is not None else None
     returns = ReturnsToGo(seeds, capacity, cfg.gamma) if algorithm.mc_returns else None
+    if gathered is not None:
+        buffer = insert(buffer, jax.tree.map(jnp.asarray, _replay_of(gathered, int(before.max()), act_dtype)),
+                        jnp.zeros(seeds, jnp.int32))
+        for i, d in enumerate(gathered if returns is not None else ()):  # an episode cut by its stage's
+            returns.values[i, :d.num_steps] = d.returns_to_go(cfg.gamma)  # end is summed to the cut
     if returns is not None and logged is not None:
         logged = logged.with_returns(offline, cfg.gamma)
     offline_rows = round(offline_share * batch_size) if logged is not None else 0
@@ -244,7 +260,7 @@ def train_online(
     obs, _ = env.reset(seed=resets)
     just_reset = np.zeros(seeds, dtype=bool)
     episode_return = np.zeros(seeds)
-    size, done, metrics, run_state = 0, 0, [], (state, key)
+    size, done, metrics, run_state = before.copy(), 0, [], (state, key)
     try:
         with Progress(f"online {algorithm.name} ×{settings.seeds} seeds", settings.steps, enabled=progress) as advance:
             while done < settings.steps:
@@ -283,11 +299,11 @@ def train_online(
                     Replay._fields, (np.float32, act_dtype, np.float32, np.float32, np.float32), strict=True)))
                 # reset steps are kept in place but made harmless: copies of a real neighbour row
                 stored = _fill_invalid(chunk_rows, mask)
-                buffer = insert(buffer, jax.tree.map(jnp.asarray, stored), size)
+                buffer = insert(buffer, jax.tree.map(jnp.asarray, stored), jnp.asarray(size, jnp.int32))
                 size += chunk_size
                 done += chunk_size
                 if done >= learning_starts:
-                    filled = Filled(buffer, jnp.full((seeds,), size, jnp.int32),
+                    filled = Filled(buffer, jnp.asarray(size, jnp.int32),
                                     None if returns is None else jnp.asarray(returns.values))
                     data = Mixed(logged, filled, offline_rows) if logged is not None else filled
                     run_state, m = learn(run_state, data, chunk_size)
@@ -313,6 +329,32 @@ def _epsilon(t: int, start: float, end: float, decay: int) -> float:
     return end + (start - end) * max(0.0, 1.0 - t / max(decay, 1))
 
 
+def _replay_of(per_seed: list[Dataset], rows: int, act_dtype) -> Replay:
+    """Each seed's Dataset as replay rows [seeds, rows, ...], a shorter one padded with zeros
+    (past its size, never sampled)."""
+    out = []
+    for field, dtype in zip(Replay._fields, (np.float32, act_dtype, np.float32, np.float32, np.float32), strict=True):
+        arrays = [np.asarray(getattr(d, field), dtype) for d in per_seed]
+        full = np.zeros((len(arrays), rows, *arrays[0].shape[1:]), dtype)
+        for i, a in enumerate(arrays):
+            full[i, :len(a)] = a
+        out.append(full)
+    return Replay(*out)
+
+
+def episodes_of(chunks: list[Chunk], seed: int, space, metadata: dict | None = None) -> Dataset:
+    """The transitions one seed collected in these chunks, as a Dataset: its reset steps left out,
+    an episode cut by a time limit marked as a timeout, and so is its last one if the chunks end
+    while it runs (a truncation too: it did not terminate, so the backup bootstraps there)."""
+    valid = np.concatenate([c.valid[seed] for c in chunks])
+    field = {k: np.concatenate([getattr(c.rows, k)[seed] for c in chunks])[valid] for k in Replay._fields}
+    timeouts = np.concatenate([c.truncated[seed] for c in chunks])[valid]
+    timeouts[-1] = not field["terminals"][-1]
+    return Dataset.from_transitions(field["observations"], field["actions"], field["rewards"],
+                                    field["next_observations"], field["terminals"], timeouts, space,
+                                    metadata=metadata)
+
+
 def _fill_invalid(rows: Replay, mask: np.ndarray) -> Replay:
     """Replace the reset steps (mask False) by the next valid row of the same seed."""
     out = []
@@ -328,19 +370,22 @@ def _fill_invalid(rows: Replay, mask: np.ndarray) -> Replay:
 def finetune_online(run: Run, env_id: str, *, steps: int, offline: Dataset | None = None,
                     offline_share: float = 0.5, batch_size: int = 256, chunk_size: int = 500,
                     epsilon: float = 0.0, progress: bool = True,
-                    on_chunk: Callable[[Chunk], None] | None = None, salt: int = 0) -> Run:
+                    on_chunk: Callable[[Chunk], None] | None = None, salt: int = 0,
+                    gathered: list[Dataset] | None = None, reserve: int = 0) -> Run:
     """An offline run continued online for `steps` environment steps per seed, every seed in its
     own environment: it acts with its policy (continuous: its own sampler; discrete: greedy, or
     ε-greedy with `epsilon`), collects one chunk, then updates once per step on batches that draw
     `offline_share` of their rows from `offline` (the data it was trained on, a mixed replay as in
     RLPD) and the rest from its own online episodes. Nothing is written; the result is a Run in
-    memory whose metrics hold each chunk's `episode_return`."""
+    memory whose metrics hold each chunk's `episode_return`. `gathered` and `reserve` are
+    train_online's: online data each seed collected before, and the replay's rows at least."""
     if not isinstance(run, Run):
         raise ConfigError(f"finetune_online takes a Run (tether.train or tether.load_run), got {type(run).__name__}")
     return train_online(env_id, steps=steps, batch_size=batch_size, chunk_size=chunk_size,
                         learning_starts=chunk_size, epsilon_start=epsilon, epsilon_end=epsilon,
                         epsilon_decay_steps=1, progress=progress, on_chunk=on_chunk, start=run,
-                        offline=offline, offline_share=offline_share, salt=salt)
+                        offline=offline, offline_share=offline_share, salt=salt, gathered=gathered,
+                        reserve=reserve)
 
 
 MIN_EPISODES = 2  # the rollback rule waits for this many episodes of a seed in a stage
@@ -354,9 +399,23 @@ class _Fell(Exception):
         self.seeds = seeds
 
 
+@dataclass(frozen=True)
+class StageDone:
+    """Where a staged fine-tune stands after a stage: what `staged` needs to go on from there."""
+
+    stage: int  # the stages done
+    state: object  # every seed's state after it
+    step: int  # environment steps per seed acted so far
+    record: dict  # the stages' record so far (finetune.json's)
+    lines: list[dict]  # the metric lines of this stage
+    collected: list[Dataset]  # per seed, the online data of this stage
+    gathered: list[Dataset]  # per seed, all online data so far
+
+
 def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, margin: float | None = None,
-           offline_share: float = 0.5, batch_size: int = 256, chunk_size: int = 500,
-           progress: bool = True) -> tuple[Run, dict]:
+           offline_share: float = 0.5, batch_size: int = 256, chunk_size: int = 500, progress: bool = True,
+           on_stage: Callable[[StageDone], None] | None = None,
+           after: StageDone | None = None) -> tuple[Run, dict]:
     """`run` continued online for `steps` environment steps per seed, released in `stages` stages
     (whole chunks each), with the rollback rule: while a stage runs, once a seed has finished
     MIN_EPISODES episodes in it, a mean return of those below its floor minus `margin` stops the
@@ -365,9 +424,13 @@ def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, marg
     floor is the lower end of the 95 % interval of the log's episode returns (the behaviour) in
     stage 1, then of its own realised returns in its last stage that was not rolled back.
     `margin` (units of return) defaults to ROLLBACK_MARGIN_SHARE of the range of the log's returns.
-    Each stage acts from resets of its own (finetune_online's salt). Returns the run, its
-    metric lines numbered by step across the stages and marked with their stage, and the record
-    of the stages (what finetune.json holds)."""
+    Each stage acts from resets of its own (finetune_online's salt); every seed's replay keeps
+    all it collected online, in every stage, rolled back or not (data are data).
+
+    `on_stage` is called after each stage with where it stands (StageDone); `after`, one such,
+    goes on from there (finetune_run's resume): the same stages follow as without a stop.
+    Returns the run, its metric lines numbered by step across the stages and marked with their
+    stage, and the record of the stages (what finetune.json holds)."""
     from tether.data.summary import mean_interval
 
     chunks = int(steps) // chunk_size
@@ -379,68 +442,97 @@ def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, marg
     margin = ROLLBACK_MARGIN_SHARE * float(returns.max() - returns.min()) if margin is None else float(margin)
     behaviour = mean_interval(returns)
     n_seeds = len(run.seeds)
-    floors = [behaviour[1]] * n_seeds
-    state, metrics, rows, done = run.state, [], [], 0
-    for k, n in enumerate(sizes, start=1):
-        seen, last, lines = [[] for _ in range(n_seeds)], [], []
+    record = {"stages": int(stages), "margin": margin, "min_episodes": MIN_EPISODES,
+              "behavior": dict(zip(("mean", "lower", "upper"), behaviour, strict=True)), "rollbacks": 0, "rows": []}
+    state, metrics, done, gathered, first = run.state, [], 0, None, 1
+    if after is not None:
+        state, done, gathered, first = after.state, after.step, after.gathered, after.stage + 1
+        record = {**record, "rows": list(after.record["rows"]), "rollbacks": after.record["rollbacks"]}
+    for k in range(first, stages + 1):
+        floors = _floors(record["rows"], behaviour[1], run.seeds)
+        seen, chunks_seen = [[] for _ in range(n_seeds)], []
 
-        def hook(chunk: Chunk, seen=seen, last=last, lines=lines) -> None:
-            last[:] = [chunk]
-            lines.extend(chunk.lines)
+        def hook(chunk: Chunk, seen=seen, chunks_seen=chunks_seen, floors=floors) -> None:
+            chunks_seen.append(chunk)
             for i, finished in enumerate(chunk.finished):
                 seen[i].extend(finished)
-            fell = [i for i in range(n_seeds) if len(seen[i]) >= MIN_EPISODES and np.isfinite(floors[i])
+            fell = [i for i in range(n_seeds) if len(seen[i]) >= MIN_EPISODES and floors[i] is not None
                     and np.mean(seen[i]) < floors[i] - margin]
             if fell:
                 raise _Fell(fell)
 
         fell: list[int] = []
         try:
-            finetune_online(dataclasses.replace(run, state=state), env_id, steps=int(n), offline=log,
+            finetune_online(dataclasses.replace(run, state=state), env_id, steps=int(sizes[k - 1]), offline=log,
                             offline_share=offline_share, batch_size=batch_size, chunk_size=chunk_size,
-                            progress=progress, on_chunk=hook, salt=k)
+                            progress=progress, on_chunk=hook, salt=k, gathered=gathered, reserve=int(steps))
         except _Fell as stop:
             fell = stop.seeds
         kept = np.array([i not in fell for i in range(n_seeds)])
+        last = chunks_seen[-1]
         state = jax.tree.map(lambda new, old, kept=kept: jnp.where(kept.reshape((-1,) + (1,) * (new.ndim - 1)),
-                                                                   new, old), last[0].state, state)
-        acted = last[0].step
-        for line in lines:
-            line.update(step=line["step"] + done, stage=k)
+                                                                   new, old), last.state, state)
+        lines = [{**line, "step": line["step"] + done, "stage": k} for c in chunks_seen for line in c.lines]
         metrics += lines
         for i in range(n_seeds):
             mean, lower, upper = mean_interval(seen[i]) if seen[i] else (None, None, None)
-            rows.append({"stage": k, "seed": run.seeds[i], "steps": int(acted), "episodes": len(seen[i]),
-                         "realised": mean, "realised_lower": lower, "realised_upper": upper,
-                         # None where no floor holds (a log of one episode has no interval)
-                         "floor": floors[i] - margin if np.isfinite(floors[i]) else None,
-                         "rolled_back": i in fell})
-            if i not in fell and len(seen[i]) >= MIN_EPISODES:
-                floors[i] = lower
-        done += acted
-    record = {"stages": int(stages), "margin": margin, "min_episodes": MIN_EPISODES,
-              "behavior": dict(zip(("mean", "lower", "upper"), behaviour, strict=True)),
-              "rollbacks": sum(r["rolled_back"] for r in rows), "rows": rows}
+            record["rows"].append({"stage": k, "seed": run.seeds[i], "steps": int(last.step), "episodes": len(seen[i]),
+                                   "realised": mean, "realised_lower": lower, "realised_upper": upper,
+                                   # None where no floor holds (a log of one episode has no interval)
+                                   "floor": None if floors[i] is None else floors[i] - margin,
+                                   "rolled_back": i in fell})
+        record["rollbacks"] += len(fell)
+        done += last.step
+        collected = [episodes_of(chunks_seen, i, run.spec.action_space, {"stage": k, "seed": run.seeds[i]})
+                     for i in range(n_seeds)]
+        gathered = collected if gathered is None else [Dataset.concatenate([g, c]) for g, c in
+                                                        zip(gathered, collected, strict=True)]
+        if on_stage is not None:
+            on_stage(StageDone(k, state, done, record, lines, collected, gathered))
     settings = dataclasses.replace(run.settings, steps=int(done), chunk_size=chunk_size, batch_size=batch_size)
     return Run(run.algo, run.config, run.spec, settings, state, int(done), metrics), record
 
 
+def _floors(rows: list[dict], behaviour_lower: float, seeds: list[int]) -> list[float | None]:
+    """Each seed's floor before the next stage, from the stages' rows so far: the behaviour's lower
+    bound, replaced by the seed's realised lower bound after each stage it held with enough episodes."""
+    floors = {s: behaviour_lower if np.isfinite(behaviour_lower) else None for s in seeds}
+    for row in rows:
+        if not row["rolled_back"] and row["episodes"] >= MIN_EPISODES:
+            floors[row["seed"]] = row["realised_lower"]
+    return [floors[s] for s in seeds]
+
+
+ONLINE_DIR = "online"  # a staged fine-tune's online data, one Parquet file per stage and seed
+
+
 def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_share: float = 0.5,
                  batch_size: int = 256, chunk_size: int = 500, stages: int = 1, margin: float | None = None,
-                 progress: bool = True) -> Run:
+                 resume: bool = False, progress: bool = True,
+                 on_stage: Callable[[StageDone], None] | None = None) -> Run:
     """`tether finetune RUN`: the run folder `run_dir` continued online (finetune_online) for
     `steps` environment steps per seed, with the dataset it was trained on (or `data`, a path
     or a Dataset) as the offline half of the replay; the result is a new run folder `out` (config.json, metrics.jsonl
-    with each chunk's episode_return, params.msgpack) that evaluate, export and ope read. With
-    `stages` above 1 the steps are released in stages under the rollback rule (`staged`), and
-    `out` holds finetune.json, each stage's realised return and rollback per seed."""
-    from tether.data.dataset import fingerprint
+    with each chunk's episode_return, params.msgpack) that evaluate, export and ope read.
+
+    With `stages` above 1 the steps are released in stages under the rollback rule (`staged`).
+    After each stage, before anything depends on it, `out` gets that stage's online data
+    (online/stageKK-seedS.parquet, a Dataset per seed), finetune.json (each stage's realised return
+    and rollback per seed), its metric lines and a checkpoint of every seed's state, and then
+    `on_stage` is called. A staged fine-tune stopped at any point keeps its finished stages, and
+    `resume` goes on after the last one whose checkpoint was written, with the same settings: it
+    ends as the same run without a stop would. A stage cut short is collected again."""
+    from tether.data.dataset import fingerprint, load_file
     from tether.data.registry import load_any
     from tether.engine import DatasetRef, RunFolder, load_run
 
     folder = RunFolder(out)
-    if folder.exists():
-        raise ConfigError(f"{folder.path} already holds a run; choose another --out")
+    stages = argument("stages", stages)
+    if resume and stages == 1:
+        raise ConfigError("resume applies to a staged fine-tune (its stages are its checkpoints): give 2 or more stages")
+    if folder.exists() and not resume:
+        raise ConfigError(f"{folder.path} already holds a run; choose another --out"
+                          + (", or pass --resume to continue it" if stages > 1 else ""))
     run = load_run(run_dir)
     ref = run.record.dataset if run.record is not None else None
     if data is None and ref is not None and ref.stream:
@@ -453,28 +545,85 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
     if data is None and ref.sha256 and fingerprint(log) != ref.sha256:
         raise ConfigError(f"{source} is not the dataset {run_dir} was trained on (its SHA-256 differs); "
                           f"give the log to use with --data")
-    stages = argument("stages", stages)
     if stages == 1 and margin is not None:
         raise ConfigError("a rollback margin applies to a staged fine-tune: give 2 or more stages")
+    margin = None if margin is None else argument("rollback_margin", margin)
     settings = Settings(int(steps), len(run.seeds), run.settings.seed, int(batch_size), int(chunk_size))
     record = RunConfig(run.algo, run.config, settings, run.spec,
                        DatasetRef.of(log, None if isinstance(source, Dataset) else str(source)))
+    keys = init_keys(settings)
+    if resume and (folder.path / STAGES_FILE).is_file():  # before the folder is opened to go on
+        _same_stages(folder.path, steps, stages, margin)
+    kept = False  # a staged fine-tune with a stage on disk keeps its folder when stopped
     try:
         with folder.lock():
-            folder.start(record, None, resume=False)
+            done, carry, _ = folder.start(record, (run.state, keys), resume=resume)
+            kept = done > 0
             if stages == 1:
                 tuned = finetune_online(run, env_id, steps=steps, offline=log, offline_share=offline_share,
                                         batch_size=batch_size, chunk_size=chunk_size, progress=progress)
             else:
-                tuned, stages_record = staged(run, env_id, steps, log, stages=stages,
-                                              margin=argument("rollback_margin", margin),
-                                              offline_share=offline_share, batch_size=batch_size,
-                                              chunk_size=chunk_size, progress=progress)
-                atomic_write(folder.path / STAGES_FILE, json.dumps(stages_record, indent=1).encode())
-            folder.append_metrics(tuned.metrics)
-            folder.write_params(tuned.step, (tuned.state, init_keys(settings)))
-    except BaseException:  # nothing half-written: a stopped or refused fine-tune leaves no run behind
-        folder.discard()
+                after = _stages_on_disk(folder.path, done, carry[0], load_file) if done else None
+
+                def keep(stage: StageDone) -> None:
+                    nonlocal kept
+                    (folder.path / ONLINE_DIR).mkdir(exist_ok=True)
+                    for seed, part in zip(run.seeds, stage.collected, strict=True):
+                        part.save(folder.path / ONLINE_DIR / f"stage{stage.stage:02d}-seed{seed}.parquet")
+                    atomic_write(folder.path / STAGES_FILE,
+                                 json.dumps({**stage.record, "budget": int(steps), "requested_margin": margin},
+                                            indent=1).encode())
+                    folder.append_metrics(stage.lines)
+                    folder.write_checkpoint(stage.step, (stage.state, keys))  # the stage is done from here on
+                    kept = True
+                    if on_stage is not None:
+                        on_stage(stage)
+
+                tuned, _ = staged(run, env_id, steps, log, stages=stages, margin=margin, offline_share=offline_share,
+                                  batch_size=batch_size, chunk_size=chunk_size, progress=progress,
+                                  on_stage=keep, after=after)
+                tuned.metrics = folder.metrics()
+            if stages == 1:
+                folder.append_metrics(tuned.metrics)
+            folder.write_params(tuned.step, (tuned.state, keys))
+    except BaseException:  # nothing half-written: a stopped or refused fine-tune leaves no run behind,
+        if not kept:  # unless a stage of a staged one is on disk, to resume
+            folder.discard()
         raise
     tuned.path, tuned.record = folder.path, record
     return tuned
+
+
+def _same_stages(path, steps: int, stages: int, margin: float | None) -> None:
+    """A resume's budget, stages and margin are those the stopped fine-tune ran with."""
+    from tether.engine.folder import read_json
+
+    saved = read_json(path / STAGES_FILE, "staged fine-tune record")
+    given = {"budget": int(steps), "stages": stages, "margin": margin}
+    had = {"budget": saved.get("budget"), "stages": saved.get("stages"), "margin": saved.get("requested_margin")}
+    if had != given:
+        differ = [k for k in given if had[k] != given[k]]
+        raise ConfigError(f"cannot resume {path}: it was run with " + ", ".join(f"--{k} {had[k]}" for k in differ)
+                          + ", this command gives " + ", ".join(f"--{k} {given[k]}" for k in differ))
+
+
+def _stages_on_disk(path, done: int, state, load_file) -> StageDone:
+    """The stages a stopped fine-tune finished, up to its checkpoint at `done` steps: its record,
+    state and online data, for `staged` to go on after them."""
+    from tether.engine.folder import read_json
+
+    saved = read_json(path / STAGES_FILE, "staged fine-tune record")
+    acted, rows, finished = 0, [], 0
+    for k in sorted({r["stage"] for r in saved["rows"]}):
+        of_stage = [r for r in saved["rows"] if r["stage"] == k]
+        if acted + of_stage[0]["steps"] > done:  # written after the last checkpoint: collected again
+            break
+        acted, rows, finished = acted + of_stage[0]["steps"], rows + of_stage, k
+    if acted != done:
+        raise ConfigError(f"cannot resume {path}: its checkpoint at step {done} is not the end of a stage in "
+                          f"{STAGES_FILE}")
+    seeds = [r["seed"] for r in rows if r["stage"] == 1]  # the run's order
+    gathered = [Dataset.concatenate([load_file(path / ONLINE_DIR / f"stage{k:02d}-seed{s}.parquet")
+                                     for k in range(1, finished + 1)]) for s in seeds]
+    record = {**saved, "rows": rows, "rollbacks": sum(r["rolled_back"] for r in rows)}
+    return StageDone(finished, state, done, record, [], [], gathered)
