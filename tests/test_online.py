@@ -291,6 +291,34 @@ def test_a_staged_finetune_of_a_run_rolls_a_falling_seed_back_and_keeps_a_holdin
         (tmp_path / "tuned-100.0" / STAGES_FILE).read_text())
     assert (tmp_path / "cut" / "online" / "stage01-seed0.parquet").stat().st_mtime_ns == first
 
+    # the gate at each stage's end. One that never finds a gain sends every seed that held back to
+    # its stage's start: the offline parameters, after both stages
+    def never(candidate, incumbent, log, online):
+        assert [d.num_steps for d in online] in ([498, 498], [996, 996])  # each seed's online data so far
+        return [{"deploy": False} for _ in candidate.seeds]
+
+    shut = finetune_run(tmp_path / "run", "Pendulum-v1", 1000, tmp_path / "shut", gate=never, **kw)
+    record = json.loads((tmp_path / "shut" / STAGES_FILE).read_text())
+    assert record["gated"] and record["gate_keeps"] == 4 and not any(r["rolled_back"] for r in record["rows"])
+    for a, b in zip(jax.tree.leaves(shut.state), jax.tree.leaves(offline.state), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # FQE's paired gain (tiny: 200 updates, 3 refits); a seed it keeps goes on from its stage's start
+    from tether.engine.folder import RunFolder, read_state
+    from tether.ope.stages import stage_gate
+
+    gated = finetune_run(tmp_path / "run", "Pendulum-v1", 1000, tmp_path / "fqe", **kw,
+                         gate=stage_gate(steps=200, bootstrap=3, config={"hidden": (16, 16)}))
+    rows = json.loads((tmp_path / "fqe" / STAGES_FILE).read_text())["rows"]
+    for r in rows:
+        g = r["gate"]
+        assert g["method"] == "fqe" and g["gain"] == pytest.approx(g["candidate"] - g["incumbent"])
+        assert g["gain_lower"] < g["gain"] < g["gain_upper"] and g["deploy"] == (g["gain_lower"] > 0)
+    template = (offline.state, tether.engine.init_keys(gated.settings))
+    _, (after_one, _) = read_state(RunFolder(tmp_path / "fqe").checkpoints()[0], template)
+    for i, r in enumerate(rows[2:]):
+        same = all(np.array_equal(np.asarray(a)[i], np.asarray(b)[i])
+                   for a, b in zip(jax.tree.leaves(gated.state), jax.tree.leaves(after_one), strict=True))
+        assert same != r["gate"]["deploy"]
     assert_one_line_error(run_cli("finetune", tmp_path / "run", "--env", "Pendulum-v1", "--budget", "400",
                                   "--margin", "1", "--out", tmp_path / "m"), "--margin applies to a staged")
     # the command, on the log whose behaviour no seed reaches: each stage is one chunk, rolled back at its end

@@ -724,8 +724,10 @@ def fit_command(data, mapping, budget, out, resume, seed, method, ray) -> None:
 @click.option("--seed", type=SEED, default=0, show_default=True, help="Seeds the stages' splits and episodes.")
 @click.option("--offline-share", type=_range("offline_share"), default=0.5, show_default=True,
               help="A run: the share of each batch drawn from the log (the rest from online episodes).")
+@click.option("--no-gate", "no_gate", is_flag=True,
+              help="A staged run: end each stage without its FQE gate (the rollback rule still holds).")
 def finetune_command(fit_dir, env_id, budget, stages, blocks, margin, n_wedge, data, scratch, out, resume,
-                     seed, offline_share) -> None:
+                     seed, offline_share, no_gate) -> None:
     """Continue a tether fit online in gated stages (tabular data: SPIBB re-planned from counts),
     or a trained run online with a mixed replay.
 
@@ -740,9 +742,11 @@ def finetune_command(fit_dir, env_id, budget, stages, blocks, margin, n_wedge, d
     OUT (required) is the new run folder. With --stages K (2 or more) the steps come in K stages,
     and a seed whose realised return in a stage falls below its floor by more than --margin (the
     behaviour's lower bound in stage 1, then its own last stage's) is rolled back to the stage's
-    start, and the stage stops; OUT/finetune.json says so per stage and seed (no gate before a
-    stage on a run). Each stage's online data (OUT/online/*.parquet) and state are kept as it
-    ends, and --resume goes on after the last stage kept."""
+    start, and the stage stops. Each stage then ends with a gate: a seed goes on with what it
+    learned only where FQE, on the log and all online data so far, puts its gain over the stage's
+    start above 0 (--no-gate: without it). OUT/finetune.json says so per stage and seed. Each
+    stage's online data (OUT/online/*.parquet) and state are kept as it ends, and --resume goes
+    on after the last stage kept."""
     if (Path(fit_dir) / "config.json").is_file():  # a run folder's record (engine.folder.CONFIG_FILE, not
         # imported: the engine brings JAX, which a fit's finetune never needs)
         ctx = click.get_current_context()
@@ -755,13 +759,18 @@ def finetune_command(fit_dir, env_id, budget, stages, blocks, margin, n_wedge, d
         if out is None:
             raise click.UsageError("a run folder is continued into a new one: give --out")
         stages = stages if "stages" in given else 1  # a run goes online in one stage unless told
-        for option in ("margin", "resume"):
+        if no_gate:
+            given.add("no_gate")
+        for option in ("margin", "resume", "no_gate"):
             if option in given and stages == 1:
-                raise click.UsageError(f"--{option} applies to a staged fine-tune of a run: give --stages 2 or more")
+                raise click.UsageError(f"--{option.replace('_', '-')} applies to a staged fine-tune of a run: "
+                                       "give --stages 2 or more")
         from tether.online import STAGES_FILE, finetune_run
+        from tether.ope.stages import stage_gate
 
+        gate = stage_gate() if stages > 1 and not no_gate else None
         tuned = finetune_run(fit_dir, env_id, budget, out, data=data, offline_share=offline_share,
-                             stages=stages, margin=margin, resume=resume)
+                             stages=stages, margin=margin, resume=resume, gate=gate)
         last = {m["seed"]: m.get("episode_return") for m in tuned.metrics}
         shown = ", ".join(f"seed {s}: {'—' if r is None else f'{r:.4g}'}" for s, r in last.items())
         print(f"{tuned.algo.name}: {tuned.step:,} online steps × {len(tuned.seeds)} seeds in {env_id}, "
@@ -770,14 +779,20 @@ def finetune_command(fit_dir, env_id, budget, stages, blocks, margin, n_wedge, d
             record = json.loads((tuned.path / STAGES_FILE).read_text())
             for row in record["rows"]:
                 said, floor = ("—" if row[k] is None else f"{row[k]:.4g}" for k in ("realised", "floor"))
+                g = row.get("gate")
+                ruled = ("" if g is None else f"; gate: {'deploy' if g['deploy'] else 'keep the start'} (FQE gain "
+                         f"{g['gain']:+.4g}, lower bound " + ("—" if g["gain_lower"] is None else f"{g['gain_lower']:+.4g}")
+                         + ")")
                 print(f"stage {row['stage']}, seed {row['seed']}: {row['steps']:,} steps, {row['episodes']} episodes, "
                       f"realised {said} (floor {floor})"
-                      + (": rolled back to the stage's start" if row["rolled_back"] else ""))
+                      + (": rolled back to the stage's start" if row["rolled_back"] else ruled))
         print(f"last chunk's episode return: {shown}")
         print(f"run: {tuned.path}")
         return
     if click.get_current_context().get_parameter_source("offline_share") == click.core.ParameterSource.COMMANDLINE:
         raise click.UsageError("--offline-share applies to a run folder; a fit is continued with SPIBB")
+    if no_gate:
+        raise click.UsageError("--no-gate applies to a staged run folder; a fit's stages always open with their gate")
     from tether.finetune import finetune
 
     result = finetune(fit_dir, env_id, budget, stages=stages, blocks=blocks, margin=margin, n_wedge=n_wedge,

@@ -414,8 +414,8 @@ class StageDone:
 
 def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, margin: float | None = None,
            offline_share: float = 0.5, batch_size: int = 256, chunk_size: int = 500, progress: bool = True,
-           on_stage: Callable[[StageDone], None] | None = None,
-           after: StageDone | None = None) -> tuple[Run, dict]:
+           on_stage: Callable[[StageDone], None] | None = None, after: StageDone | None = None,
+           gate: Callable | None = None) -> tuple[Run, dict]:
     """`run` continued online for `steps` environment steps per seed, released in `stages` stages
     (whole chunks each), with the rollback rule: while a stage runs, once a seed has finished
     MIN_EPISODES episodes in it, a mean return of those below its floor minus `margin` stops the
@@ -426,6 +426,11 @@ def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, marg
     `margin` (units of return) defaults to ROLLBACK_MARGIN_SHARE of the range of the log's returns.
     Each stage acts from resets of its own (finetune_online's salt); every seed's replay keeps
     all it collected online, in every stage, rolled back or not (data are data).
+
+    With a `gate` (tether.ope.stages.stage_gate), each stage ends with it: a seed that was not
+    rolled back goes on with what it learned only if the gate finds it better than the policy it
+    started the stage with, on the log and all online data so far; otherwise it goes on from that
+    start. `gate(candidate, incumbent, log, online) -> [{"deploy": bool, ...} per seed]`.
 
     `on_stage` is called after each stage with where it stands (StageDone); `after`, one such,
     goes on from there (finetune_run's resume): the same stages follow as without a stop.
@@ -443,11 +448,13 @@ def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, marg
     behaviour = mean_interval(returns)
     n_seeds = len(run.seeds)
     record = {"stages": int(stages), "margin": margin, "min_episodes": MIN_EPISODES,
-              "behavior": dict(zip(("mean", "lower", "upper"), behaviour, strict=True)), "rollbacks": 0, "rows": []}
+              "behavior": dict(zip(("mean", "lower", "upper"), behaviour, strict=True)), "rollbacks": 0,
+              "gated": gate is not None, "gate_keeps": 0, "rows": []}
     state, metrics, done, gathered, first = run.state, [], 0, None, 1
     if after is not None:
         state, done, gathered, first = after.state, after.step, after.gathered, after.stage + 1
-        record = {**record, "rows": list(after.record["rows"]), "rollbacks": after.record["rollbacks"]}
+        record = {**record, "rows": list(after.record["rows"]), "rollbacks": after.record["rollbacks"],
+                  "gate_keeps": after.record.get("gate_keeps", 0)}
     for k in range(first, stages + 1):
         floors = _floors(record["rows"], behaviour[1], run.seeds)
         seen, chunks_seen = [[] for _ in range(n_seeds)], []
@@ -462,6 +469,7 @@ def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, marg
                 raise _Fell(fell)
 
         fell: list[int] = []
+        started = state
         try:
             finetune_online(dataclasses.replace(run, state=state), env_id, steps=int(sizes[k - 1]), offline=log,
                             offline_share=offline_share, batch_size=batch_size, chunk_size=chunk_size,
@@ -487,6 +495,16 @@ def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, marg
                      for i in range(n_seeds)]
         gathered = collected if gathered is None else [Dataset.concatenate([g, c]) for g, c in
                                                         zip(gathered, collected, strict=True)]
+        decisions = [None] * n_seeds
+        if gate is not None and len(fell) < n_seeds:
+            decisions = [None if i in fell else d for i, d in enumerate(gate(
+                dataclasses.replace(run, state=state), dataclasses.replace(run, state=started), log, gathered))]
+            back = np.array([d is not None and not d["deploy"] for d in decisions])
+            state = jax.tree.map(lambda new, old, back=back: jnp.where(back.reshape((-1,) + (1,) * (new.ndim - 1)),
+                                                                       old, new), state, started)
+            record["gate_keeps"] += int(back.sum())
+        for row, decision in zip(record["rows"][-n_seeds:], decisions, strict=True):
+            row["gate"] = decision
         if on_stage is not None:
             on_stage(StageDone(k, state, done, record, lines, collected, gathered))
     settings = dataclasses.replace(run.settings, steps=int(done), chunk_size=chunk_size, batch_size=batch_size)
@@ -508,7 +526,7 @@ ONLINE_DIR = "online"  # a staged fine-tune's online data, one Parquet file per 
 
 def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_share: float = 0.5,
                  batch_size: int = 256, chunk_size: int = 500, stages: int = 1, margin: float | None = None,
-                 resume: bool = False, progress: bool = True,
+                 resume: bool = False, gate: Callable | None = None, progress: bool = True,
                  on_stage: Callable[[StageDone], None] | None = None) -> Run:
     """`tether finetune RUN`: the run folder `run_dir` continued online (finetune_online) for
     `steps` environment steps per seed, with the dataset it was trained on (or `data`, a path
@@ -519,7 +537,8 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
     After each stage, before anything depends on it, `out` gets that stage's online data
     (online/stageKK-seedS.parquet, a Dataset per seed), finetune.json (each stage's realised return
     and rollback per seed), its metric lines and a checkpoint of every seed's state, and then
-    `on_stage` is called. A staged fine-tune stopped at any point keeps its finished stages, and
+    `on_stage` is called. With a `gate` (tether.ope.stages.stage_gate) each stage ends with it, as
+    in `staged`. A staged fine-tune stopped at any point keeps its finished stages, and
     `resume` goes on after the last one whose checkpoint was written, with the same settings: it
     ends as the same run without a stop would. A stage cut short is collected again."""
     from tether.data.dataset import fingerprint, load_file
@@ -547,13 +566,15 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
                           f"give the log to use with --data")
     if stages == 1 and margin is not None:
         raise ConfigError("a rollback margin applies to a staged fine-tune: give 2 or more stages")
+    if stages == 1 and gate is not None:
+        raise ConfigError("the stage gate applies to a staged fine-tune: give 2 or more stages")
     margin = None if margin is None else argument("rollback_margin", margin)
     settings = Settings(int(steps), len(run.seeds), run.settings.seed, int(batch_size), int(chunk_size))
     record = RunConfig(run.algo, run.config, settings, run.spec,
                        DatasetRef.of(log, None if isinstance(source, Dataset) else str(source)))
     keys = init_keys(settings)
     if resume and (folder.path / STAGES_FILE).is_file():  # before the folder is opened to go on
-        _same_stages(folder.path, steps, stages, margin)
+        _same_stages(folder.path, steps, stages, margin, gate is not None)
     kept = False  # a staged fine-tune with a stage on disk keeps its folder when stopped
     try:
         with folder.lock():
@@ -581,7 +602,7 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
 
                 tuned, _ = staged(run, env_id, steps, log, stages=stages, margin=margin, offline_share=offline_share,
                                   batch_size=batch_size, chunk_size=chunk_size, progress=progress,
-                                  on_stage=keep, after=after)
+                                  on_stage=keep, after=after, gate=gate)
                 tuned.metrics = folder.metrics()
             if stages == 1:
                 folder.append_metrics(tuned.metrics)
@@ -594,13 +615,14 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
     return tuned
 
 
-def _same_stages(path, steps: int, stages: int, margin: float | None) -> None:
-    """A resume's budget, stages and margin are those the stopped fine-tune ran with."""
+def _same_stages(path, steps: int, stages: int, margin: float | None, gated: bool) -> None:
+    """A resume's budget, stages, margin and gate are those the stopped fine-tune ran with."""
     from tether.engine.folder import read_json
 
     saved = read_json(path / STAGES_FILE, "staged fine-tune record")
-    given = {"budget": int(steps), "stages": stages, "margin": margin}
-    had = {"budget": saved.get("budget"), "stages": saved.get("stages"), "margin": saved.get("requested_margin")}
+    given = {"budget": int(steps), "stages": stages, "margin": margin, "gate": gated}
+    had = {"budget": saved.get("budget"), "stages": saved.get("stages"), "margin": saved.get("requested_margin"),
+           "gate": saved.get("gated", False)}
     if had != given:
         differ = [k for k in given if had[k] != given[k]]
         raise ConfigError(f"cannot resume {path}: it was run with " + ", ".join(f"--{k} {had[k]}" for k in differ)
