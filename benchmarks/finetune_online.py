@@ -13,7 +13,9 @@ The dip: how far the mean return of the episodes finished in a chunk, acting wit
 exploring (stochastic) policy, fell below "before" at its lowest; 0 where it never did. With
 --stages K (2 or more) the online steps run through tether.online.staged instead, in K stages under
 its rollback rule, and the output adds each stage's realised return and rollback per seed
-(files named SET-stagesK; another algorithm than IQL adds -ALGO).
+(files named SET-stagesK; another algorithm than IQL adds -ALGO). With --gate as well, each stage
+ends with tether.ope.stages.stage_gate (FQE's paired gain over the stage's start), and the output
+adds each decision (files named SET-stagesK-gated).
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ import tether  # noqa: E402
 from scores import machine  # noqa: E402  (benchmarks/ is the script's folder)
 from tether.envs.suite import normalized_score  # noqa: E402
 from tether.online import finetune_online, staged  # noqa: E402
+from tether.ope.stages import stage_gate  # noqa: E402
 
 EVAL_SEED = 1_000_000
 
@@ -51,6 +54,7 @@ def main() -> None:
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--stages", type=int, default=1, help="2 or more: tether.online.staged, with its rollback rule")
     p.add_argument("--margin", type=float, default=None, help="the rollback margin (default: staged's)")
+    p.add_argument("--gate", action="store_true", help="with --stages: end each stage with the FQE gate")
     p.add_argument("--out", type=Path)
     a = p.parse_args()
     ds = tether.load(a.dataset)
@@ -63,8 +67,9 @@ def main() -> None:
     t0 = time.perf_counter()
     stages = None
     if a.stages > 1:
+        gate = stage_gate() if a.gate else None
         tuned, stages = staged(offline, env_id, a.online_steps, ds, stages=a.stages, margin=a.margin,
-                               offline_share=a.offline_share, chunk_size=a.chunk, progress=False)
+                               offline_share=a.offline_share, chunk_size=a.chunk, progress=False, gate=gate)
         lines_of = [[m for m in tuned.metrics if m["seed"] == s] for s in offline.seeds]
     else:
         tuned = finetune_online(offline, env_id, steps=a.online_steps, offline=ds, offline_share=a.offline_share,
@@ -93,6 +98,7 @@ def main() -> None:
     if stages is not None:
         summary["rollbacks"] = stages["rollbacks"]
         summary["online_steps_acted"] = int(tuned.step)
+        summary["gate_keeps"] = stages["gate_keeps"] if a.gate else None
     print(json.dumps({"summary": summary, "rows": rows, "stages": stages}, indent=1), flush=True)
     if a.out is None:
         return
@@ -102,8 +108,10 @@ def main() -> None:
                + ("" if a.algo == "iql" else f" --algo {a.algo}") + f" --seeds {a.seeds} --offline-steps "
                f"{a.offline_steps} --online-steps {a.online_steps} --offline-share {a.offline_share} "
                f"--chunk {a.chunk} --eval-episodes {a.eval_episodes}"
-               + (f" --stages {a.stages}" + ("" if a.margin is None else f" --margin {a.margin}") if stages else ""))
-    name = (a.dataset if stages is None else f"{a.dataset}-stages{a.stages}") + ("" if a.algo == "iql" else f"-{a.algo}")
+               + (f" --stages {a.stages}" + ("" if a.margin is None else f" --margin {a.margin}")
+                  + (" --gate" if a.gate else "") if stages else ""))
+    name = ((a.dataset if stages is None else f"{a.dataset}-stages{a.stages}") + ("-gated" if stages and a.gate else "")
+            + ("" if a.algo == "iql" else f"-{a.algo}"))
     doc = {"command": command, "algo": a.algo, "commit": commit, "date": time.strftime("%Y-%m-%d"),
            "machine": machine(), "env_id": env_id, "summary": summary, "rows": rows, "stages": stages}
     a.out.mkdir(parents=True, exist_ok=True)
@@ -121,13 +129,24 @@ def main() -> None:
         lines += [f"In {a.stages} stages under the rollback rule (margin {stages['margin']:.4g} in return; the "
                   f"behaviour's episode returns {stages['behavior']['mean']:.4g}, lower bound "
                   f"{stages['behavior']['lower']:.4g}): {stages['rollbacks']} rollbacks, "
-                  f"{int(tuned.step):,} of {a.online_steps:,} steps per seed acted.", "",
-                  "| stage | seed | steps | episodes | realised return | floor | rolled back |", "|---|---|---|---|---|---|---|"]
+                  f"{int(tuned.step):,} of {a.online_steps:,} steps per seed acted"
+                  + (f"; the gate kept the stage's start {stages['gate_keeps']} times." if a.gate else "."), "",
+                  "| stage | seed | steps | episodes | realised return | floor | rolled back | gate: FQE gain [95 %] |",
+                  "|---|---|---|---|---|---|---|---|"]
         lines += [f"| {r['stage']} | {r['seed']} | {r['steps']:,} | {r['episodes']} | "
-                  + ("—" if r["realised"] is None else f"{r['realised']:.1f}") + f" | {r['floor']:.1f} | "
-                  + ("yes" if r["rolled_back"] else "no") + " |" for r in stages["rows"]]
+                  + ("—" if r["realised"] is None else f"{r['realised']:.1f}") + " | "
+                  + ("—" if r["floor"] is None else f"{r['floor']:.1f}") + " | "
+                  + ("yes" if r["rolled_back"] else "no") + " | " + _gate_cell(r.get("gate")) + " |"
+                  for r in stages["rows"]]
         lines.append("")
     (a.out / f"{name}.md").write_text("\n".join(lines))
+
+
+def _gate_cell(g: dict | None) -> str:
+    if g is None:
+        return "—"
+    bounds = "" if g["gain_lower"] is None else f" [{g['gain_lower']:.1f}, {g['gain_upper']:.1f}]"
+    return f"{'deploy' if g['deploy'] else 'keep'}: {g['gain']:+.1f}{bounds}"
 
 
 if __name__ == "__main__":

@@ -121,6 +121,12 @@ def test_online_returns_to_go_are_written_when_each_episode_ends():
     inf = -np.inf
     np.testing.assert_array_equal(to_go.values[0], [3.0, 4.0, 4.0, inf, inf, inf, inf, inf])
     np.testing.assert_array_equal(to_go.values[1], [2.375, 2.75, 3.5, 5.0, 8.0, inf, inf, inf])
+    # after the rows a replay already holds (a staged fine-tune's earlier stages), its first episode
+    # starts there
+    later = ReturnsToGo(1, 4, gamma=0.5, first=2)
+    for row, (reward, ended) in ((2, (1.0, False)), (3, (2.0, True))):
+        later.step(row, np.array([reward]), np.array([False]), np.array([ended]))
+    np.testing.assert_array_equal(later.values[0], [inf, inf, 2.0, 2.0])
 
 
 def test_an_offline_run_goes_on_online_from_its_own_parameters():

@@ -72,10 +72,11 @@ class ReturnsToGo:
     host, written when the episode ends (Cal-QL's reference value for online rows, as for the
     logged ones). Until then, and on the steps spent resetting, a row holds −inf: no floor."""
 
-    def __init__(self, seeds: int, capacity: int, gamma: float):
+    def __init__(self, seeds: int, capacity: int, gamma: float, first=0):
         self.values = np.full((seeds, capacity), -np.inf, np.float32)
         self.gamma = gamma
-        self.start = np.zeros(seeds, np.int64)  # each seed's running episode's first row
+        # each seed's running episode's first row: `first`, past what a seed's replay already holds
+        self.start = np.broadcast_to(np.asarray(first, np.int64), (seeds,)).copy()
         self.rewards: list[list[float]] = [[] for _ in range(seeds)]
 
     def step(self, row, rewards: np.ndarray, resetting: np.ndarray, ended: np.ndarray) -> None:
@@ -243,7 +244,7 @@ def train_online(
         low, high = np.asarray(space.low, np.float32), np.asarray(space.high, np.float32)
     insert = jax.jit(jax.vmap(_insert), donate_argnums=0)  # at a row of each seed's own
     logged = DeviceData.from_dataset(offline) if offline is not None else None
-    returns = ReturnsToGo(seeds, capacity, cfg.gamma) if algorithm.mc_returns else None
+    returns = ReturnsToGo(seeds, capacity, cfg.gamma, first=before) if algorithm.mc_returns else None
     if gathered is not None:
         buffer = insert(buffer, jax.tree.map(jnp.asarray, _replay_of(gathered, int(before.max()), act_dtype)),
                         jnp.zeros(seeds, jnp.int32))
