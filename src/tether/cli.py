@@ -720,7 +720,8 @@ def fit_command(data, mapping, budget, out, resume, seed, method, ray) -> None:
 @click.option("--scratch/--no-scratch", default=True, show_default=True,
               help="Also spend the budget learning from scratch (no log), for the regret against it.")
 @click.option("--out", type=click.Path(file_okay=False), help="The folder to write (default: finetune-FIT).")
-@click.option("--resume", is_flag=True, help="Continue a finetune in --out: every collected episode is kept.")
+@click.option("--resume", is_flag=True, help="Continue a finetune in --out: a fit's collected episodes are kept, a staged run's "
+                   "finished stages.")
 @click.option("--seed", type=SEED, default=0, show_default=True, help="Seeds the stages' splits and episodes.")
 @click.option("--offline-share", type=_range("offline_share"), default=0.5, show_default=True,
               help="A run: the share of each batch drawn from the log (the rest from online episodes).")
