@@ -436,7 +436,8 @@ def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, marg
     `on_stage` is called after each stage with where it stands (StageDone); `after`, one such,
     goes on from there (finetune_run's resume): the same stages follow as without a stop.
     Returns the run, its metric lines numbered by step across the stages and marked with their
-    stage, and the record of the stages (what finetune.json holds)."""
+    stage (with `after`, those of the stages this call ran), and the record of all the stages
+    (what finetune.json holds)."""
     from tether.data.summary import mean_interval
 
     chunks = int(steps) // chunk_size
@@ -477,10 +478,8 @@ def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, marg
                             progress=progress, on_chunk=hook, salt=k, gathered=gathered, reserve=int(steps))
         except _Fell as stop:
             fell = stop.seeds
-        kept = np.array([i not in fell for i in range(n_seeds)])
         last = chunks_seen[-1]
-        state = jax.tree.map(lambda new, old, kept=kept: jnp.where(kept.reshape((-1,) + (1,) * (new.ndim - 1)),
-                                                                   new, old), last.state, state)
+        state = _per_seed([i not in fell for i in range(n_seeds)], last.state, state)
         lines = [{**line, "step": line["step"] + done, "stage": k} for c in chunks_seen for line in c.lines]
         metrics += lines
         for i in range(n_seeds):
@@ -500,16 +499,21 @@ def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, marg
         if gate is not None and len(fell) < n_seeds:
             decisions = [None if i in fell else d for i, d in enumerate(gate(
                 dataclasses.replace(run, state=state), dataclasses.replace(run, state=started), log, gathered))]
-            back = np.array([d is not None and not d["deploy"] for d in decisions])
-            state = jax.tree.map(lambda new, old, back=back: jnp.where(back.reshape((-1,) + (1,) * (new.ndim - 1)),
-                                                                       old, new), state, started)
-            record["gate_keeps"] += int(back.sum())
+            deploy = [d is None or d["deploy"] for d in decisions]
+            state = _per_seed(deploy, state, started)
+            record["gate_keeps"] += deploy.count(False)
         for row, decision in zip(record["rows"][-n_seeds:], decisions, strict=True):
             row["gate"] = decision
         if on_stage is not None:
             on_stage(StageDone(k, state, done, record, lines, collected, gathered))
     settings = dataclasses.replace(run.settings, steps=int(done), chunk_size=chunk_size, batch_size=batch_size)
     return Run(run.algo, run.config, run.spec, settings, state, int(done), metrics), record
+
+
+def _per_seed(take: list[bool], new, old):
+    """Every seed's state from `new` where `take` is true, else from `old` (states [seeds, ...])."""
+    take = np.asarray(take)
+    return jax.tree.map(lambda a, b: jnp.where(take.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), new, old)
 
 
 def _floors(rows: list[dict], behaviour_lower: float, seeds: list[int]) -> list[float | None]:
