@@ -42,9 +42,8 @@ system-deps:
 
 # pytest exits 5 when it collects nothing; that is a failure here, not a pass. Two workers, one
 # test file each at a time (a file's module fixtures are built once): this machine has 2 cores.
-# The files go in collection order, the longest first (tests/conftest.py's HEAVY_FIRST).
 test: system-deps lint
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow

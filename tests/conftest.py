@@ -30,29 +30,6 @@ if _cache != "off":
     jax.config.update("jax_compilation_cache_max_size", 2 * 1024**3)  # least recently used go first
 
 
-# The files that take longest, longest first (each file's tests summed, in one run at 9feb759).
-# `make test` runs the files on two workers in collection order (--no-loadscope-reorder), so these
-# go first and the many short files fill in at the end. xdist's own order (the files with most
-# tests first) put files of few long tests last, such as test_ray's two of 16 s and 12 s.
-HEAVY_FIRST = (
-    "test_online.py", "test_algos_continuous.py", "test_golden.py", "test_ray.py", "ope/test_cli_continuous.py",
-    "ope/test_continuous.py", "test_readme.py", "test_diagnostics.py", "ope/test_gate.py",
-    "test_suite_continuous.py", "test_algos.py", "test_stream.py", "test_end_to_end.py", "test_suite.py",
-    "test_export.py", "ope/test_shift.py", "test_fit.py",
-)
-
-
-def pytest_collection_modifyitems(items):
-    tests = Path(__file__).parent
-    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
-
-    def key(item):
-        name = Path(item.fspath).relative_to(tests).as_posix() if tests in Path(item.fspath).parents else ""
-        return rank.get(name, len(rank))
-
-    items.sort(key=key)  # stable: every file's tests stay together, in their order
-
-
 @pytest.fixture(autouse=True, scope="session")
 def _dataset_cache(tmp_path_factory):
     """Benchmark datasets that tests generate go to a temporary cache, never ~/.cache (CI starts
