@@ -24,7 +24,7 @@ import numpy as np
 from tether import algos
 from tether.algos.core import Batch, Spec
 from tether.atomic import atomic_write
-from tether.data.dataset import Dataset
+from tether.data.dataset import Dataset, returns_to_go
 from tether.data.spaces import Discrete, space_from_gymnasium
 from tether.domains import ROLLBACK_MARGIN_SHARE, argument
 from tether.engine import (
@@ -91,11 +91,7 @@ class ReturnsToGo:
                 continue
             self.rewards[i].append(float(rewards[i]))
             if ended[i]:
-                g, out = 0.0, np.empty(len(self.rewards[i]))
-                for k in range(len(out) - 1, -1, -1):
-                    g = self.rewards[i][k] + self.gamma * g
-                    out[k] = g
-                self.values[i, self.start[i]:row + 1] = out
+                self.values[i, self.start[i]:row + 1] = returns_to_go(self.rewards[i], [0], self.gamma)
                 self.rewards[i] = []
 
 
@@ -451,12 +447,11 @@ def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, marg
     n_seeds = len(run.seeds)
     record = {"stages": int(stages), "margin": margin, "min_episodes": MIN_EPISODES,
               "behavior": dict(zip(("mean", "lower", "upper"), behaviour, strict=True)), "rollbacks": 0,
-              "gated": gate is not None, "gate_keeps": 0, "rows": []}
+              "gated": gate is not None, "gate_keeps": 0, "rows": []}  # the counts: of the rows
     state, metrics, done, gathered, first = run.state, [], 0, None, 1
     if after is not None:
         state, done, gathered, first = after.state, after.step, after.gathered, after.stage + 1
-        record = {**record, "rows": list(after.record["rows"]), "rollbacks": after.record["rollbacks"],
-                  "gate_keeps": after.record.get("gate_keeps", 0)}
+        record["rows"] = list(after.record["rows"])
     for k in range(first, stages + 1):
         floors = _floors(record["rows"], behaviour[1], run.seeds)
         seen, chunks_seen = [[] for _ in range(n_seeds)], []
@@ -489,7 +484,6 @@ def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, marg
                                    # None where no floor holds (a log of one episode has no interval)
                                    "floor": None if floors[i] is None else floors[i] - margin,
                                    "rolled_back": i in fell})
-        record["rollbacks"] += len(fell)
         done += last.step
         collected = [episodes_of(chunks_seen, i, run.spec.action_space, {"stage": k, "seed": run.seeds[i]})
                      for i in range(n_seeds)]
@@ -501,9 +495,10 @@ def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, marg
                 dataclasses.replace(run, state=state), dataclasses.replace(run, state=started), log, gathered))]
             deploy = [d is None or d["deploy"] for d in decisions]
             state = _per_seed(deploy, state, started)
-            record["gate_keeps"] += deploy.count(False)
         for row, decision in zip(record["rows"][-n_seeds:], decisions, strict=True):
             row["gate"] = decision
+        record["rollbacks"] = sum(r["rolled_back"] for r in record["rows"])
+        record["gate_keeps"] = sum(r["gate"] is not None and not r["gate"]["deploy"] for r in record["rows"])
         if on_stage is not None:
             on_stage(StageDone(k, state, done, record, lines, collected, gathered))
     settings = dataclasses.replace(run.settings, steps=int(done), chunk_size=chunk_size, batch_size=batch_size)
@@ -578,8 +573,12 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
     record = RunConfig(run.algo, run.config, settings, run.spec,
                        DatasetRef.of(log, None if isinstance(source, Dataset) else str(source)))
     keys = init_keys(settings)
-    if resume and (folder.path / STAGES_FILE).is_file():  # before the folder is opened to go on
-        _same_stages(folder.path, steps, stages, margin, gate is not None)
+    saved = None  # the stopped fine-tune's record, checked before the folder is opened to go on
+    if resume and (folder.path / STAGES_FILE).is_file():
+        from tether.engine.folder import read_json
+
+        saved = read_json(folder.path / STAGES_FILE, "staged fine-tune record")
+        _same_stages(saved, folder.path, steps, stages, margin, gate is not None)
     kept = False  # a staged fine-tune with a stage on disk keeps its folder when stopped
     try:
         with folder.lock():
@@ -589,7 +588,7 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
                 tuned = finetune_online(run, env_id, steps=steps, offline=log, offline_share=offline_share,
                                         batch_size=batch_size, chunk_size=chunk_size, progress=progress)
             else:
-                after = _stages_on_disk(folder.path, done, carry[0], load_file) if done else None
+                after = _stages_on_disk(saved, folder.path, done, carry[0], load_file) if done else None
 
                 def keep(stage: StageDone) -> None:
                     nonlocal kept
@@ -620,11 +619,8 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
     return tuned
 
 
-def _same_stages(path, steps: int, stages: int, margin: float | None, gated: bool) -> None:
+def _same_stages(saved: dict, path, steps: int, stages: int, margin: float | None, gated: bool) -> None:
     """A resume's budget, stages, margin and gate are those the stopped fine-tune ran with."""
-    from tether.engine.folder import read_json
-
-    saved = read_json(path / STAGES_FILE, "staged fine-tune record")
     given = {"budget": int(steps), "stages": stages, "margin": margin, "gate": gated}
     had = {"budget": saved.get("budget"), "stages": saved.get("stages"), "margin": saved.get("requested_margin"),
            "gate": saved.get("gated", False)}
@@ -634,12 +630,11 @@ def _same_stages(path, steps: int, stages: int, margin: float | None, gated: boo
                           + ", this command gives " + ", ".join(f"--{k} {given[k]}" for k in differ))
 
 
-def _stages_on_disk(path, done: int, state, load_file) -> StageDone:
-    """The stages a stopped fine-tune finished, up to its checkpoint at `done` steps: its record,
-    state and online data, for `staged` to go on after them."""
-    from tether.engine.folder import read_json
-
-    saved = read_json(path / STAGES_FILE, "staged fine-tune record")
+def _stages_on_disk(saved: dict | None, path, done: int, state, load_file) -> StageDone:
+    """The stages a stopped fine-tune finished, up to its checkpoint at `done` steps: their rows of
+    its record `saved`, its state and online data, for `staged` to go on after them."""
+    if saved is None:
+        raise ConfigError(f"cannot resume {path}: it has a checkpoint but no {STAGES_FILE}")
     acted, rows, finished = 0, [], 0
     for k in sorted({r["stage"] for r in saved["rows"]}):
         of_stage = [r for r in saved["rows"] if r["stage"] == k]
@@ -652,5 +647,4 @@ def _stages_on_disk(path, done: int, state, load_file) -> StageDone:
     seeds = [r["seed"] for r in rows if r["stage"] == 1]  # the run's order
     gathered = [Dataset.concatenate([load_file(path / ONLINE_DIR / f"stage{k:02d}-seed{s}.parquet")
                                      for k in range(1, finished + 1)]) for s in seeds]
-    record = {**saved, "rows": rows, "rollbacks": sum(r["rolled_back"] for r in rows)}
-    return StageDone(finished, state, done, record, [], [], gathered)
+    return StageDone(finished, state, done, {**saved, "rows": rows}, [], [], gathered)

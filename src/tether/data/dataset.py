@@ -213,15 +213,7 @@ class Dataset:
     def returns_to_go(self, gamma: float) -> np.ndarray:
         """Per step, the discounted return from that step to its episode's end (float64), with no
         bootstrap where the episode was cut: the Monte-Carlo return of the logging policy."""
-        g = np.zeros(self.num_steps)
-        ends, lengths = self.episode_ends, self.episode_lengths
-        rewards = self.rewards.astype(np.float64)
-        # backwards through the steps, all episodes at once: row k from each episode's end
-        for k in range(int(lengths.max()) if self.num_steps else 0):
-            live = lengths > k
-            rows = ends[live] - 1 - k
-            g[rows] = rewards[rows] + (gamma * g[rows + 1] if k else 0.0)
-        return g
+        return returns_to_go(self.rewards, self.episode_starts, gamma)
 
     def first_episodes(self, n: int) -> Dataset:
         """The dataset's first n episodes (all of them if it has fewer)."""
@@ -382,6 +374,23 @@ class Dataset:
             fail(f"metadata must be a table of keys and values, got {type(self.metadata).__name__}")
         metadata_gamma(self.metadata, where)  # the one field of it that training and OPE read
         return self
+
+
+def returns_to_go(rewards, episode_starts, gamma: float) -> np.ndarray:
+    """Per step of the rows `rewards` (episodes starting at `episode_starts`), the discounted sum
+    of the rewards from that step to its episode's end (float64), with no bootstrap at the end."""
+    rewards = np.asarray(rewards, np.float64)
+    g = np.zeros(len(rewards))
+    if not len(rewards):
+        return g
+    starts = np.asarray(episode_starts, np.int64)
+    ends = np.append(starts[1:], len(rewards))
+    lengths = ends - starts
+    # backwards through the steps, all episodes at once: row k from each episode's end
+    for k in range(int(lengths.max())):
+        rows = ends[lengths > k] - 1 - k
+        g[rows] = rewards[rows] + (gamma * g[rows + 1] if k else 0.0)
+    return g
 
 
 def metadata_gamma(metadata: dict, origin: str) -> float | None:

@@ -7,10 +7,11 @@ cause. The update is tether.algos.continuous.cql's with that floor."""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 from tether.algos.continuous import cql, sac
-from tether.algos.core import Algorithm, Batch, Spec
+from tether.algos.core import Batch, Spec
 
 
 @dataclass(frozen=True)
@@ -28,18 +29,7 @@ init = cql.init  # SAC's parts and CQL's log α′
 update = sac.make_update(calibrated_penalty, entropy_backup=False, actor=cql.behaviour_cloning_start,
                          extras=cql.lagrange_multiplier)
 
-ALGORITHM = Algorithm(
-    name="calql",
-    config=CalQLConfig,
-    action_kind="continuous",
-    init=init,
-    update=update,
-    act=sac.act,
-    export_graph=sac.export_graph,
-    q_at=sac.q_at,
-    explore=sac.explore,  # fine-tuned online, it acts with SAC's tanh-Gaussian sampler
-    action_dist=sac.action_dist,
-    squash="tanh",
-    mc_returns=True,
-    summary="Cal-QL (CQL whose penalty stops at the data's Monte-Carlo returns, for online fine-tuning)",
-)
+# CQL's algorithm in all else: its acting, exploring, Q and export are the same networks'
+ALGORITHM = dataclasses.replace(
+    cql.ALGORITHM, name="calql", config=CalQLConfig, init=init, update=update, mc_returns=True,
+    summary="Cal-QL (CQL whose penalty stops at the data's Monte-Carlo returns, for online fine-tuning)")
