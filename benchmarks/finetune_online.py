@@ -15,7 +15,7 @@ exploring (stochastic) policy, fell below "before" at its lowest; 0 where it nev
 its rollback rule, and the output adds each stage's realised return and rollback per seed
 (files named SET-stagesK; another algorithm than IQL adds -ALGO). With --gate as well, each stage
 ends with tether.ope.stages.stage_gate (FQE's paired gain over the stage's start), and the output
-adds each decision (files named SET-stagesK-gated).
+adds each decision (files named SET-stagesK-gated). --tag T appends -T to the files' names.
 """
 
 from __future__ import annotations
@@ -55,6 +55,7 @@ def main() -> None:
     p.add_argument("--stages", type=int, default=1, help="2 or more: tether.online.staged, with its rollback rule")
     p.add_argument("--margin", type=float, default=None, help="the rollback margin (default: staged's)")
     p.add_argument("--gate", action="store_true", help="with --stages: end each stage with the FQE gate")
+    p.add_argument("--tag", default="", help="appended to the output files' names (e.g. 100k)")
     p.add_argument("--out", type=Path)
     a = p.parse_args()
     ds = tether.load(a.dataset)
@@ -111,7 +112,7 @@ def main() -> None:
                + (f" --stages {a.stages}" + ("" if a.margin is None else f" --margin {a.margin}")
                   + (" --gate" if a.gate else "") if stages else ""))
     name = ((a.dataset if stages is None else f"{a.dataset}-stages{a.stages}") + ("-gated" if stages and a.gate else "")
-            + ("" if a.algo == "iql" else f"-{a.algo}"))
+            + ("" if a.algo == "iql" else f"-{a.algo}") + (f"-{a.tag}" if a.tag else ""))
     doc = {"command": command, "algo": a.algo, "commit": commit, "date": time.strftime("%Y-%m-%d"),
            "machine": machine(), "env_id": env_id, "summary": summary, "rows": rows, "stages": stages}
     a.out.mkdir(parents=True, exist_ok=True)
