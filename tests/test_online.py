@@ -153,7 +153,7 @@ def test_an_offline_run_goes_on_online_from_its_own_parameters():
     alone = finetune_online(offline, "Pendulum-v1", offline=log, offline_share=0.0, **kw)
     assert alone.metrics[-1]["loss"] != last["loss"]
     assert finetune_online(offline, "Pendulum-v1", offline=log, **kw).metrics == tuned.metrics
-    with pytest.raises(ConfigError, match="CartPole-v1 does not match the run"):
+    with pytest.raises(ConfigError, match="CartPole-v1 takes discrete ones"):
         finetune_online(offline, "CartPole-v1", **kw)
     with pytest.raises(ConfigError, match="Pendulum-v1 does not match the log"):
         finetune_online(offline, "Pendulum-v1", offline=tether.Dataset.from_transitions(
@@ -182,6 +182,28 @@ def test_calql_goes_online_with_the_online_episodes_monte_carlo_returns():
     assert len(rates) == 2 and all(0.0 < r <= 1.0 for r in rates) and np.isfinite(tuned.metrics[-1]["loss"])
 
 
+def test_the_summary_of_a_fine_tuned_run_states_its_dip_and_regrets():
+    """run_summary against sums done by hand: the dip is the lowest chunk's mean below the start's,
+    the regret against the start its mean times the finished episodes less what they earned."""
+    from tether.online import run_summary
+    from tether.rollouts import Returns
+
+    start = Returns("Hopper-v5", [0, 1], np.array([[100.0, 120.0], [50.0, 50.0]]))
+    final = Returns("Hopper-v5", [0, 1], np.array([[200.0, 220.0], [40.0, 60.0]]))
+    metrics = [{"seed": 0, "episode_return": 80.0}, {"seed": 1, "episode_return": 70.0},
+               {"seed": 0, "episode_return": None}, {"seed": 0, "episode_return": 130.0}]
+    out = run_summary([0, 1], metrics, [(3, 330.0), (1, 70.0)], start, final, scratch=[(5, 100.0), (1, 90.0)])
+    a, b = out["seeds"]
+    assert a["start"]["mean"] == 110.0 and a["start"]["lower"] == pytest.approx(110.0 - 1.96 * np.std([100, 120], ddof=1) / np.sqrt(2))
+    assert b["start"]["lower"] == b["start"]["upper"] == 50.0 and "normalized" in a["final"]
+    assert (a["lowest_chunk"], a["dip"], b["dip"]) == (80.0, 30.0, 0.0)
+    assert (a["regret_vs_start"], b["regret_vs_start"]) == (3 * 110.0 - 330.0, 50.0 - 70.0)
+    assert (a["regret_vs_scratch"], b["regret_vs_scratch"]) == (100.0 - 330.0, 90.0 - 70.0)
+    assert out["mean"]["dip"] == 15.0 and out["mean"]["final"] == pytest.approx(130.0)
+    bare = run_summary([0], [], [(0, 0.0)])
+    assert bare["seeds"][0]["dip"] is None and bare["mean"]["regret_vs_start"] is None and "start" not in bare["seeds"][0]
+
+
 def test_finetune_continues_a_run_folder_into_a_new_one(tmp_path):
     import jax
 
@@ -193,7 +215,8 @@ def test_finetune_continues_a_run_folder_into_a_new_one(tmp_path):
     trained = run_cli("train", "--algo", "iql", "--dataset", tmp_path / "log.parquet", "--steps", "100",
                       "--chunk-size", "100", "--set", "hidden=16,16", "--out", tmp_path / "run", "--no-diagnostics")
     assert trained.returncode == 0, trained.stderr
-    proc = run_cli("finetune", tmp_path / "run", "--env", "Pendulum-v1", "--budget", "500", "--out", tmp_path / "tuned")
+    proc = run_cli("finetune", tmp_path / "run", "--env", "Pendulum-v1", "--budget", "500", "--out", tmp_path / "tuned",
+                   "--eval-episodes", "3", "--scratch")
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.strip().splitlines()
     assert len(lines) == 3 and lines[0].startswith("iql: 500 online steps × 1 seeds in Pendulum-v1, 50 %")
@@ -201,6 +224,20 @@ def test_finetune_continues_a_run_folder_into_a_new_one(tmp_path):
     assert tuned.step == 500 and tuned.spec == offline.spec and tuned.record.dataset.sha256 == tether.data.fingerprint(log)
     assert not np.array_equal(np.asarray(jax.tree.leaves(tuned.state)[0]), np.asarray(jax.tree.leaves(offline.state)[0]))
     assert all(m["episode_return"] is not None for m in tuned.metrics)  # 500 steps: two 200-step episodes
+    # the report: the start and the result scored as `tether evaluate` scores them; the two finished
+    # online episodes (the third is cut by the budget) against the start and against scratch
+    row = json.loads((tmp_path / "tuned" / "finetune.json").read_text())["summary"]["seeds"][0]
+    assert row["start"]["mean"] == pytest.approx(float(tether.evaluate(offline, "Pendulum-v1", episodes=3).mean[0]))
+    assert row["final"]["mean"] == pytest.approx(float(tether.evaluate(tuned, "Pendulum-v1", episodes=3).mean[0]))
+    online = tether.load(tmp_path / "tuned" / "online" / "stage01-seed0.parquet")
+    assert online.num_episodes == 3 and online.num_steps == 498  # two reset steps left out
+    assert row["online_episodes"] == 2
+    assert row["online_return"] == pytest.approx(float(online.episode_returns[:2].sum()), rel=1e-5)
+    assert row["regret_vs_start"] == pytest.approx(2 * row["start"]["mean"] - row["online_return"])
+    assert row["dip"] == pytest.approx(max(0.0, row["start"]["mean"] - min(m["episode_return"] for m in tuned.metrics)))
+    assert row["scratch_episodes"] == 2 and row["scratch_return"] != row["online_return"]
+    assert row["regret_vs_scratch"] == pytest.approx(row["scratch_return"] - row["online_return"])
+    assert lines[1].startswith(f"seed 0: start {row['start']['mean']:.4g} [") and "against scratch" in lines[1]
     assert run_cli("evaluate", tmp_path / "tuned", "--env", "Pendulum-v1", "--episodes", "1").returncode == 0
     # options of the tabular path, a second run into the same folder, another log: one line each
     assert_one_line_error(run_cli("finetune", tmp_path / "run", "--env", "Pendulum-v1", "--budget", "10",
@@ -218,7 +255,7 @@ def test_finetune_continues_a_run_folder_into_a_new_one(tmp_path):
     # an environment that is not the run's: refused, and nothing is left to block a second try
     assert_one_line_error(run_cli("finetune", tmp_path / "run", "--env", "CartPole-v1", "--budget", "10",
                                   "--data", tmp_path / "log.parquet", "--out", tmp_path / "z"),
-                          "CartPole-v1 does not match the run")
+                          "CartPole-v1 takes discrete ones")
     assert not (tmp_path / "z").exists()
 
 

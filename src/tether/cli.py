@@ -718,7 +718,8 @@ def fit_command(data, mapping, budget, out, resume, seed, method, ray) -> None:
               help="N∧ of the stages' SPIBB re-planning [default: the fit's SPIBB table's, else 10].")
 @click.option("--data", default=None, help="The log the fit was given [default: what its decision.json names].")
 @click.option("--scratch/--no-scratch", default=True, show_default=True,
-              help="Also spend the budget learning from scratch (no log), for the regret against it.")
+              help="Also spend the budget learning from scratch (no log), for the regret against it "
+                   "[a run: off unless given].")
 @click.option("--out", type=click.Path(file_okay=False), help="The folder to write (default: finetune-FIT).")
 @click.option("--resume", is_flag=True, help="Continue a finetune in --out: a fit's collected episodes are kept, a staged run's "
                    "finished stages.")
@@ -727,8 +728,11 @@ def fit_command(data, mapping, budget, out, resume, seed, method, ray) -> None:
               help="A run: the share of each batch drawn from the log (the rest from online episodes).")
 @click.option("--no-gate", "no_gate", is_flag=True,
               help="A staged run: end each stage without its FQE gate (the rollback rule still holds).")
+@click.option("--eval-episodes", type=_range("eval_episodes"), default=10, show_default=True,
+              help="A run: greedy episodes per seed scoring its start and its result, for the dip and the "
+                   "regret against the start (0: none).")
 def finetune_command(fit_dir, env_id, budget, stages, blocks, margin, n_wedge, data, scratch, out, resume,
-                     seed, offline_share, no_gate) -> None:
+                     seed, offline_share, no_gate, eval_episodes) -> None:
     """Continue a tether fit online in gated stages (tabular data: SPIBB re-planned from counts),
     or a trained run online with a mixed replay.
 
@@ -747,19 +751,21 @@ def finetune_command(fit_dir, env_id, budget, stages, blocks, margin, n_wedge, d
     learned only where FQE, on the log and all online data so far, puts its gain over the stage's
     start above 0 (--no-gate: without it). OUT/finetune.json says so per stage and seed. Each
     stage's online data (OUT/online/*.parquet) and state are kept as it ends, and --resume goes
-    on after the last stage kept."""
+    on after the last stage kept. The start's and the result's greedy policies are scored over
+    --eval-episodes episodes, and each seed's dip and regrets are printed (against scratch with
+    --scratch, which spends the budget again from nothing)."""
     if (Path(fit_dir) / "config.json").is_file():  # a run folder's record (engine.folder.CONFIG_FILE, not
         # imported: the engine brings JAX, which a fit's finetune never needs)
         ctx = click.get_current_context()
         given = {name for name in ("stages", "blocks", "margin", "n_wedge", "scratch", "resume", "seed")
                  if ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE}
-        fit_only = [f"--{name.replace('_', '-')}" for name in ("blocks", "n_wedge", "scratch", "seed")
-                    if name in given]
+        fit_only = [f"--{name.replace('_', '-')}" for name in ("blocks", "n_wedge", "seed") if name in given]
         if fit_only:
             raise click.UsageError(f"{', '.join(fit_only)} apply to a fit folder; {fit_dir} is a run folder")
         if out is None:
             raise click.UsageError("a run folder is continued into a new one: give --out")
         stages = stages if "stages" in given else 1  # a run goes online in one stage unless told
+        scratch = scratch and "scratch" in given  # and without a scratch track: it doubles the steps
         if no_gate:
             given.add("no_gate")
         for option in ("margin", "resume", "no_gate"):
@@ -771,13 +777,12 @@ def finetune_command(fit_dir, env_id, budget, stages, blocks, margin, n_wedge, d
 
         gate = stage_gate() if stages > 1 and not no_gate else None
         tuned = finetune_run(fit_dir, env_id, budget, out, data=data, offline_share=offline_share,
-                             stages=stages, margin=margin, resume=resume, gate=gate)
-        last = {m["seed"]: m.get("episode_return") for m in tuned.metrics}
-        shown = ", ".join(f"seed {s}: {'—' if r is None else f'{r:.4g}'}" for s, r in last.items())
+                             stages=stages, margin=margin, resume=resume, gate=gate, eval_episodes=eval_episodes,
+                             scratch=scratch)
         print(f"{tuned.algo.name}: {tuned.step:,} online steps × {len(tuned.seeds)} seeds in {env_id}, "
               f"{100 * offline_share:g} % of each batch from the log")
+        record = json.loads((tuned.path / STAGES_FILE).read_text())
         if stages > 1:
-            record = json.loads((tuned.path / STAGES_FILE).read_text())
             for row in record["rows"]:
                 said, floor = ("—" if row[k] is None else f"{row[k]:.4g}" for k in ("realised", "floor"))
                 g = row.get("gate")
@@ -787,11 +792,14 @@ def finetune_command(fit_dir, env_id, budget, stages, blocks, margin, n_wedge, d
                 print(f"stage {row['stage']}, seed {row['seed']}: {row['steps']:,} steps, {row['episodes']} episodes, "
                       f"realised {said} (floor {floor})"
                       + (": rolled back to the stage's start" if row["rolled_back"] else ruled))
-        print(f"last chunk's episode return: {shown}")
+        for row in record["summary"]["seeds"]:
+            print(_run_outcome(row))
         print(f"run: {tuned.path}")
         return
-    if click.get_current_context().get_parameter_source("offline_share") == click.core.ParameterSource.COMMANDLINE:
-        raise click.UsageError("--offline-share applies to a run folder; a fit is continued with SPIBB")
+    for option in ("offline_share", "eval_episodes"):
+        if click.get_current_context().get_parameter_source(option) == click.core.ParameterSource.COMMANDLINE:
+            raise click.UsageError(f"--{option.replace('_', '-')} applies to a run folder; a fit is continued "
+                                   "with SPIBB")
     if no_gate:
         raise click.UsageError("--no-gate applies to a staged run folder; a fit's stages always open with their gate")
     from tether.finetune import finetune
@@ -805,6 +813,25 @@ def finetune_command(fit_dir, env_id, budget, stages, blocks, margin, n_wedge, d
     print(f"final: {s['final']}{true}; regret against the start {s['regret_vs_start']:+.4g}"
           + ("" if s.get("regret_vs_scratch") is None else f", against scratch {s['regret_vs_scratch']:+.4g}"))
     print(f"report: {result.report}")
+
+
+def _run_outcome(row: dict) -> str:
+    """One seed of a fine-tuned run's summary (tether.online.run_summary), as the command prints it."""
+
+    def fmt(x, signed=False):
+        return "—" if x is None else (f"{x:+.4g}" if signed else f"{x:.4g}")
+
+    def scored(name):
+        r = row.get(name)
+        if r is None:
+            return "not scored"
+        bounds = "" if r["lower"] is None else f" [{fmt(r['lower'])}, {fmt(r['upper'])}]"
+        return fmt(r["mean"]) + bounds + ("" if "normalized" not in r else f" (normalized {r['normalized']:.1f})")
+
+    text = (f"seed {row['seed']}: start {scored('start')} → result {scored('final')}; {row['online_episodes']} online "
+            f"episodes, lowest chunk {fmt(row['lowest_chunk'])}, dip {fmt(row['dip'])}; regret against the start "
+            f"{fmt(row['regret_vs_start'], True)}")
+    return text + ("" if "regret_vs_scratch" not in row else f", against scratch {fmt(row['regret_vs_scratch'], True)}")
 
 
 @cli.command("sweep")

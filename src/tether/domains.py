@@ -217,6 +217,7 @@ ARGUMENTS: dict[str, Domain] = {
     "margin": Real(),
     "ray": Maybe(RayAddress()),  # none: in this process
     "budget_episodes": COUNT,  # tether finetune's online budget
+    "eval_episodes": Int(0),  # greedy episodes per seed scoring a fine-tune's start and result; 0: none
     "stages": COUNT,
     "blocks": COUNT,  # checks of a stage's realised return
     "rollback_margin": Maybe(Real(0.0)),  # in units of return; none: ROLLBACK_MARGIN_SHARE of the log's range

@@ -40,7 +40,7 @@ from tether.engine import (
 )
 from tether.errors import ConfigError
 from tether.progress import Progress
-from tether.rollouts import make_vector_env
+from tether.rollouts import Returns, evaluate, make_vector_env
 
 
 class Replay(NamedTuple):
@@ -522,11 +522,92 @@ def _floors(rows: list[dict], behaviour_lower: float, seeds: list[int]) -> list[
 
 
 ONLINE_DIR = "online"  # a staged fine-tune's online data, one Parquet file per stage and seed
+EVAL_SEED = 0  # the start's and the result's greedy episodes: tether evaluate's own environment seeds
+
+
+def _interval(values) -> dict:
+    """Mean and normal 95 % interval of some returns, for JSON: None for an end two values do not give."""
+    from tether.data.summary import mean_interval
+
+    mean, lower, upper = mean_interval(values)
+    return {"mean": mean, "lower": lower if np.isfinite(lower) else None,
+            "upper": upper if np.isfinite(upper) else None}
+
+
+def run_summary(seeds: list[int], metrics: list[dict], online: list[tuple[int, float]],
+                start: Returns | None = None, final: Returns | None = None,
+                scratch: list[tuple[int, float]] | None = None) -> dict:
+    """A fine-tuned run's report, per seed and on average over the seeds.
+
+    `online`, per seed, is (episodes finished online, their summed return); `metrics` the
+    run's metric lines with each chunk's `episode_return`; `start` and `final` the greedy
+    returns of the offline start and of the result (tether.evaluate); `scratch`, as `online`, for
+    the same algorithm trained online from scratch with the same steps.
+
+    - **dip**: how far the mean of a chunk's finished online episodes fell below the start's mean
+      return, at its lowest (0 where none did);
+    - **regret against the start**: the start's mean return times the episodes finished online,
+      less their return (negative: they earned more than the start would have);
+    - **regret against scratch**: what the episodes learning from scratch finished in the same
+      steps earned, less what this run's did."""
+    rows = []
+    for i, seed in enumerate(seeds):
+        episodes, earned = online[i]
+        chunks = [m["episode_return"] for m in metrics if m["seed"] == seed and m.get("episode_return") is not None]
+        row = {"seed": seed, "online_episodes": int(episodes), "online_return": float(earned),
+               "lowest_chunk": min(chunks) if chunks else None}
+        for name, returns in (("start", start), ("final", final)):
+            if returns is not None:
+                row[name] = _interval(returns.returns[i])
+                if returns.normalized is not None:
+                    row[name]["normalized"] = float(returns.normalized[i])
+        s = row["start"]["mean"] if start is not None else None
+        row["dip"] = None if s is None or not chunks else max(0.0, s - min(chunks))
+        row["regret_vs_start"] = None if s is None else s * episodes - earned
+        if scratch is not None:
+            row["scratch_episodes"], row["scratch_return"] = int(scratch[i][0]), float(scratch[i][1])
+            row["regret_vs_scratch"] = row["scratch_return"] - earned
+        rows.append(row)
+
+    def mean(key, sub=None):
+        values = [r[key] if sub is None else r[key][sub] for r in rows if r.get(key) is not None]
+        values = [v for v in values if v is not None]
+        return float(np.mean(values)) if values else None
+
+    return {"eval_episodes": None if start is None else int(start.returns.shape[1]), "eval_seed": EVAL_SEED,
+            "seeds": rows, "mean": {"start": mean("start", "mean"), "final": mean("final", "mean"),
+                                    "dip": mean("dip"), "regret_vs_start": mean("regret_vs_start"),
+                                    "regret_vs_scratch": mean("regret_vs_scratch")}}
+
+
+class _Tally:
+    """An on_chunk hook that counts each seed's finished episodes and sums their return."""
+
+    def __init__(self, seeds: int):
+        self.counts = [(0, 0.0)] * seeds
+
+    def __call__(self, chunk: Chunk) -> None:
+        self.counts = [(n + len(f), total + float(sum(f))) for (n, total), f in zip(self.counts, chunk.finished,
+                                                                                   strict=True)]
+
+
+def _from_scratch(run: Run, env_id: str, steps: int, batch_size: int, chunk_size: int,
+                  progress: bool) -> list[tuple[int, float]]:
+    """The same algorithm and config, trained online from scratch (no log, no parameters) for the
+    same steps and seeds: per seed, the episodes it finished and their summed return."""
+    tally = _Tally(len(run.seeds))
+    config = {f.name: getattr(run.config, f.name) for f in dataclasses.fields(run.config)}
+    train_online(env_id, run.algo.name, config, steps=steps, seeds=len(run.seeds), seed=run.settings.seed,
+                 batch_size=batch_size, chunk_size=chunk_size, progress=progress, on_chunk=tally)
+    return tally.counts
+
+
 
 
 def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_share: float = 0.5,
                  batch_size: int = 256, chunk_size: int = 500, stages: int = 1, margin: float | None = None,
-                 resume: bool = False, gate: Callable | None = None, progress: bool = True,
+                 resume: bool = False, gate: Callable | None = None, eval_episodes: int = 10,
+                 scratch: bool = False, progress: bool = True,
                  on_stage: Callable[[StageDone], None] | None = None) -> Run:
     """`tether finetune RUN`: the run folder `run_dir` continued online (finetune_online) for
     `steps` environment steps per seed, with the dataset it was trained on (or `data`, a path
@@ -540,7 +621,14 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
     `on_stage` is called. With a `gate` (tether.ope.stages.stage_gate) each stage ends with it, as
     in `staged`. A staged fine-tune stopped at any point keeps its finished stages, and
     `resume` goes on after the last one whose checkpoint was written, with the same settings: it
-    ends as the same run without a stop would. A stage cut short is collected again."""
+    ends as the same run without a stop would. A stage cut short is collected again.
+
+    Before going online the start's greedy policy is scored over `eval_episodes` episodes per seed
+    (environment seeds EVAL_SEED on, as `tether evaluate`), and so is the result; with `scratch`
+    the same algorithm is also trained online from scratch for the same steps. finetune.json's
+    `summary` (run_summary) then gives each seed's start and result, the dip, and the regrets
+    against the start and against scratch. `eval_episodes` 0 scores nothing (no dip, no regret
+    against the start). An unstaged fine-tune's online data are kept as stage 1's."""
     from tether.data.dataset import fingerprint, load_file
     from tether.data.registry import load_any
     from tether.engine import DatasetRef, RunFolder, load_run
@@ -569,6 +657,7 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
     if stages == 1 and gate is not None:
         raise ConfigError("the stage gate applies to a staged fine-tune: give 2 or more stages")
     margin = None if margin is None else argument("rollback_margin", margin)
+    eval_episodes = argument("eval_episodes", eval_episodes)
     settings = Settings(int(steps), len(run.seeds), run.settings.seed, int(batch_size), int(chunk_size))
     record = RunConfig(run.algo, run.config, settings, run.spec,
                        DatasetRef.of(log, None if isinstance(source, Dataset) else str(source)))
@@ -579,22 +668,31 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
 
         saved = read_json(folder.path / STAGES_FILE, "staged fine-tune record")
         _same_stages(saved, folder.path, steps, stages, margin, gate is not None)
+    start = evaluate(run, env_id, episodes=eval_episodes, seed=EVAL_SEED) if eval_episodes else None
     kept = False  # a staged fine-tune with a stage on disk keeps its folder when stopped
     try:
         with folder.lock():
             done, carry, _ = folder.start(record, (run.state, keys), resume=resume)
             kept = done > 0
             if stages == 1:
+                chunks, tally = [], _Tally(len(run.seeds))
+
+                def seen(chunk: Chunk) -> None:
+                    chunks.append(chunk)
+                    tally(chunk)
+
                 tuned = finetune_online(run, env_id, steps=steps, offline=log, offline_share=offline_share,
-                                        batch_size=batch_size, chunk_size=chunk_size, progress=progress)
+                                        batch_size=batch_size, chunk_size=chunk_size, progress=progress,
+                                        on_chunk=seen)
+                _save_online(folder.path, 1, run.seeds, [episodes_of(chunks, i, run.spec.action_space, {
+                    "stage": 1, "seed": s}) for i, s in enumerate(run.seeds)])
+                doc, online = {"stages": 1, "budget": int(steps)}, tally.counts
             else:
                 after = _stages_on_disk(saved, folder.path, done, carry[0], load_file) if done else None
 
                 def keep(stage: StageDone) -> None:
                     nonlocal kept
-                    (folder.path / ONLINE_DIR).mkdir(exist_ok=True)
-                    for seed, part in zip(run.seeds, stage.collected, strict=True):
-                        part.save(folder.path / ONLINE_DIR / f"stage{stage.stage:02d}-seed{seed}.parquet")
+                    _save_online(folder.path, stage.stage, run.seeds, stage.collected)
                     atomic_write(folder.path / STAGES_FILE,
                                  json.dumps({**stage.record, "budget": int(steps), "requested_margin": margin},
                                             indent=1).encode())
@@ -604,10 +702,18 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
                     if on_stage is not None:
                         on_stage(stage)
 
-                tuned, _ = staged(run, env_id, steps, log, stages=stages, margin=margin, offline_share=offline_share,
-                                  batch_size=batch_size, chunk_size=chunk_size, progress=progress,
-                                  on_stage=keep, after=after, gate=gate)
+                tuned, doc = staged(run, env_id, steps, log, stages=stages, margin=margin, offline_share=offline_share,
+                                    batch_size=batch_size, chunk_size=chunk_size, progress=progress,
+                                    on_stage=keep, after=after, gate=gate)
                 tuned.metrics = folder.metrics()
+                doc = {**doc, "budget": int(steps), "requested_margin": margin}
+                online = [(sum(r["episodes"] for r in doc["rows"] if r["seed"] == s),
+                           sum(r["realised"] * r["episodes"] for r in doc["rows"] if r["seed"] == s and r["episodes"]))
+                          for s in run.seeds]
+            final = evaluate(tuned, env_id, episodes=eval_episodes, seed=EVAL_SEED) if eval_episodes else None
+            counts = _from_scratch(run, env_id, steps, batch_size, chunk_size, progress) if scratch else None
+            doc["summary"] = run_summary(run.seeds, tuned.metrics, online, start, final, counts)
+            atomic_write(folder.path / STAGES_FILE, json.dumps(doc, indent=1).encode())
             if stages == 1:
                 folder.append_metrics(tuned.metrics)
             folder.write_params(tuned.step, (tuned.state, keys))
@@ -617,6 +723,13 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
         raise
     tuned.path, tuned.record = folder.path, record
     return tuned
+
+
+def _save_online(path, stage: int, seeds: list[int], parts: list[Dataset]) -> None:
+    """A stage's online data, one Dataset per seed: ONLINE_DIR/stageKK-seedS.parquet, each atomically."""
+    (path / ONLINE_DIR).mkdir(exist_ok=True)
+    for seed, part in zip(seeds, parts, strict=True):
+        part.save(path / ONLINE_DIR / f"stage{stage:02d}-seed{seed}.parquet")
 
 
 def _same_stages(saved: dict, path, steps: int, stages: int, margin: float | None, gated: bool) -> None:
