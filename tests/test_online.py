@@ -153,7 +153,7 @@ def test_an_offline_run_goes_on_online_from_its_own_parameters():
     alone = finetune_online(offline, "Pendulum-v1", offline=log, offline_share=0.0, **kw)
     assert alone.metrics[-1]["loss"] != last["loss"]
     assert finetune_online(offline, "Pendulum-v1", offline=log, **kw).metrics == tuned.metrics
-    with pytest.raises(ConfigError, match="CartPole-v1 takes discrete ones"):
+    with pytest.raises(ConfigError, match="CartPole-v1 does not match the run"):
         finetune_online(offline, "CartPole-v1", **kw)
     with pytest.raises(ConfigError, match="Pendulum-v1 does not match the log"):
         finetune_online(offline, "Pendulum-v1", offline=tether.Dataset.from_transitions(
@@ -333,6 +333,49 @@ def test_a_staged_finetune_of_a_run_rolls_a_falling_seed_back_and_keeps_a_holdin
     assert json.loads((tmp_path / "cut" / STAGES_FILE).read_text()) == json.loads(
         (tmp_path / "tuned-100.0" / STAGES_FILE).read_text())
     assert (tmp_path / "cut" / "online" / "stage01-seed0.parquet").stat().st_mtime_ns == first
+
+    # stopped within a stage, twice: after stage 1's second chunk is written (no stage is done),
+    # then, resumed, after stage 2's fifth. Each chunk on disk is kept and counts toward its stage's
+    # steps; the stage goes on from its last chunk's state, with fresh resets
+    def kill_at(stage, step):
+        def kill(k, chunk):
+            if (k, chunk.step) == (stage, step):
+                raise KeyboardInterrupt
+        return kill
+
+    mid = tmp_path / "mid" / "online"
+    with pytest.raises(KeyboardInterrupt):
+        finetune_run(tmp_path / "run", "Pendulum-v1", 1000, tmp_path / "mid", on_chunk=kill_at(1, 100), **kw)
+    assert sorted(f.name for f in mid.iterdir()) == [
+        "stage01-chunk0000000050.npz", "stage01-chunk0000000100.npz", "stage01-state.msgpack"]
+    with np.load(mid / "stage01-chunk0000000050.npz") as z:
+        first_chunk = z["observations"][1][z["valid"][1]]  # seed 1's rows
+    with pytest.raises(KeyboardInterrupt):
+        finetune_run(tmp_path / "run", "Pendulum-v1", 1000, tmp_path / "mid", resume=True,
+                     on_chunk=kill_at(2, 250), **kw)
+    assert sorted(f.name for f in mid.iterdir()) == [
+        "stage01-seed0.parquet", "stage01-seed1.parquet",
+        *(f"stage02-chunk{step:010d}.npz" for step in range(50, 300, 50)), "stage02-state.msgpack"]
+    with np.load(mid / "stage02-chunk0000000250.npz") as z:
+        killed_at = z["observations"][0][z["valid"][0]][-1]  # seed 0's last row before the stop
+    seen = []
+    finished = finetune_run(tmp_path / "run", "Pendulum-v1", 1000, tmp_path / "mid", resume=True,
+                            on_chunk=lambda k, chunk: seen.append((k, chunk.step)), **kw)
+    assert seen == [(2, step) for step in range(300, 550, 50)]  # the stage goes on after its fifth chunk
+    assert sorted(f.name for f in mid.iterdir()) == [f"stage0{k}-seed{s}.parquet" for k in (1, 2) for s in (0, 1)]
+    one, two = (tether.load(mid / f"stage0{k}-seed{s}.parquet") for k, s in ((1, 1), (2, 0)))
+    np.testing.assert_array_equal(one.observations[:len(first_chunk)], first_chunk)
+    # the stop cut stage 2's episode at its 250th step: a timeout there, then an episode from a fresh reset
+    cut = int(np.flatnonzero((two.observations == killed_at).all(axis=1))[0])
+    assert two.timeouts[cut] and not two.terminals[cut]
+    assert not np.array_equal(two.next_observations[cut], two.observations[cut + 1])
+    rows = json.loads((tmp_path / "mid" / STAGES_FILE).read_text())["rows"]
+    assert [r["steps"] for r in rows] == [500] * 4 and finished.step == 1000
+    assert [m["step"] for m in finished.metrics if m["seed"] == 0] == list(range(50, 1050, 50))
+    # Pendulum's episodes are 200 steps long. Stage 1: none finished in the 100 steps before its stop,
+    # one after it from the fresh reset, the next cut by the stage's end. Stage 2: one before its
+    # stop, counted, and one after it
+    assert [r["episodes"] for r in rows] == [1, 1, 2, 2]
 
     # the gate at each stage's end. One that never finds a gain sends every seed that held back to
     # its stage's start: the offline parameters, after both stages

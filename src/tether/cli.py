@@ -721,8 +721,8 @@ def fit_command(data, mapping, budget, out, resume, seed, method, ray) -> None:
               help="Also spend the budget learning from scratch (no log), for the regret against it "
                    "[a run: off unless given].")
 @click.option("--out", type=click.Path(file_okay=False), help="The folder to write (default: finetune-FIT).")
-@click.option("--resume", is_flag=True, help="Continue a finetune in --out: a fit's collected episodes are kept, a staged run's "
-                   "finished stages.")
+@click.option("--resume", is_flag=True, help="Continue a finetune in --out: the episodes a fit or a staged run collected are "
+                   "kept.")
 @click.option("--seed", type=SEED, default=0, show_default=True, help="Seeds the stages' splits and episodes.")
 @click.option("--offline-share", type=_range("offline_share"), default=0.5, show_default=True,
               help="A run: the share of each batch drawn from the log (the rest from online episodes).")
@@ -749,9 +749,9 @@ def finetune_command(fit_dir, env_id, budget, stages, blocks, margin, n_wedge, d
     behaviour's lower bound in stage 1, then its own last stage's) is rolled back to the stage's
     start, and the stage stops. Each stage then ends with a gate: a seed goes on with what it
     learned only where FQE, on the log and all online data so far, puts its gain over the stage's
-    start above 0 (--no-gate: without it). OUT/finetune.json says so per stage and seed. Each
-    stage's online data (OUT/online/*.parquet) and state are kept as it ends, and --resume goes
-    on after the last stage kept. The start's and the result's greedy policies are scored over
+    start above 0 (--no-gate: without it). OUT/finetune.json says so per stage and seed. The
+    online data and state are kept as each chunk ends (OUT/online/), and --resume goes on from
+    the last chunk kept. The start's and the result's greedy policies are scored over
     --eval-episodes episodes, and each seed's dip and regrets are printed (against scratch with
     --scratch, which spends the budget again from nothing)."""
     if (Path(fit_dir) / "config.json").is_file():  # a run folder's record (engine.folder.CONFIG_FILE, not

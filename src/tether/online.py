@@ -11,7 +11,9 @@ suite's continuous behaviour policies with SAC, and it continues an offline run 
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
+import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
@@ -23,7 +25,7 @@ import numpy as np
 
 from tether import algos
 from tether.algos.core import Batch, Spec
-from tether.atomic import atomic_write
+from tether.atomic import atomic_write, remove_stale_temporaries
 from tether.data.dataset import Dataset, returns_to_go
 from tether.data.spaces import Discrete, space_from_gymnasium
 from tether.domains import ROLLBACK_MARGIN_SHARE, argument
@@ -38,7 +40,7 @@ from tether.engine import (
     metric_lines,
     per_seed,
 )
-from tether.errors import ConfigError
+from tether.errors import ConfigError, notice
 from tether.progress import Progress
 from tether.rollouts import Returns, evaluate, make_vector_env
 
@@ -409,10 +411,28 @@ class StageDone:
     gathered: list[Dataset]  # per seed, all online data so far
 
 
+@dataclass(frozen=True)
+class Begun:
+    """A stage a stopped fine-tune had begun: the chunks it acted (their data, finished returns and
+    metric lines, steps counted from the stage's start), and every seed's state after the last one
+    whose updates were kept (`staged` goes on from there, within the stage)."""
+
+    stage: int
+    chunks: list[Chunk]
+    state: object
+
+
+def _resalt(stage: int, chunk: int) -> int:
+    """The salt of stage `stage`'s environments and exploration from its chunk `chunk` on: the stage's
+    own number from its start, another for a stage resumed within (fresh resets after the stop)."""
+    return stage if chunk == 0 else stage * 1_000_003 + chunk
+
+
 def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, margin: float | None = None,
            offline_share: float = 0.5, batch_size: int = 256, chunk_size: int = 500, progress: bool = True,
            on_stage: Callable[[StageDone], None] | None = None, after: StageDone | None = None,
-           gate: Callable | None = None) -> tuple[Run, dict]:
+           gate: Callable | None = None, on_chunk: Callable[[int, Chunk], None] | None = None,
+           begun: Begun | None = None) -> tuple[Run, dict]:
     """`run` continued online for `steps` environment steps per seed, released in `stages` stages
     (whole chunks each), with the rollback rule: while a stage runs, once a seed has finished
     MIN_EPISODES episodes in it, a mean return of those below its floor minus `margin` stops the
@@ -431,6 +451,10 @@ def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, marg
 
     `on_stage` is called after each stage with where it stands (StageDone); `after`, one such,
     goes on from there (finetune_run's resume): the same stages follow as without a stop.
+    `on_chunk(stage, chunk)` is called after each chunk (its step counted from the stage's start),
+    before the rollback rule looks at it; `begun` goes on within the stage after `after` from the
+    chunks a stopped fine-tune acted in it: they count toward its steps, its realised returns and
+    its online data, and the stage goes on from fresh resets.
     Returns the run, its metric lines numbered by step across the stages and marked with their
     stage (with `after`, those of the stages this call ran), and the record of all the stages
     (what finetune.json holds)."""
@@ -456,21 +480,44 @@ def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, marg
         floors = _floors(record["rows"], behaviour[1], run.seeds)
         seen, chunks_seen = [[] for _ in range(n_seeds)], []
 
-        def hook(chunk: Chunk, seen=seen, chunks_seen=chunks_seen, floors=floors) -> None:
+        def add(chunk: Chunk, seen=seen, chunks_seen=chunks_seen) -> None:
             chunks_seen.append(chunk)
             for i, finished in enumerate(chunk.finished):
                 seen[i].extend(finished)
+
+        def check(seen=seen, floors=floors) -> None:
             fell = [i for i in range(n_seeds) if len(seen[i]) >= MIN_EPISODES and floors[i] is not None
                     and np.mean(seen[i]) < floors[i] - margin]
             if fell:
                 raise _Fell(fell)
 
+        def hook(chunk: Chunk, offset: int, k=k) -> None:
+            chunk = chunk._replace(step=chunk.step + offset,
+                                   lines=[{**line, "step": line["step"] + offset} for line in chunk.lines])
+            add(chunk)
+            if on_chunk is not None:
+                on_chunk(k, chunk)
+            check()
+
         fell: list[int] = []
-        started = state
+        started, acting = state, state
         try:
-            finetune_online(dataclasses.replace(run, state=state), env_id, steps=int(sizes[k - 1]), offline=log,
-                            offline_share=offline_share, batch_size=batch_size, chunk_size=chunk_size,
-                            progress=progress, on_chunk=hook, salt=k, gathered=gathered, reserve=int(steps))
+            if begun is not None and begun.stage == k:
+                for chunk in begun.chunks:
+                    add(chunk)
+                acting = begun.state
+                check()
+            acted = chunks_seen[-1].step if chunks_seen else 0
+            if acted < sizes[k - 1]:
+                so_far = gathered
+                if chunks_seen:  # the stage's chunks before a stop are online data too
+                    part = [episodes_of(chunks_seen, i, run.spec.action_space) for i in range(n_seeds)]
+                    so_far = part if gathered is None else [Dataset.concatenate([g, c]) for g, c in
+                                                            zip(gathered, part, strict=True)]
+                finetune_online(dataclasses.replace(run, state=acting), env_id, steps=int(sizes[k - 1]) - acted,
+                                offline=log, offline_share=offline_share, batch_size=batch_size,
+                                chunk_size=chunk_size, progress=progress, on_chunk=partial(hook, offset=acted),
+                                salt=_resalt(k, acted // chunk_size), gathered=so_far, reserve=int(steps))
         except _Fell as stop:
             fell = stop.seeds
         last = chunks_seen[-1]
@@ -608,7 +655,8 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
                  batch_size: int = 256, chunk_size: int = 500, stages: int = 1, margin: float | None = None,
                  resume: bool = False, gate: Callable | None = None, eval_episodes: int = 10,
                  scratch: bool = False, progress: bool = True,
-                 on_stage: Callable[[StageDone], None] | None = None) -> Run:
+                 on_stage: Callable[[StageDone], None] | None = None,
+                 on_chunk: Callable[[int, Chunk], None] | None = None) -> Run:
     """`tether finetune RUN`: the run folder `run_dir` continued online (finetune_online) for
     `steps` environment steps per seed, with the dataset it was trained on (or `data`, a path
     or a Dataset) as the offline half of the replay; the result is a new run folder `out` (config.json, metrics.jsonl
@@ -619,9 +667,13 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
     (online/stageKK-seedS.parquet, a Dataset per seed), finetune.json (each stage's realised return
     and rollback per seed), its metric lines and a checkpoint of every seed's state, and then
     `on_stage` is called. With a `gate` (tether.ope.stages.stage_gate) each stage ends with it, as
-    in `staged`. A staged fine-tune stopped at any point keeps its finished stages, and
-    `resume` goes on after the last one whose checkpoint was written, with the same settings: it
-    ends as the same run without a stop would. A stage cut short is collected again.
+    in `staged`. Within a stage, each chunk's online data and then every seed's state after it
+    are written as the chunk ends (online/stageKK-chunkSTEP.npz, online/stageKK-state.msgpack),
+    then `on_chunk(stage, chunk)` is called; a stage's chunk files go when its own data file is
+    written. A staged fine-tune stopped at any point keeps what it collected, and `resume` goes on
+    with the same settings: after the last stage whose checkpoint was written it ends as the same
+    run without a stop would; a stage stopped within goes on from its last chunk on disk, with
+    fresh resets, its chunks so far kept (Begun).
 
     Before going online the start's greedy policy is scored over `eval_episodes` episodes per seed
     (environment seeds EVAL_SEED on, as `tether evaluate`), and so is the result; with `scratch`
@@ -669,11 +721,13 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
         saved = read_json(folder.path / STAGES_FILE, "staged fine-tune record")
         _same_stages(saved, folder.path, steps, stages, margin, gate is not None)
     start = evaluate(run, env_id, episodes=eval_episodes, seed=EVAL_SEED) if eval_episodes else None
-    kept = False  # a staged fine-tune with a stage on disk keeps its folder when stopped
+    kept = False  # a staged fine-tune with a chunk on disk keeps its folder when stopped
+    online_dir = folder.path / ONLINE_DIR
+    ours = not online_dir.exists()  # online data this call writes, removed with the run if it is not kept
     try:
         with folder.lock():
             done, carry, _ = folder.start(record, (run.state, keys), resume=resume)
-            kept = done > 0
+            kept = done > 0 or bool(_chunk_files(online_dir))
             if stages == 1:
                 chunks, tally = [], _Tally(len(run.seeds))
 
@@ -689,22 +743,42 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
                 doc, online = {"stages": 1, "budget": int(steps)}, tally.counts
             else:
                 after = _stages_on_disk(saved, folder.path, done, carry[0], load_file) if done else None
+                finished = after.stage if after is not None else 0
+                remove_stale_temporaries(online_dir)  # what a kill left of a chunk's files
+                for stale in _chunk_files(online_dir, below=finished + 1):  # stages already kept whole
+                    stale.unlink()
+                begun = _stage_begun(online_dir, finished + 1, carry[0])
+                if begun is not None:
+                    notice(f"{begun.chunks[-1].step:,} steps of stage {finished + 1} are on disk in {online_dir}: "
+                           "kept, and the stage goes on from there")
+
+                def keep_chunk(k: int, chunk: Chunk) -> None:
+                    nonlocal kept
+                    if not kept:  # the first online data: the folder is a fine-tune to resume from here on
+                        atomic_write(folder.path / STAGES_FILE, json.dumps(
+                            {"stages": stages, "budget": int(steps), "requested_margin": margin,
+                             "gated": gate is not None, "rows": []}, indent=1).encode())
+                        folder.write_checkpoint(0, (run.state, keys))
+                    _save_chunk(online_dir, k, chunk)
+                    kept = True
+                    if on_chunk is not None:
+                        on_chunk(k, chunk)
 
                 def keep(stage: StageDone) -> None:
-                    nonlocal kept
                     _save_online(folder.path, stage.stage, run.seeds, stage.collected)
                     atomic_write(folder.path / STAGES_FILE,
                                  json.dumps({**stage.record, "budget": int(steps), "requested_margin": margin},
                                             indent=1).encode())
                     folder.append_metrics(stage.lines)
                     folder.write_checkpoint(stage.step, (stage.state, keys))  # the stage is done from here on
-                    kept = True
+                    for part in _chunk_files(online_dir, below=stage.stage + 1):
+                        part.unlink()
                     if on_stage is not None:
                         on_stage(stage)
 
                 tuned, doc = staged(run, env_id, steps, log, stages=stages, margin=margin, offline_share=offline_share,
                                     batch_size=batch_size, chunk_size=chunk_size, progress=progress,
-                                    on_stage=keep, after=after, gate=gate)
+                                    on_stage=keep, after=after, gate=gate, on_chunk=keep_chunk, begun=begun)
                 tuned.metrics = folder.metrics()
                 doc = {**doc, "budget": int(steps), "requested_margin": margin}
                 online = [(sum(r["episodes"] for r in doc["rows"] if r["seed"] == s),
@@ -718,11 +792,59 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
                 folder.append_metrics(tuned.metrics)
             folder.write_params(tuned.step, (tuned.state, keys))
     except BaseException:  # nothing half-written: a stopped or refused fine-tune leaves no run behind,
-        if not kept:  # unless a stage of a staged one is on disk, to resume
+        if not kept:  # unless a staged one has online data on disk, to resume
+            if ours:
+                shutil.rmtree(online_dir, ignore_errors=True)
+                (folder.path / STAGES_FILE).unlink(missing_ok=True)
             folder.discard()
         raise
     tuned.path, tuned.record = folder.path, record
     return tuned
+
+
+def _save_chunk(online_dir, stage: int, chunk: Chunk) -> None:
+    """A stage's chunk as it ends, each file atomically: its transitions, reset and time-limit
+    masks, finished returns and metric lines (stageKK-chunkSTEP.npz, STEP its last step counted
+    from the stage's start), then every seed's state after its updates (stageKK-state.msgpack)."""
+    from tether.engine.folder import serialize
+
+    online_dir.mkdir(exist_ok=True)
+    buffer = io.BytesIO()
+    np.savez(buffer, **chunk.rows._asdict(), valid=chunk.valid, truncated=chunk.truncated,
+             finished=np.array(json.dumps(chunk.finished)), lines=np.array(json.dumps(chunk.lines)))
+    atomic_write(online_dir / f"stage{stage:02d}-chunk{chunk.step:010d}.npz", buffer.getvalue())
+    atomic_write(online_dir / f"stage{stage:02d}-state.msgpack", serialize(chunk.step, chunk.state))
+
+
+def _chunk_files(online_dir, below: int | None = None) -> list:
+    """The chunk files on disk (of stages before `below`), with their stages' state files."""
+    if not online_dir.is_dir():
+        return []
+    found = sorted(online_dir.glob("stage[0-9][0-9]-chunk*.npz")) + sorted(online_dir.glob("stage[0-9][0-9]-state.msgpack"))
+    return [f for f in found if below is None or int(f.name[5:7]) < below]
+
+
+def _stage_begun(online_dir, stage: int, template) -> Begun | None:
+    """The chunks stage `stage` of a stopped fine-tune acted (its chunk files, oldest first), the
+    last one's episodes cut where the stop came (a truncation: they did not terminate), and the
+    state after the last chunk whose updates were written (else the stage's start, `template`)."""
+    from tether.engine.folder import read_state
+
+    files = [f for f in _chunk_files(online_dir) if f.name.startswith(f"stage{stage:02d}-chunk")]
+    if not files:
+        return None
+    chunks = []
+    for f in files:
+        with np.load(f) as z:
+            chunks.append(Chunk(int(f.stem.split("chunk")[1]), None, Replay(*(z[k] for k in Replay._fields)),
+                                z["valid"], z["truncated"].copy(), json.loads(str(z["lines"])),
+                                json.loads(str(z["finished"]))))
+    last = chunks[-1]
+    last.truncated[:, -1] |= last.valid[:, -1] & (last.rows.terminals[:, -1] == 0)
+    where = online_dir / f"stage{stage:02d}-state.msgpack"
+    state = read_state(where, template)[1] if where.is_file() else template
+    chunks[-1] = last._replace(state=state)
+    return Begun(stage, chunks, state)
 
 
 def _save_online(path, stage: int, seeds: list[int], parts: list[Dataset]) -> None:
