@@ -79,6 +79,40 @@ def _pendulum_log(steps: int = 1000):
     return tether.Dataset.from_transitions(*(np.array(rows[k]) for k in rows), tether.Box([-2.0], [2.0]))
 
 
+def test_a_discrete_run_is_fine_tuned_online_greedily_or_epsilon_greedily():
+    """A discrete IQL run goes online acting with its greedy policy, or ε-greedily: its first
+    chunk (before any update) shows which, action by action."""
+    import gymnasium as gym
+
+    import tether
+    from tether.online import finetune_online
+
+    env, rng = gym.make("CartPole-v1"), np.random.default_rng(0)
+    rows = {k: [] for k in ("obs", "act", "rew", "nxt", "term", "tout")}
+    obs, _ = env.reset(seed=0)
+    for _ in range(600):  # uniformly random pushes
+        a = int(rng.integers(2))
+        nxt, r, term, trunc, _ = env.step(a)
+        for k, v in zip(rows, (obs, a, r, nxt, term, trunc), strict=True):
+            rows[k].append(v)
+        obs = env.reset()[0] if term or trunc else nxt
+    env.close()
+    log = tether.Dataset.from_transitions(*(np.array(rows[k]) for k in rows), tether.Discrete(2))
+    offline = tether.train(log, "iql", {"hidden": (16, 16)}, steps=100, chunk_size=100, progress=False,
+                           diagnostics=False)
+    for epsilon, (low, high) in ((0.0, (0.0, 0.0)), (1.0, (0.3, 0.7))):
+        chunks = []
+        tuned = finetune_online(offline, "CartPole-v1", steps=200, offline=log, chunk_size=100, epsilon=epsilon,
+                                progress=False, on_chunk=chunks.append)
+        first = chunks[0]
+        acted = first.rows.actions[0][first.valid[0]]
+        greedy = np.asarray(offline.act(first.rows.observations[0][first.valid[0]][None]))[0]
+        assert low <= float(np.mean(acted != greedy)) <= high
+        assert [m["epsilon"] for m in tuned.metrics] == [epsilon, epsilon] and np.isfinite(tuned.metrics[-1]["loss"])
+    with pytest.raises(ConfigError, match="epsilon must be a number in"):
+        finetune_online(offline, "CartPole-v1", steps=100, chunk_size=100, epsilon=1.5, progress=False)
+
+
 def test_mixed_replay_draws_its_share_from_the_log():
     import jax
     import jax.numpy as jnp
@@ -252,6 +286,11 @@ def test_finetune_continues_a_run_folder_into_a_new_one(tmp_path):
     assert_one_line_error(run_cli("finetune", tmp_path / "run", "--env", "Pendulum-v1", "--budget", "10",
                                   "--out", tmp_path / "y"), "is not the dataset", "SHA-256 differs")
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+    from tether.online import finetune_run
+
+    with pytest.raises(ConfigError, match="epsilon applies to a run with discrete actions; .*run's are continuous"):
+        finetune_run(tmp_path / "run", "Pendulum-v1", 10, tmp_path / "e", data=log, epsilon=0.1)
+    assert not (tmp_path / "e").exists()
     # an environment that is not the run's: refused, and nothing is left to block a second try
     assert_one_line_error(run_cli("finetune", tmp_path / "run", "--env", "CartPole-v1", "--budget", "10",
                                   "--data", tmp_path / "log.parquet", "--out", tmp_path / "z"),

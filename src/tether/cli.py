@@ -731,8 +731,10 @@ def fit_command(data, mapping, budget, out, resume, seed, method, ray) -> None:
 @click.option("--eval-episodes", type=_range("eval_episodes"), default=10, show_default=True,
               help="A run: greedy episodes per seed scoring its start and its result, for the dip and the "
                    "regret against the start (0: none).")
+@click.option("--epsilon", type=_range("epsilon"), default=0.0, show_default=True,
+              help="A run with discrete actions: the share of uniformly random actions online (0: greedy).")
 def finetune_command(fit_dir, env_id, budget, stages, blocks, margin, n_wedge, data, scratch, out, resume,
-                     seed, offline_share, no_gate, eval_episodes) -> None:
+                     seed, offline_share, no_gate, eval_episodes, epsilon) -> None:
     """Continue a tether fit online in gated stages (tabular data: SPIBB re-planned from counts),
     or a trained run online with a mixed replay.
 
@@ -778,7 +780,7 @@ def finetune_command(fit_dir, env_id, budget, stages, blocks, margin, n_wedge, d
         gate = stage_gate() if stages > 1 and not no_gate else None
         tuned = finetune_run(fit_dir, env_id, budget, out, data=data, offline_share=offline_share,
                              stages=stages, margin=margin, resume=resume, gate=gate, eval_episodes=eval_episodes,
-                             scratch=scratch)
+                             scratch=scratch, epsilon=epsilon)
         print(f"{tuned.algo.name}: {tuned.step:,} online steps × {len(tuned.seeds)} seeds in {env_id}, "
               f"{100 * offline_share:g} % of each batch from the log")
         record = json.loads((tuned.path / STAGES_FILE).read_text())
@@ -796,7 +798,7 @@ def finetune_command(fit_dir, env_id, budget, stages, blocks, margin, n_wedge, d
             print(_run_outcome(row))
         print(f"run: {tuned.path}")
         return
-    for option in ("offline_share", "eval_episodes"):
+    for option in ("offline_share", "eval_episodes", "epsilon"):
         if click.get_current_context().get_parameter_source(option) == click.core.ParameterSource.COMMANDLINE:
             raise click.UsageError(f"--{option.replace('_', '-')} applies to a run folder; a fit is continued "
                                    "with SPIBB")

@@ -224,6 +224,7 @@ ARGUMENTS: dict[str, Domain] = {
     "n_wedge": Maybe(Real(0.0)),  # SPIBB's N∧: 0 bootstraps nothing; none: the fit's
     "gate_bootstrap": Int(20),  # resamples behind a gate's interval: fewer give no 95% tail
     "offline_share": SHARE,  # of each fine-tuning batch drawn from the logged data
+    "epsilon": SHARE,  # a discrete run's share of uniformly random actions while it is fine-tuned online
     "stream_window": COUNT,  # steps of a streamed dataset resident on the device
     "stream_block": COUNT,  # steps of it replaced after each chunk
 }

@@ -380,6 +380,10 @@ def finetune_online(run: Run, env_id: str, *, steps: int, offline: Dataset | Non
     train_online's: online data each seed collected before, and the replay's rows at least."""
     if not isinstance(run, Run):
         raise ConfigError(f"finetune_online takes a Run (tether.train or tether.load_run), got {type(run).__name__}")
+    epsilon = argument("epsilon", epsilon)
+    if epsilon and not isinstance(run.spec.action_space, Discrete):
+        raise ConfigError(f"epsilon applies to a run with discrete actions; this {run.algo.name} run's are "
+                          "continuous (it explores with its own sampler)")
     return train_online(env_id, steps=steps, batch_size=batch_size, chunk_size=chunk_size,
                         learning_starts=chunk_size, epsilon_start=epsilon, epsilon_end=epsilon,
                         epsilon_decay_steps=1, progress=progress, on_chunk=on_chunk, start=run,
@@ -432,7 +436,7 @@ def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, marg
            offline_share: float = 0.5, batch_size: int = 256, chunk_size: int = 500, progress: bool = True,
            on_stage: Callable[[StageDone], None] | None = None, after: StageDone | None = None,
            gate: Callable | None = None, on_chunk: Callable[[int, Chunk], None] | None = None,
-           begun: Begun | None = None) -> tuple[Run, dict]:
+           begun: Begun | None = None, epsilon: float = 0.0) -> tuple[Run, dict]:
     """`run` continued online for `steps` environment steps per seed, released in `stages` stages
     (whole chunks each), with the rollback rule: while a stage runs, once a seed has finished
     MIN_EPISODES episodes in it, a mean return of those below its floor minus `margin` stops the
@@ -454,7 +458,8 @@ def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, marg
     `on_chunk(stage, chunk)` is called after each chunk (its step counted from the stage's start),
     before the rollback rule looks at it; `begun` goes on within the stage after `after` from the
     chunks a stopped fine-tune acted in it: they count toward its steps, its realised returns and
-    its online data, and the stage goes on from fresh resets.
+    its online data, and the stage goes on from fresh resets. A discrete run acts ε-greedily with
+    `epsilon` (finetune_online's).
     Returns the run, its metric lines numbered by step across the stages and marked with their
     stage (with `after`, those of the stages this call ran), and the record of all the stages
     (what finetune.json holds)."""
@@ -517,7 +522,8 @@ def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, marg
                 finetune_online(dataclasses.replace(run, state=acting), env_id, steps=int(sizes[k - 1]) - acted,
                                 offline=log, offline_share=offline_share, batch_size=batch_size,
                                 chunk_size=chunk_size, progress=progress, on_chunk=partial(hook, offset=acted),
-                                salt=_resalt(k, acted // chunk_size), gathered=so_far, reserve=int(steps))
+                                salt=_resalt(k, acted // chunk_size), gathered=so_far, reserve=int(steps),
+                                epsilon=epsilon)
         except _Fell as stop:
             fell = stop.seeds
         last = chunks_seen[-1]
@@ -654,7 +660,7 @@ def _from_scratch(run: Run, env_id: str, steps: int, batch_size: int, chunk_size
 def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_share: float = 0.5,
                  batch_size: int = 256, chunk_size: int = 500, stages: int = 1, margin: float | None = None,
                  resume: bool = False, gate: Callable | None = None, eval_episodes: int = 10,
-                 scratch: bool = False, progress: bool = True,
+                 scratch: bool = False, epsilon: float = 0.0, progress: bool = True,
                  on_stage: Callable[[StageDone], None] | None = None,
                  on_chunk: Callable[[int, Chunk], None] | None = None) -> Run:
     """`tether finetune RUN`: the run folder `run_dir` continued online (finetune_online) for
@@ -680,7 +686,8 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
     the same algorithm is also trained online from scratch for the same steps. finetune.json's
     `summary` (run_summary) then gives each seed's start and result, the dip, and the regrets
     against the start and against scratch. `eval_episodes` 0 scores nothing (no dip, no regret
-    against the start). An unstaged fine-tune's online data are kept as stage 1's."""
+    against the start). An unstaged fine-tune's online data are kept as stage 1's. A discrete run
+    acts ε-greedily online with `epsilon` (0: greedily)."""
     from tether.data.dataset import fingerprint, load_file
     from tether.data.registry import load_any
     from tether.engine import DatasetRef, RunFolder, load_run
@@ -710,6 +717,9 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
         raise ConfigError("the stage gate applies to a staged fine-tune: give 2 or more stages")
     margin = None if margin is None else argument("rollback_margin", margin)
     eval_episodes = argument("eval_episodes", eval_episodes)
+    epsilon = argument("epsilon", epsilon)
+    if epsilon and not isinstance(run.spec.action_space, Discrete):
+        raise ConfigError(f"epsilon applies to a run with discrete actions; {run_dir}'s are continuous")
     settings = Settings(int(steps), len(run.seeds), run.settings.seed, int(batch_size), int(chunk_size))
     record = RunConfig(run.algo, run.config, settings, run.spec,
                        DatasetRef.of(log, None if isinstance(source, Dataset) else str(source)))
@@ -719,7 +729,7 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
         from tether.engine.folder import read_json
 
         saved = read_json(folder.path / STAGES_FILE, "staged fine-tune record")
-        _same_stages(saved, folder.path, steps, stages, margin, gate is not None)
+        _same_stages(saved, folder.path, steps, stages, margin, gate is not None, epsilon)
     start = evaluate(run, env_id, episodes=eval_episodes, seed=EVAL_SEED) if eval_episodes else None
     kept = False  # a staged fine-tune with a chunk on disk keeps its folder when stopped
     online_dir = folder.path / ONLINE_DIR
@@ -737,10 +747,10 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
 
                 tuned = finetune_online(run, env_id, steps=steps, offline=log, offline_share=offline_share,
                                         batch_size=batch_size, chunk_size=chunk_size, progress=progress,
-                                        on_chunk=seen)
+                                        on_chunk=seen, epsilon=epsilon)
                 _save_online(folder.path, 1, run.seeds, [episodes_of(chunks, i, run.spec.action_space, {
                     "stage": 1, "seed": s}) for i, s in enumerate(run.seeds)])
-                doc, online = {"stages": 1, "budget": int(steps)}, tally.counts
+                doc, online = {"stages": 1, "budget": int(steps), "epsilon": epsilon}, tally.counts
             else:
                 after = _stages_on_disk(saved, folder.path, done, carry[0], load_file) if done else None
                 finished = after.stage if after is not None else 0
@@ -757,7 +767,7 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
                     if not kept:  # the first online data: the folder is a fine-tune to resume from here on
                         atomic_write(folder.path / STAGES_FILE, json.dumps(
                             {"stages": stages, "budget": int(steps), "requested_margin": margin,
-                             "gated": gate is not None, "rows": []}, indent=1).encode())
+                             "gated": gate is not None, "epsilon": epsilon, "rows": []}, indent=1).encode())
                         folder.write_checkpoint(0, (run.state, keys))
                     _save_chunk(online_dir, k, chunk)
                     kept = True
@@ -766,9 +776,9 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
 
                 def keep(stage: StageDone) -> None:
                     _save_online(folder.path, stage.stage, run.seeds, stage.collected)
-                    atomic_write(folder.path / STAGES_FILE,
-                                 json.dumps({**stage.record, "budget": int(steps), "requested_margin": margin},
-                                            indent=1).encode())
+                    atomic_write(folder.path / STAGES_FILE, json.dumps(
+                        {**stage.record, "budget": int(steps), "requested_margin": margin, "epsilon": epsilon},
+                        indent=1).encode())
                     folder.append_metrics(stage.lines)
                     folder.write_checkpoint(stage.step, (stage.state, keys))  # the stage is done from here on
                     for part in _chunk_files(online_dir, below=stage.stage + 1):
@@ -778,9 +788,10 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
 
                 tuned, doc = staged(run, env_id, steps, log, stages=stages, margin=margin, offline_share=offline_share,
                                     batch_size=batch_size, chunk_size=chunk_size, progress=progress,
-                                    on_stage=keep, after=after, gate=gate, on_chunk=keep_chunk, begun=begun)
+                                    on_stage=keep, after=after, gate=gate, on_chunk=keep_chunk, begun=begun,
+                                    epsilon=epsilon)
                 tuned.metrics = folder.metrics()
-                doc = {**doc, "budget": int(steps), "requested_margin": margin}
+                doc = {**doc, "budget": int(steps), "requested_margin": margin, "epsilon": epsilon}
                 online = [(sum(r["episodes"] for r in doc["rows"] if r["seed"] == s),
                            sum(r["realised"] * r["episodes"] for r in doc["rows"] if r["seed"] == s and r["episodes"]))
                           for s in run.seeds]
@@ -854,11 +865,12 @@ def _save_online(path, stage: int, seeds: list[int], parts: list[Dataset]) -> No
         part.save(path / ONLINE_DIR / f"stage{stage:02d}-seed{seed}.parquet")
 
 
-def _same_stages(saved: dict, path, steps: int, stages: int, margin: float | None, gated: bool) -> None:
-    """A resume's budget, stages, margin and gate are those the stopped fine-tune ran with."""
-    given = {"budget": int(steps), "stages": stages, "margin": margin, "gate": gated}
+def _same_stages(saved: dict, path, steps: int, stages: int, margin: float | None, gated: bool,
+                 epsilon: float) -> None:
+    """A resume's budget, stages, margin, gate and ε are those the stopped fine-tune ran with."""
+    given = {"budget": int(steps), "stages": stages, "margin": margin, "gate": gated, "epsilon": epsilon}
     had = {"budget": saved.get("budget"), "stages": saved.get("stages"), "margin": saved.get("requested_margin"),
-           "gate": saved.get("gated", False)}
+           "gate": saved.get("gated", False), "epsilon": saved.get("epsilon", 0.0)}
     if had != given:
         differ = [k for k in given if had[k] != given[k]]
         raise ConfigError(f"cannot resume {path}: it was run with " + ", ".join(f"--{k} {had[k]}" for k in differ)
