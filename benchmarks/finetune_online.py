@@ -1,7 +1,7 @@
 """An offline run (IQL by default; --algo cql or calql) continued online with a mixed replay
 (tether.online.finetune_online): the normalized score of every seed's greedy policy before and
-after, and the dip of the online episodes below the offline start, on one set of the continuous
-suite.
+after, the dip of the online episodes below the offline start and the regret against it, on one
+set of the benchmark suite (continuous, or discrete with --epsilon for its ε-greedy acting).
 
     .venv/bin/python benchmarks/finetune_online.py --dataset hopper-medium-replay-v0 --out benchmarks/results/finetune-online
 
@@ -10,7 +10,9 @@ greedy policy scored over --eval-episodes episodes from env seeds 1 000 000 onwa
 then --online-steps environment steps per seed (one update per step after the first chunk, batches
 half from the log, half from the seed's own episodes, as RLPD), scored the same way ("after").
 The dip: how far the mean return of the episodes finished in a chunk, acting with the algorithm's own
-exploring (stochastic) policy, fell below "before" at its lowest; 0 where it never did. With
+exploring (stochastic) policy, fell below "before" at its lowest; 0 where it never did. The regret
+against the start: "before" times the online episodes that finished, less their return
+(tether.online.run_summary, as `tether finetune` reports it; here in normalized points). With
 --stages K (2 or more) the online steps run through tether.online.staged instead, in K stages under
 its rollback rule, and the output adds each stage's realised return and rollback per seed
 (files named SET-stagesK; another algorithm than IQL adds -ALGO). With --gate as well, each stage
@@ -34,8 +36,8 @@ sys.path.insert(0, str(ROOT / "src"))
 
 import tether  # noqa: E402
 from scores import machine  # noqa: E402  (benchmarks/ is the script's folder)
-from tether.envs.suite import normalized_score  # noqa: E402
-from tether.online import finetune_online, staged  # noqa: E402
+from tether.envs.suite import normalized_score, reference  # noqa: E402
+from tether.online import finetune_online, run_summary, staged  # noqa: E402
 from tether.ope.stages import stage_gate  # noqa: E402
 
 EVAL_SEED = 1_000_000
@@ -44,8 +46,9 @@ EVAL_SEED = 1_000_000
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--dataset", default="hopper-medium-replay-v0")
-    p.add_argument("--algo", default="iql", choices=[n for n in tether.algos.names("continuous")
-                                                     if tether.algos.get(n, "continuous").explores])
+    p.add_argument("--algo", default="iql", choices=sorted(set(tether.algos.names("discrete")) | {
+        n for n in tether.algos.names("continuous") if tether.algos.get(n, "continuous").explores}))
+    p.add_argument("--epsilon", type=float, default=0.0, help="a discrete set: the share of random actions online")
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--offline-steps", type=int, default=20_000)
     p.add_argument("--online-steps", type=int, default=20_000)
@@ -70,31 +73,39 @@ def main() -> None:
     if a.stages > 1:
         gate = stage_gate() if a.gate else None
         tuned, stages = staged(offline, env_id, a.online_steps, ds, stages=a.stages, margin=a.margin,
-                               offline_share=a.offline_share, chunk_size=a.chunk, progress=False, gate=gate)
+                               offline_share=a.offline_share, chunk_size=a.chunk, progress=False, gate=gate,
+                               epsilon=a.epsilon)
         lines_of = [[m for m in tuned.metrics if m["seed"] == s] for s in offline.seeds]
+        online = [(sum(r["episodes"] for r in stages["rows"] if r["seed"] == s),
+                   sum(r["realised"] * r["episodes"] for r in stages["rows"] if r["seed"] == s and r["episodes"]))
+                  for s in offline.seeds]
     else:
         tuned = finetune_online(offline, env_id, steps=a.online_steps, offline=ds, offline_share=a.offline_share,
-                                chunk_size=a.chunk, progress=False, on_chunk=chunks.append)
+                                chunk_size=a.chunk, progress=False, on_chunk=chunks.append, epsilon=a.epsilon)
         lines_of = [[c.lines[i] for c in chunks] for i in range(len(offline.seeds))]
+        online = [(sum(len(c.finished[i]) for c in chunks), sum(sum(c.finished[i]) for c in chunks))
+                  for i in range(len(offline.seeds))]
     t_on = time.perf_counter() - t0
     after = tether.evaluate(tuned, env_id, episodes=a.eval_episodes, seed=EVAL_SEED)
 
     def score(x):
         return np.asarray(normalized_score(env_id, x), np.float64)
 
+    points = 100.0 / float(np.subtract(*reference(env_id)[::-1]))  # normalized points per unit of return
+    report = run_summary(offline.seeds, [m for lines in lines_of for m in lines], online, before, after)
     rows = []
-    for i, s in enumerate(offline.seeds):
-        online = [line["episode_return"] for line in lines_of[i]]
-        curve = [None if r is None else round(float(score(r)), 2) for r in online]
-        start = float(score(before.mean[i]))
-        low = min((c for c in curve if c is not None), default=start)
-        rows.append({"seed": s, "before": round(start, 2), "after": round(float(score(after.mean[i])), 2),
-                     "dip": round(max(0.0, start - low), 2), "online_curve": curve,
+    for i, (s, r) in enumerate(zip(offline.seeds, report["seeds"], strict=True)):
+        curve = [None if line["episode_return"] is None else round(float(score(line["episode_return"])), 2)
+                 for line in lines_of[i]]
+        rows.append({"seed": s, "before": round(r["start"]["normalized"], 2), "after": round(r["final"]["normalized"], 2),
+                     "dip": round(points * (r["dip"] or 0.0), 2), "online_curve": curve,
+                     "online_episodes": r["online_episodes"], "regret_vs_start": round(points * r["regret_vs_start"], 1),
                      "before_return": round(float(before.mean[i]), 1), "after_return": round(float(after.mean[i]), 1)})
     summary = {"before_mean": round(float(np.mean([r["before"] for r in rows])), 2),
                "after_mean": round(float(np.mean([r["after"] for r in rows])), 2),
                "improved_seeds": int(sum(r["after"] > r["before"] for r in rows)), "seeds": len(rows),
                "dip_mean": round(float(np.mean([r["dip"] for r in rows])), 2),
+               "regret_vs_start_mean": round(float(np.mean([r["regret_vs_start"] for r in rows])), 1),
                "offline_minutes": round(t_off / 60, 1), "online_minutes": round(t_on / 60, 1)}
     if stages is not None:
         summary["rollbacks"] = stages["rollbacks"]
@@ -106,7 +117,8 @@ def main() -> None:
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                             cwd=ROOT).stdout.strip()
     command = (f"benchmarks/finetune_online.py --dataset {a.dataset}"
-               + ("" if a.algo == "iql" else f" --algo {a.algo}") + f" --seeds {a.seeds} --offline-steps "
+               + ("" if a.algo == "iql" else f" --algo {a.algo}") + (f" --epsilon {a.epsilon}" if a.epsilon else "")
+               + f" --seeds {a.seeds} --offline-steps "
                f"{a.offline_steps} --online-steps {a.online_steps} --offline-share {a.offline_share} "
                f"--chunk {a.chunk} --eval-episodes {a.eval_episodes}"
                + (f" --stages {a.stages}" + ("" if a.margin is None else f" --margin {a.margin}")
@@ -120,11 +132,15 @@ def main() -> None:
     lines = [f"# Offline {a.algo} fine-tuned online on {a.dataset}", "",
              f"`{command}` at {commit}, {doc['date']}, {doc['machine']}. Normalized scores of each seed's greedy "
              f"policy over {a.eval_episodes} episodes (env seeds {EVAL_SEED:,} on) in {env_id}; the dip is the "
-             "lowest chunk mean of the exploring policy's online episodes below the offline start.", "",
-             "| seed | offline start | after fine-tuning | dip |", "|---|---|---|---|"]
-    lines += [f"| {r['seed']} | {r['before']:.1f} | {r['after']:.1f} | {r['dip']:.1f} |" for r in rows]
+             "lowest chunk mean of the exploring policy's online episodes below the offline start; the regret, the "
+             "start's score times the finished online episodes less their scores (negative: they did better).", "",
+             "| seed | offline start | after fine-tuning | dip | online episodes | regret against the start |",
+             "|---|---|---|---|---|---|"]
+    lines += [f"| {r['seed']} | {r['before']:.1f} | {r['after']:.1f} | {r['dip']:.1f} | {r['online_episodes']} | "
+              f"{r['regret_vs_start']:+,.0f} |" for r in rows]
     lines += ["", f"Mean {summary['before_mean']:.1f} → {summary['after_mean']:.1f}; above the start in "
-                  f"{summary['improved_seeds']} of {summary['seeds']} seeds; mean dip {summary['dip_mean']:.1f}. "
+                  f"{summary['improved_seeds']} of {summary['seeds']} seeds; mean dip {summary['dip_mean']:.1f}; "
+                  f"mean regret against the start {summary['regret_vs_start_mean']:+,.0f}. "
                   f"Offline training {summary['offline_minutes']} min, online {summary['online_minutes']} min.", ""]
     if stages is not None:
         lines += [f"In {a.stages} stages under the rollback rule (margin {stages['margin']:.4g} in return; the "
