@@ -12,7 +12,8 @@ half from the log, half from the seed's own episodes, as RLPD), scored the same 
 The dip: how far the mean return of the episodes finished in a chunk, acting with the algorithm's own
 exploring (stochastic) policy, fell below "before" at its lowest; 0 where it never did. The regret
 against the start: "before" times the online episodes that finished, less their return
-(tether.online.run_summary, as `tether finetune` reports it; here in normalized points). With
+(tether.online.run_summary, tether finetune's definitions, here in normalized points and from this
+script's evaluation seeds). With
 --stages K (2 or more) the online steps run through tether.online.staged instead, in K stages under
 its rollback rule, and the output adds each stage's realised return and rollback per seed
 (files named SET-stagesK; another algorithm than IQL adds -ALGO). With --gate as well, each stage

@@ -218,7 +218,8 @@ def test_calql_goes_online_with_the_online_episodes_monte_carlo_returns():
 
 def test_the_summary_of_a_fine_tuned_run_states_its_dip_and_regrets():
     """run_summary against sums done by hand: the dip is the lowest chunk's mean below the start's,
-    the regret against the start its mean times the finished episodes less what they earned."""
+    the regret against the start its mean times the finished episodes less what they earned, and
+    against scratch the same with scratch's mean episode in place of the start's."""
     from tether.online import run_summary
     from tether.rollouts import Returns
 
@@ -232,10 +233,14 @@ def test_the_summary_of_a_fine_tuned_run_states_its_dip_and_regrets():
     assert b["start"]["lower"] == b["start"]["upper"] == 50.0 and "normalized" in a["final"]
     assert (a["lowest_chunk"], a["dip"], b["dip"]) == (80.0, 30.0, 0.0)
     assert (a["regret_vs_start"], b["regret_vs_start"]) == (3 * 110.0 - 330.0, 50.0 - 70.0)
-    assert (a["regret_vs_scratch"], b["regret_vs_scratch"]) == (100.0 - 330.0, 90.0 - 70.0)
+    assert (a["scratch_mean"], a["regret_vs_scratch"], b["regret_vs_scratch"]) == (20.0, 3 * 20.0 - 330.0, 90.0 - 70.0)
     assert out["mean"]["dip"] == 15.0 and out["mean"]["final"] == pytest.approx(130.0)
     bare = run_summary([0], [], [(0, 0.0)])
     assert bare["seeds"][0]["dip"] is None and bare["mean"]["regret_vs_start"] is None and "start" not in bare["seeds"][0]
+    # no online episode finished (or none from scratch): no regret, rather than a regret of 0
+    none = run_summary([0, 1], [], [(0, 0.0), (2, 10.0)], start, scratch=[(3, 3.0), (0, 0.0)])["seeds"]
+    assert [r["regret_vs_start"] for r in none] == [None, 2 * 50.0 - 10.0]
+    assert [r["regret_vs_scratch"] for r in none] == [None, None] and none[1]["scratch_mean"] is None
 
 
 def test_finetune_continues_a_run_folder_into_a_new_one(tmp_path):
@@ -269,8 +274,8 @@ def test_finetune_continues_a_run_folder_into_a_new_one(tmp_path):
     assert row["online_return"] == pytest.approx(float(online.episode_returns[:2].sum()), rel=1e-5)
     assert row["regret_vs_start"] == pytest.approx(2 * row["start"]["mean"] - row["online_return"])
     assert row["dip"] == pytest.approx(max(0.0, row["start"]["mean"] - min(m["episode_return"] for m in tuned.metrics)))
-    assert row["scratch_episodes"] == 2 and row["scratch_return"] != row["online_return"]
-    assert row["regret_vs_scratch"] == pytest.approx(row["scratch_return"] - row["online_return"])
+    assert row["scratch_episodes"] == 2 and row["scratch_mean"] != row["online_return"] / 2
+    assert row["regret_vs_scratch"] == pytest.approx(2 * row["scratch_mean"] - row["online_return"])
     assert lines[1].startswith(f"seed 0: start {row['start']['mean']:.4g} [") and "against scratch" in lines[1]
     assert run_cli("evaluate", tmp_path / "tuned", "--env", "Pendulum-v1", "--episodes", "1").returncode == 0
     # options of the tabular path, a second run into the same folder, another log: one line each
@@ -298,7 +303,7 @@ def test_finetune_continues_a_run_folder_into_a_new_one(tmp_path):
     assert not (tmp_path / "z").exists()
 
 
-def test_a_staged_finetune_of_a_run_rolls_a_falling_seed_back_and_keeps_a_holding_one(tmp_path):
+def test_a_staged_finetune_of_a_run_rolls_a_falling_seed_back_and_keeps_a_holding_one(tmp_path, capsys):
     """`tether finetune RUN --stages K`: in each stage a seed whose realised return falls below
     its floor (the log's behaviour in stage 1) by more than the margin is restored to the stage's
     start, and the stage stops; one that holds keeps what it learned. The log's rewards set the
@@ -362,8 +367,9 @@ def test_a_staged_finetune_of_a_run_rolls_a_falling_seed_back_and_keeps_a_holdin
         finetune_run(tmp_path / "run", "Pendulum-v1", 1000, tmp_path / "cut", on_stage=stop, **kw)
     first = (tmp_path / "cut" / "online" / "stage01-seed0.parquet").stat().st_mtime_ns
     assert not (tmp_path / "cut" / "online" / "stage02-seed0.parquet").exists()
-    with pytest.raises(ConfigError, match="cannot resume .*--stages 2, this command gives --stages 3"):
-        finetune_run(tmp_path / "run", "Pendulum-v1", 1000, tmp_path / "cut", resume=True, **{**kw, "stages": 3})
+    with pytest.raises(ConfigError, match="cannot resume .*with --stages 2, --no-gate, this command gives --stages 3, the gate"):
+        finetune_run(tmp_path / "run", "Pendulum-v1", 1000, tmp_path / "cut", resume=True, **{**kw, "stages": 3},
+                     gate=lambda *a: None)
     resumed = finetune_run(tmp_path / "run", "Pendulum-v1", 1000, tmp_path / "cut", resume=True, **kw)
     whole = tether.load_run(tmp_path / "tuned-100.0")
     for a, b in zip(jax.tree.leaves(resumed.state), jax.tree.leaves(whole.state), strict=True):
@@ -389,9 +395,15 @@ def test_a_staged_finetune_of_a_run_rolls_a_falling_seed_back_and_keeps_a_holdin
         "stage01-chunk0000000050.npz", "stage01-chunk0000000100.npz", "stage01-state.msgpack"]
     with np.load(mid / "stage01-chunk0000000050.npz") as z:
         first_chunk = z["observations"][1][z["valid"][1]]  # seed 1's rows
+    # as if the stop had come between the second chunk's data and its state: that chunk's updates
+    # are lost, its data are not, and the stage goes on from its start
+    (mid / "stage01-state.msgpack").unlink()
+    capsys.readouterr()
     with pytest.raises(KeyboardInterrupt):
         finetune_run(tmp_path / "run", "Pendulum-v1", 1000, tmp_path / "mid", resume=True,
                      on_chunk=kill_at(2, 250), **kw)
+    assert "the state after step 100 of stage 1 was not written; it goes on from the stage's start" in " ".join(
+        capsys.readouterr().err.split())
     assert sorted(f.name for f in mid.iterdir()) == [
         "stage01-seed0.parquet", "stage01-seed1.parquet",
         *(f"stage02-chunk{step:010d}.npz" for step in range(50, 300, 50)), "stage02-state.msgpack"]
@@ -408,7 +420,11 @@ def test_a_staged_finetune_of_a_run_rolls_a_falling_seed_back_and_keeps_a_holdin
     cut = int(np.flatnonzero((two.observations == killed_at).all(axis=1))[0])
     assert two.timeouts[cut] and not two.terminals[cut]
     assert not np.array_equal(two.next_observations[cut], two.observations[cut + 1])
-    rows = json.loads((tmp_path / "mid" / STAGES_FILE).read_text())["rows"]
+    def no_nan(name):
+        raise AssertionError(f"{name} in finetune.json")
+
+    rows = json.loads((tmp_path / "mid" / STAGES_FILE).read_text(), parse_constant=no_nan)["rows"]
+    assert rows[0]["realised_lower"] is None  # one episode: no interval
     assert [r["steps"] for r in rows] == [500] * 4 and finished.step == 1000
     assert [m["step"] for m in finished.metrics if m["seed"] == 0] == list(range(50, 1050, 50))
     # Pendulum's episodes are 200 steps long. Stage 1: none finished in the 100 steps before its stop,

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import re
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -215,6 +216,8 @@ def train_online(
     # a copy: the chunks donate their state, and the offline run keeps its own
     state = jax.tree.map(jnp.copy, start.state) if start is not None else init_states(algorithm, spec, cfg, settings)
     key = init_keys(settings)
+    if salt:  # a stage's updates draw their batches from a stream of their own too
+        key = jax.vmap(lambda k: jax.random.fold_in(k, salt))(key)
     before = np.array([d.num_steps for d in gathered] if gathered is not None else [0] * seeds, np.int64)
     if len(before) != seeds:
         raise ConfigError(f"gathered holds data for {len(before)} seeds, the run has {seeds}")
@@ -475,7 +478,7 @@ def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, marg
     behaviour = mean_interval(returns)
     n_seeds = len(run.seeds)
     record = {"stages": int(stages), "margin": margin, "min_episodes": MIN_EPISODES,
-              "behavior": dict(zip(("mean", "lower", "upper"), behaviour, strict=True)), "rollbacks": 0,
+              "behavior": dict(zip(("mean", "lower", "upper"), map(_finite, behaviour), strict=True)), "rollbacks": 0,
               "gated": gate is not None, "gate_keeps": 0, "rows": []}  # the counts: of the rows
     state, metrics, done, gathered, first = run.state, [], 0, None, 1
     if after is not None:
@@ -533,7 +536,8 @@ def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, marg
         for i in range(n_seeds):
             mean, lower, upper = mean_interval(seen[i]) if seen[i] else (None, None, None)
             record["rows"].append({"stage": k, "seed": run.seeds[i], "steps": int(last.step), "episodes": len(seen[i]),
-                                   "realised": mean, "realised_lower": lower, "realised_upper": upper,
+                                   "realised": mean, "realised_lower": _finite(lower),
+                                   "realised_upper": _finite(upper),  # None: one episode gives no interval
                                    # None where no floor holds (a log of one episode has no interval)
                                    "floor": None if floors[i] is None else floors[i] - margin,
                                    "rolled_back": i in fell})
@@ -556,6 +560,11 @@ def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, marg
             on_stage(StageDone(k, state, done, record, lines, collected, gathered))
     settings = dataclasses.replace(run.settings, steps=int(done), chunk_size=chunk_size, batch_size=batch_size)
     return Run(run.algo, run.config, run.spec, settings, state, int(done), metrics), record
+
+
+def _finite(x: float | None) -> float | None:
+    """x for JSON: None where it is not a finite number (an interval's end one value does not give)."""
+    return float(x) if x is not None and np.isfinite(x) else None
 
 
 def _per_seed(take: list[bool], new, old):
@@ -583,8 +592,7 @@ def _interval(values) -> dict:
     from tether.data.summary import mean_interval
 
     mean, lower, upper = mean_interval(values)
-    return {"mean": mean, "lower": lower if np.isfinite(lower) else None,
-            "upper": upper if np.isfinite(upper) else None}
+    return {"mean": mean, "lower": _finite(lower), "upper": _finite(upper)}
 
 
 def run_summary(seeds: list[int], metrics: list[dict], online: list[tuple[int, float]],
@@ -601,8 +609,12 @@ def run_summary(seeds: list[int], metrics: list[dict], online: list[tuple[int, f
       return, at its lowest (0 where none did);
     - **regret against the start**: the start's mean return times the episodes finished online,
       less their return (negative: they earned more than the start would have);
-    - **regret against scratch**: what the episodes learning from scratch finished in the same
-      steps earned, less what this run's did."""
+    - **regret against scratch**: the same with the mean return of the episodes that learning
+      from scratch finished in the same steps in place of the start's. (A sum over the steps
+      would not do: where every step earns the same, as in CartPole, any two policies earn alike
+      in the same steps, and differ only in how many episodes they fit in.)
+
+    Each regret is None where no online episode finished (or none from scratch)."""
     rows = []
     for i, seed in enumerate(seeds):
         episodes, earned = online[i]
@@ -616,10 +628,11 @@ def run_summary(seeds: list[int], metrics: list[dict], online: list[tuple[int, f
                     row[name]["normalized"] = float(returns.normalized[i])
         s = row["start"]["mean"] if start is not None else None
         row["dip"] = None if s is None or not chunks else max(0.0, s - min(chunks))
-        row["regret_vs_start"] = None if s is None else s * episodes - earned
+        row["regret_vs_start"] = None if s is None or not episodes else s * episodes - earned
         if scratch is not None:
-            row["scratch_episodes"], row["scratch_return"] = int(scratch[i][0]), float(scratch[i][1])
-            row["regret_vs_scratch"] = row["scratch_return"] - earned
+            n, total = int(scratch[i][0]), float(scratch[i][1])
+            row["scratch_episodes"], row["scratch_mean"] = n, total / n if n else None
+            row["regret_vs_scratch"] = None if not n or not episodes else total / n * episodes - earned
         rows.append(row)
 
     def mean(key, sub=None):
@@ -729,7 +742,7 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
         from tether.engine.folder import read_json
 
         saved = read_json(folder.path / STAGES_FILE, "staged fine-tune record")
-        _same_stages(saved, folder.path, steps, stages, margin, gate is not None, epsilon)
+        _same_stages(saved, folder.path, steps, stages, margin, gate is not None, epsilon, offline_share)
     start = evaluate(run, env_id, episodes=eval_episodes, seed=EVAL_SEED) if eval_episodes else None
     kept = False  # a staged fine-tune with a chunk on disk keeps its folder when stopped
     online_dir = folder.path / ONLINE_DIR
@@ -750,24 +763,29 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
                                         on_chunk=seen, epsilon=epsilon)
                 _save_online(folder.path, 1, run.seeds, [episodes_of(chunks, i, run.spec.action_space, {
                     "stage": 1, "seed": s}) for i, s in enumerate(run.seeds)])
-                doc, online = {"stages": 1, "budget": int(steps), "epsilon": epsilon}, tally.counts
+                doc = {"stages": 1, "budget": int(steps), "epsilon": epsilon, "offline_share": offline_share}
+                online = tally.counts
             else:
                 after = _stages_on_disk(saved, folder.path, done, carry[0], load_file) if done else None
                 finished = after.stage if after is not None else 0
                 remove_stale_temporaries(online_dir)  # what a kill left of a chunk's files
-                for stale in _chunk_files(online_dir, below=finished + 1):  # stages already kept whole
-                    stale.unlink()
+                for stale in _chunk_files(online_dir):  # of stages kept whole, or past a damaged checkpoint
+                    if _stage_of(stale) != finished + 1:
+                        stale.unlink()
                 begun = _stage_begun(online_dir, finished + 1, carry[0])
                 if begun is not None:
                     notice(f"{begun.chunks[-1].step:,} steps of stage {finished + 1} are on disk in {online_dir}: "
                            "kept, and the stage goes on from there")
 
+                settings_kept = {"budget": int(steps), "requested_margin": margin, "epsilon": epsilon,
+                                 "offline_share": offline_share}  # what a resume must give again
+
                 def keep_chunk(k: int, chunk: Chunk) -> None:
                     nonlocal kept
                     if not kept:  # the first online data: the folder is a fine-tune to resume from here on
                         atomic_write(folder.path / STAGES_FILE, json.dumps(
-                            {"stages": stages, "budget": int(steps), "requested_margin": margin,
-                             "gated": gate is not None, "epsilon": epsilon, "rows": []}, indent=1).encode())
+                            {"stages": stages, "gated": gate is not None, **settings_kept, "rows": []},
+                            indent=1).encode())
                         folder.write_checkpoint(0, (run.state, keys))
                     _save_chunk(online_dir, k, chunk)
                     kept = True
@@ -777,12 +795,12 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
                 def keep(stage: StageDone) -> None:
                     _save_online(folder.path, stage.stage, run.seeds, stage.collected)
                     atomic_write(folder.path / STAGES_FILE, json.dumps(
-                        {**stage.record, "budget": int(steps), "requested_margin": margin, "epsilon": epsilon},
-                        indent=1).encode())
+                        {**stage.record, **settings_kept}, indent=1).encode())
                     folder.append_metrics(stage.lines)
                     folder.write_checkpoint(stage.step, (stage.state, keys))  # the stage is done from here on
-                    for part in _chunk_files(online_dir, below=stage.stage + 1):
-                        part.unlink()
+                    for part in _chunk_files(online_dir):
+                        if _stage_of(part) <= stage.stage:
+                            part.unlink()
                     if on_stage is not None:
                         on_stage(stage)
 
@@ -791,12 +809,13 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
                                     on_stage=keep, after=after, gate=gate, on_chunk=keep_chunk, begun=begun,
                                     epsilon=epsilon)
                 tuned.metrics = folder.metrics()
-                doc = {**doc, "budget": int(steps), "requested_margin": margin, "epsilon": epsilon}
+                doc = {**doc, **settings_kept}
                 online = [(sum(r["episodes"] for r in doc["rows"] if r["seed"] == s),
                            sum(r["realised"] * r["episodes"] for r in doc["rows"] if r["seed"] == s and r["episodes"]))
                           for s in run.seeds]
             final = evaluate(tuned, env_id, episodes=eval_episodes, seed=EVAL_SEED) if eval_episodes else None
-            counts = _from_scratch(run, env_id, steps, batch_size, chunk_size, progress) if scratch else None
+            # from scratch for the steps this run acted (a stage stopped by a rollback acts fewer)
+            counts = _from_scratch(run, env_id, int(tuned.step), batch_size, chunk_size, progress) if scratch else None
             doc["summary"] = run_summary(run.seeds, tuned.metrics, online, start, final, counts)
             atomic_write(folder.path / STAGES_FILE, json.dumps(doc, indent=1).encode())
             if stages == 1:
@@ -827,12 +846,24 @@ def _save_chunk(online_dir, stage: int, chunk: Chunk) -> None:
     atomic_write(online_dir / f"stage{stage:02d}-state.msgpack", serialize(chunk.step, chunk.state))
 
 
-def _chunk_files(online_dir, below: int | None = None) -> list:
-    """The chunk files on disk (of stages before `below`), with their stages' state files."""
+_CHUNK_FILE = re.compile(r"stage(\d+)-(chunk(\d+)\.npz|state\.msgpack)")
+
+
+def _chunk_files(online_dir) -> list:
+    """The chunk files on disk and their stages' state files, by stage, the chunks by step."""
     if not online_dir.is_dir():
         return []
-    found = sorted(online_dir.glob("stage[0-9][0-9]-chunk*.npz")) + sorted(online_dir.glob("stage[0-9][0-9]-state.msgpack"))
-    return [f for f in found if below is None or int(f.name[5:7]) < below]
+    found = [f for f in online_dir.iterdir() if _CHUNK_FILE.fullmatch(f.name)]
+    return sorted(found, key=lambda f: (_stage_of(f), f.name.endswith(".msgpack"), _chunk_step(f)))
+
+
+def _stage_of(f) -> int:
+    return int(_CHUNK_FILE.fullmatch(f.name).group(1))
+
+
+def _chunk_step(f) -> int:
+    step = _CHUNK_FILE.fullmatch(f.name).group(3)
+    return -1 if step is None else int(step)
 
 
 def _stage_begun(online_dir, stage: int, template) -> Begun | None:
@@ -841,19 +872,25 @@ def _stage_begun(online_dir, stage: int, template) -> Begun | None:
     state after the last chunk whose updates were written (else the stage's start, `template`)."""
     from tether.engine.folder import read_state
 
-    files = [f for f in _chunk_files(online_dir) if f.name.startswith(f"stage{stage:02d}-chunk")]
+    files = [f for f in _chunk_files(online_dir) if _stage_of(f) == stage and f.suffix == ".npz"]
     if not files:
         return None
     chunks = []
     for f in files:
-        with np.load(f) as z:
-            chunks.append(Chunk(int(f.stem.split("chunk")[1]), None, Replay(*(z[k] for k in Replay._fields)),
-                                z["valid"], z["truncated"].copy(), json.loads(str(z["lines"])),
-                                json.loads(str(z["finished"]))))
+        try:
+            with np.load(f) as z:
+                chunks.append(Chunk(_chunk_step(f), None, Replay(*(z[k] for k in Replay._fields)), z["valid"],
+                                    z["truncated"].copy(), json.loads(str(z["lines"])), json.loads(str(z["finished"]))))
+        except (OSError, ValueError, KeyError) as e:  # a zip that does not read, a field missing
+            raise ConfigError(f"cannot resume from {f}: it does not read as a chunk of online data "
+                              f"({type(e).__name__}); move it away to collect that chunk again") from None
     last = chunks[-1]
     last.truncated[:, -1] |= last.valid[:, -1] & (last.rows.terminals[:, -1] == 0)
     where = online_dir / f"stage{stage:02d}-state.msgpack"
-    state = read_state(where, template)[1] if where.is_file() else template
+    step, state = read_state(where, template) if where.is_file() else (0, template)
+    if step != last.step:  # stopped between a chunk's data and its state: its updates are lost, not its data
+        notice(f"the state after step {last.step:,} of stage {stage} was not written; it goes on from "
+               + (f"the state after step {step:,}" if step else "the stage's start"))
     chunks[-1] = last._replace(state=state)
     return Begun(stage, chunks, state)
 
@@ -866,15 +903,22 @@ def _save_online(path, stage: int, seeds: list[int], parts: list[Dataset]) -> No
 
 
 def _same_stages(saved: dict, path, steps: int, stages: int, margin: float | None, gated: bool,
-                 epsilon: float) -> None:
-    """A resume's budget, stages, margin, gate and ε are those the stopped fine-tune ran with."""
-    given = {"budget": int(steps), "stages": stages, "margin": margin, "gate": gated, "epsilon": epsilon}
+                 epsilon: float, offline_share: float) -> None:
+    """A resume's budget, stages, margin, gate, ε and log share are those the stopped fine-tune
+    ran with (a record from before ε and the share were kept: greedy, and the share unchecked)."""
+    given = {"budget": int(steps), "stages": stages, "margin": margin, "gate": gated, "epsilon": epsilon,
+             "offline-share": offline_share}
     had = {"budget": saved.get("budget"), "stages": saved.get("stages"), "margin": saved.get("requested_margin"),
-           "gate": saved.get("gated", False), "epsilon": saved.get("epsilon", 0.0)}
+           "gate": saved.get("gated", False), "epsilon": saved.get("epsilon", 0.0),
+           "offline-share": saved.get("offline_share", offline_share)}
+
+    def said(key, value):
+        return ("the gate" if value else "--no-gate") if key == "gate" else f"--{key} {value}"
+
     if had != given:
         differ = [k for k in given if had[k] != given[k]]
-        raise ConfigError(f"cannot resume {path}: it was run with " + ", ".join(f"--{k} {had[k]}" for k in differ)
-                          + ", this command gives " + ", ".join(f"--{k} {given[k]}" for k in differ))
+        raise ConfigError(f"cannot resume {path}: it was run with " + ", ".join(said(k, had[k]) for k in differ)
+                          + ", this command gives " + ", ".join(said(k, given[k]) for k in differ))
 
 
 def _stages_on_disk(saved: dict | None, path, done: int, state, load_file) -> StageDone:
