@@ -258,7 +258,7 @@ def test_finetune_continues_a_run_folder_into_a_new_one(tmp_path):
                    "--eval-episodes", "3", "--scratch")
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.strip().splitlines()
-    assert len(lines) == 3 and lines[0].startswith("iql: 500 online steps × 1 seeds in Pendulum-v1, 50 %")
+    assert len(lines) == 4 and lines[0].startswith("iql: 500 online steps × 1 seeds in Pendulum-v1, 50 %")
     tuned, offline = tether.load_run(tmp_path / "tuned"), tether.load_run(tmp_path / "run")
     assert tuned.step == 500 and tuned.spec == offline.spec and tuned.record.dataset.sha256 == tether.data.fingerprint(log)
     assert not np.array_equal(np.asarray(jax.tree.leaves(tuned.state)[0]), np.asarray(jax.tree.leaves(offline.state)[0]))
@@ -277,6 +277,14 @@ def test_finetune_continues_a_run_folder_into_a_new_one(tmp_path):
     assert row["scratch_episodes"] == 2 and row["scratch_mean"] != row["online_return"] / 2
     assert row["regret_vs_scratch"] == pytest.approx(2 * row["scratch_mean"] - row["online_return"])
     assert lines[1].startswith(f"seed 0: start {row['start']['mean']:.4g} [") and "against scratch" in lines[1]
+    # the report: the verdict first, then the seed's row
+    assert lines[2] == f"report: {tmp_path / 'tuned' / 'report.html'}"
+    md = (tmp_path / "tuned" / "report.md").read_text()
+    up = int(row["final"]["mean"] > row["start"]["mean"])
+    assert md.splitlines()[2].startswith(f"> **The greedy policy ended above its start in {up} of 1 seeds: mean return "
+                                         f"{row['start']['mean']:.4g} → {row['final']['mean']:.4g}")
+    assert f"| 0 | {row['start']['mean']:.4g} [" in md and f"{row['regret_vs_scratch']:+.4g} |" in md
+    assert "## Stages" not in md and (tmp_path / "tuned" / "report.html").is_file()
     assert run_cli("evaluate", tmp_path / "tuned", "--env", "Pendulum-v1", "--episodes", "1").returncode == 0
     # options of the tabular path, a second run into the same folder, another log: one line each
     assert_one_line_error(run_cli("finetune", tmp_path / "run", "--env", "Pendulum-v1", "--budget", "10",
@@ -470,3 +478,5 @@ def test_a_staged_finetune_of_a_run_rolls_a_falling_seed_back_and_keeps_a_holdin
     said = [line for line in proc.stdout.splitlines() if line.startswith("stage ")]
     assert len(said) == 4 and all(line.endswith("rolled back to the stage's start") for line in said), said
     assert (tmp_path / "cli" / STAGES_FILE).is_file()
+    md = (tmp_path / "cli" / "report.md").read_text()
+    assert md.count("| rolled back to the stage's start |") == 4 and "rollbacks: 4; the gate kept" in md

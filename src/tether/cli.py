@@ -796,6 +796,9 @@ def finetune_command(fit_dir, env_id, budget, stages, blocks, margin, n_wedge, d
                       + (": rolled back to the stage's start" if row["rolled_back"] else ruled))
         for row in record["summary"]["seeds"]:
             print(_run_outcome(row))
+        from tether.report.finetune_run import write_run_report
+
+        print(f"report: {write_run_report(tuned.path)}")
         print(f"run: {tuned.path}")
         return
     for option in ("offline_share", "eval_episodes", "epsilon"):

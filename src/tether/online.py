@@ -817,6 +817,7 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
             # from scratch for the steps this run acted (a stage stopped by a rollback acts fewer)
             counts = _from_scratch(run, env_id, int(tuned.step), batch_size, chunk_size, progress) if scratch else None
             doc["summary"] = run_summary(run.seeds, tuned.metrics, online, start, final, counts)
+            doc["from"], doc["env"] = str(run_dir), env_id
             atomic_write(folder.path / STAGES_FILE, json.dumps(doc, indent=1).encode())
             if stages == 1:
                 folder.append_metrics(tuned.metrics)
