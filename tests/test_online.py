@@ -449,6 +449,8 @@ def test_a_staged_finetune_of_a_run_rolls_a_falling_seed_back_and_keeps_a_holdin
     shut = finetune_run(tmp_path / "run", "Pendulum-v1", 1000, tmp_path / "shut", gate=never, **kw)
     record = json.loads((tmp_path / "shut" / STAGES_FILE).read_text())
     assert record["gated"] and record["gate_keeps"] == 4 and not any(r["rolled_back"] for r in record["rows"])
+    # the policy deployed in stage 2 is stage 1's start, so its floor is too: the behaviour's bound
+    assert [r["floor"] for r in record["rows"][2:]] == [r["floor"] for r in record["rows"][:2]]
     for a, b in zip(jax.tree.leaves(shut.state), jax.tree.leaves(offline.state), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     # FQE's paired gain (tiny: 200 updates, 3 refits); a seed it keeps goes on from its stage's start

@@ -446,7 +446,7 @@ def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, marg
     stage, and that seed's state (parameters and optimiser) goes back to the stage's start, the
     policy deployed before. The other seeds keep what they learned up to that chunk. A seed's
     floor is the lower end of the 95 % interval of the log's episode returns (the behaviour) in
-    stage 1, then of its own realised returns in its last stage that was not rolled back.
+    stage 1, then of its own realised returns in its last stage whose policy it went on with.
     `margin` (units of return) defaults to ROLLBACK_MARGIN_SHARE of the range of the log's returns.
     Each stage acts from resets of its own (finetune_online's salt); every seed's replay keeps
     all it collected online, in every stage, rolled back or not (data are data).
@@ -575,10 +575,13 @@ def _per_seed(take: list[bool], new, old):
 
 def _floors(rows: list[dict], behaviour_lower: float, seeds: list[int]) -> list[float | None]:
     """Each seed's floor before the next stage, from the stages' rows so far: the behaviour's lower
-    bound, replaced by the seed's realised lower bound after each stage it held with enough episodes."""
+    bound, replaced by the seed's realised lower bound after each stage whose policy it went on
+    with (enough episodes, not rolled back, and not sent back to the stage's start by the gate: the
+    floor is the deployed policy's)."""
     floors = {s: behaviour_lower if np.isfinite(behaviour_lower) else None for s in seeds}
     for row in rows:
-        if not row["rolled_back"] and row["episodes"] >= MIN_EPISODES:
+        kept_start = row.get("gate") is not None and not row["gate"]["deploy"]
+        if not row["rolled_back"] and not kept_start and row["episodes"] >= MIN_EPISODES:
             floors[row["seed"]] = row["realised_lower"]
     return [floors[s] for s in seeds]
 
