@@ -302,7 +302,7 @@ def test_finetune_continues_a_run_folder_into_a_new_one(tmp_path):
     from tether.online import finetune_run
 
     with pytest.raises(ConfigError, match="epsilon applies to a run with discrete actions; .*run's are continuous"):
-        finetune_run(tmp_path / "run", "Pendulum-v1", 10, tmp_path / "e", data=log, epsilon=0.1)
+        finetune_run(tmp_path / "run", "Pendulum-v1", 10, tmp_path / "e", data=log, epsilon=0.1, eval_episodes=0)
     assert not (tmp_path / "e").exists()
     # an environment that is not the run's: refused, and nothing is left to block a second try
     assert_one_line_error(run_cli("finetune", tmp_path / "run", "--env", "CartPole-v1", "--budget", "10",
@@ -334,7 +334,7 @@ def test_a_staged_finetune_of_a_run_rolls_a_falling_seed_back_and_keeps_a_holdin
     for reward, falls in ((0.0, True), (-100.0, False)):
         same = dataclasses.replace(log, rewards=np.full_like(log.rewards, reward))
         tuned = finetune_run(tmp_path / "run", "Pendulum-v1", 1000, tmp_path / f"tuned{reward}", data=same,
-                             chunk_size=50, stages=2, margin=1.0, progress=False)
+                             chunk_size=50, stages=2, margin=1.0, progress=False, eval_episodes=0)
         record = json.loads((tmp_path / f"tuned{reward}" / STAGES_FILE).read_text())
         rows = record["rows"]
         assert [(r["stage"], r["seed"]) for r in rows] == [(1, 0), (1, 1), (2, 0), (2, 1)]
@@ -370,7 +370,7 @@ def test_a_staged_finetune_of_a_run_rolls_a_falling_seed_back_and_keeps_a_holdin
         raise KeyboardInterrupt
 
     kw = dict(data=dataclasses.replace(log, rewards=np.full_like(log.rewards, -100.0)), chunk_size=50, stages=2,
-              margin=1.0, progress=False)
+              margin=1.0, progress=False, eval_episodes=0)  # the scoring is tested with the unstaged command
     with pytest.raises(KeyboardInterrupt):
         finetune_run(tmp_path / "run", "Pendulum-v1", 1000, tmp_path / "cut", on_stage=stop, **kw)
     first = (tmp_path / "cut" / "online" / "stage01-seed0.parquet").stat().st_mtime_ns
@@ -475,6 +475,7 @@ def test_a_staged_finetune_of_a_run_rolls_a_falling_seed_back_and_keeps_a_holdin
     # the command, on the log whose behaviour no seed reaches: each stage is one chunk, rolled back at its end
     dataclasses.replace(log, rewards=np.zeros_like(log.rewards)).save(tmp_path / "perfect.parquet")
     proc = run_cli("finetune", tmp_path / "run", "--env", "Pendulum-v1", "--budget", "1000", "--stages", "2",
+                   "--eval-episodes", "1",
                    "--data", tmp_path / "perfect.parquet", "--out", tmp_path / "cli")
     assert proc.returncode == 0, proc.stderr
     said = [line for line in proc.stdout.splitlines() if line.startswith("stage ")]
