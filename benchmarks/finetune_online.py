@@ -38,7 +38,7 @@ sys.path.insert(0, str(ROOT / "src"))
 import tether  # noqa: E402
 from scores import machine  # noqa: E402  (benchmarks/ is the script's folder)
 from tether.envs.suite import normalized_score, reference  # noqa: E402
-from tether.online import finetune_online, run_summary, staged  # noqa: E402
+from tether.online import Tally, finetune_online, run_summary, stage_counts, staged  # noqa: E402
 from tether.ope.stages import stage_gate  # noqa: E402
 
 EVAL_SEED = 1_000_000
@@ -77,15 +77,18 @@ def main() -> None:
                                offline_share=a.offline_share, chunk_size=a.chunk, progress=False, gate=gate,
                                epsilon=a.epsilon)
         lines_of = [[m for m in tuned.metrics if m["seed"] == s] for s in offline.seeds]
-        online = [(sum(r["episodes"] for r in stages["rows"] if r["seed"] == s),
-                   sum(r["realised"] * r["episodes"] for r in stages["rows"] if r["seed"] == s and r["episodes"]))
-                  for s in offline.seeds]
+        online = stage_counts(stages["rows"], offline.seeds)
     else:
+        tally = Tally(len(offline.seeds))
+
+        def seen(chunk):
+            chunks.append(chunk)
+            tally(chunk)
+
         tuned = finetune_online(offline, env_id, steps=a.online_steps, offline=ds, offline_share=a.offline_share,
-                                chunk_size=a.chunk, progress=False, on_chunk=chunks.append, epsilon=a.epsilon)
+                                chunk_size=a.chunk, progress=False, on_chunk=seen, epsilon=a.epsilon)
         lines_of = [[c.lines[i] for c in chunks] for i in range(len(offline.seeds))]
-        online = [(sum(len(c.finished[i]) for c in chunks), sum(sum(c.finished[i]) for c in chunks))
-                  for i in range(len(offline.seeds))]
+        online = tally.counts
     t_on = time.perf_counter() - t0
     after = tether.evaluate(tuned, env_id, episodes=a.eval_episodes, seed=EVAL_SEED)
 

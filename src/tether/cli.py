@@ -822,21 +822,12 @@ def finetune_command(fit_dir, env_id, budget, stages, blocks, margin, n_wedge, d
 
 def _run_outcome(row: dict) -> str:
     """One seed of a fine-tuned run's summary (tether.online.run_summary), as the command prints it."""
+    from tether.report.finetune_run import number, scored
 
-    def fmt(x, signed=False):
-        return "—" if x is None else (f"{x:+.4g}" if signed else f"{x:.4g}")
-
-    def scored(name):
-        r = row.get(name)
-        if r is None:
-            return "not scored"
-        bounds = "" if r["lower"] is None else f" [{fmt(r['lower'])}, {fmt(r['upper'])}]"
-        return fmt(r["mean"]) + bounds + ("" if "normalized" not in r else f" (normalized {r['normalized']:.1f})")
-
-    text = (f"seed {row['seed']}: start {scored('start')} → result {scored('final')}; {row['online_episodes']} online "
-            f"episodes, lowest chunk {fmt(row['lowest_chunk'])}, dip {fmt(row['dip'])}; regret against the start "
-            f"{fmt(row['regret_vs_start'], True)}")
-    return text + ("" if "regret_vs_scratch" not in row else f", against scratch {fmt(row['regret_vs_scratch'], True)}")
+    text = (f"seed {row['seed']}: start {scored(row.get('start'))} → result {scored(row.get('final'))}; "
+            f"{row['online_episodes']} online episodes, lowest chunk {number(row['lowest_chunk'])}, dip "
+            f"{number(row['dip'])}; regret against the start {number(row['regret_vs_start'], True)}")
+    return text + ("" if "regret_vs_scratch" not in row else f", against scratch {number(row['regret_vs_scratch'], True)}")
 
 
 @cli.command("sweep")

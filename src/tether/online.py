@@ -649,8 +649,16 @@ def run_summary(seeds: list[int], metrics: list[dict], online: list[tuple[int, f
                                     "regret_vs_scratch": mean("regret_vs_scratch")}}
 
 
-class _Tally:
-    """An on_chunk hook that counts each seed's finished episodes and sums their return."""
+def stage_counts(rows: list[dict], seeds: list[int]) -> list[tuple[int, float]]:
+    """Per seed, the episodes its stages finished online and their summed return, from a staged
+    record's rows (run_summary's `online`)."""
+    return [(sum(r["episodes"] for r in rows if r["seed"] == s),
+             sum(r["realised"] * r["episodes"] for r in rows if r["seed"] == s and r["episodes"])) for s in seeds]
+
+
+class Tally:
+    """An on_chunk hook that counts each seed's finished episodes and sums their return
+    (run_summary's `online`, in `counts`)."""
 
     def __init__(self, seeds: int):
         self.counts = [(0, 0.0)] * seeds
@@ -664,7 +672,7 @@ def _from_scratch(run: Run, env_id: str, steps: int, batch_size: int, chunk_size
                   progress: bool) -> list[tuple[int, float]]:
     """The same algorithm and config, trained online from scratch (no log, no parameters) for the
     same steps and seeds: per seed, the episodes it finished and their summed return."""
-    tally = _Tally(len(run.seeds))
+    tally = Tally(len(run.seeds))
     config = {f.name: getattr(run.config, f.name) for f in dataclasses.fields(run.config)}
     train_online(env_id, run.algo.name, config, steps=steps, seeds=len(run.seeds), seed=run.settings.seed,
                  batch_size=batch_size, chunk_size=chunk_size, progress=progress, on_chunk=tally)
@@ -755,7 +763,7 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
             done, carry, _ = folder.start(record, (run.state, keys), resume=resume)
             kept = done > 0 or bool(_chunk_files(online_dir))
             if stages == 1:
-                chunks, tally = [], _Tally(len(run.seeds))
+                chunks, tally = [], Tally(len(run.seeds))
 
                 def seen(chunk: Chunk) -> None:
                     chunks.append(chunk)
@@ -813,9 +821,7 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
                                     epsilon=epsilon)
                 tuned.metrics = folder.metrics()
                 doc = {**doc, **settings_kept}
-                online = [(sum(r["episodes"] for r in doc["rows"] if r["seed"] == s),
-                           sum(r["realised"] * r["episodes"] for r in doc["rows"] if r["seed"] == s and r["episodes"]))
-                          for s in run.seeds]
+                online = stage_counts(doc["rows"], run.seeds)
             final = evaluate(tuned, env_id, episodes=eval_episodes, seed=EVAL_SEED) if eval_episodes else None
             # from scratch for the steps this run acted (a stage stopped by a rollback acts fewer)
             counts = _from_scratch(run, env_id, int(tuned.step), batch_size, chunk_size, progress) if scratch else None

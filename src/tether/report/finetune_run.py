@@ -22,9 +22,9 @@ def write_run_report(out) -> Path:
     summary, metrics = record["summary"], RunFolder(out).metrics()
     seeds = summary["seeds"]
     doc = Document(f"tether finetune: {record.get('from', 'a run')} in {record.get('env', 'its environment')}")
-    scored = [r for r in seeds if "start" in r and "final" in r]
-    if scored:
-        up = sum(r["final"]["mean"] > r["start"]["mean"] for r in scored)
+    judged = [r for r in seeds if "start" in r and "final" in r]
+    if judged:
+        up = sum(r["final"]["mean"] > r["start"]["mean"] for r in judged)
         m = summary["mean"]
         kind = "yes" if up == len(seeds) else "no" if up == 0 else "unclear"
         doc.verdict(f"The greedy policy ended above its start in {up} of {len(seeds)} seeds: mean return "
@@ -47,21 +47,21 @@ def write_run_report(out) -> Path:
     has_scratch = any("regret_vs_scratch" in r for r in seeds)
     header = ["seed", "start [95%]", "result [95%]", "online episodes", "lowest chunk", "dip",
               "regret against the start"] + (["regret against scratch"] if has_scratch else [])
-    doc.table(header, [[r["seed"], _scored(r.get("start")), _scored(r.get("final")), r["online_episodes"],
-                        _fmt(r["lowest_chunk"]), _fmt(r["dip"]), _fmt(r["regret_vs_start"], True)]
-                       + ([_fmt(r.get("regret_vs_scratch"), True)] if has_scratch else []) for r in seeds])
+    doc.table(header, [[r["seed"], scored(r.get("start")), scored(r.get("final")), r["online_episodes"],
+                        number(r["lowest_chunk"]), number(r["dip"]), number(r["regret_vs_start"], True)]
+                       + ([number(r.get("regret_vs_scratch"), True)] if has_scratch else []) for r in seeds])
     rows = record.get("rows", [])
     if rows:
         doc.heading("Stages")
         doc.para(f"{record['stages']} stages; rollback margin {record['margin']:.4g} in return; the log's "
-                 f"behaviour {_fmt(record['behavior']['mean'])} [{_fmt(record['behavior']['lower'])}, "
-                 f"{_fmt(record['behavior']['upper'])}]; rollbacks: {record['rollbacks']}"
+                 f"behaviour {number(record['behavior']['mean'])} [{number(record['behavior']['lower'])}, "
+                 f"{number(record['behavior']['upper'])}]; rollbacks: {record['rollbacks']}"
                  + (f"; the gate kept the stage's start in {record['gate_keeps']} of "
                     f"{sum(r.get('gate') is not None for r in rows)} decisions." if record.get("gated") else "; no gate."))
         doc.table(["stage", "seed", "steps", "episodes", "realised [95%]", "floor", "decision"],
                   [[r["stage"], r["seed"], f"{r['steps']:,}", r["episodes"],
-                    f"{_fmt(r['realised'])} [{_fmt(r['realised_lower'])}, {_fmt(r['realised_upper'])}]",
-                    _fmt(r["floor"]), _decision(r)] for r in rows])
+                    f"{number(r['realised'])} [{number(r['realised_lower'])}, {number(r['realised_upper'])}]",
+                    number(r["floor"]), _decision(r)] for r in rows])
     doc.figure("online.png", _curve(metrics, seeds), "mean return of the online episodes finished in each chunk, "
                "per seed, with the start's greedy mean (dashed)" + ("; stages begin at the dotted lines" if rows
                                                                     else ""))
@@ -70,19 +70,21 @@ def write_run_report(out) -> Path:
     return path
 
 
-def _fmt(x, signed: bool = False) -> str:
+def number(x, signed: bool = False) -> str:
+    """A value as the report and the command state it: 4 significant digits, — for none."""
     return "—" if x is None else (f"{x:+.4g}" if signed else f"{x:.4g}")
 
 
 def _stated(label: str, x, signed: bool = False) -> str:
-    return "" if x is None else label + _fmt(x, signed)
+    return "" if x is None else label + number(x, signed)
 
 
-def _scored(r: dict | None) -> str:
+def scored(r: dict | None) -> str:
+    """A start's or result's greedy score (run_summary's): mean [95 %], normalized where it can be."""
     if r is None:
         return "not scored"
-    text = f"{_fmt(r['mean'])} [{_fmt(r['lower'])}, {_fmt(r['upper'])}]"
-    return text + ("" if "normalized" not in r else f" (normalized {r['normalized']:.1f})")
+    bounds = "" if r["lower"] is None else f" [{number(r['lower'])}, {number(r['upper'])}]"
+    return number(r["mean"]) + bounds + ("" if "normalized" not in r else f" (normalized {r['normalized']:.1f})")
 
 
 def _decision(row: dict) -> str:
@@ -91,8 +93,8 @@ def _decision(row: dict) -> str:
     g = row.get("gate")
     if g is None:
         return "kept what it learned (no gate)"
-    bounds = "" if g.get("gain_lower") is None else f" [{_fmt(g['gain_lower'], True)}, {_fmt(g['gain_upper'], True)}]"
-    gain = "" if g.get("gain") is None else f", FQE gain {_fmt(g['gain'], True)}{bounds}"
+    bounds = "" if g.get("gain_lower") is None else f" [{number(g['gain_lower'], True)}, {number(g['gain_upper'], True)}]"
+    gain = "" if g.get("gain") is None else f", FQE gain {number(g['gain'], True)}{bounds}"
     return ("gate: deploy" if g["deploy"] else "gate: keep the start") + gain
 
 
