@@ -11,7 +11,7 @@ from tether.online import _epsilon, train_online
 
 def test_online_dqn_runs_and_logs_returns():
     run = train_online("CartPole-v1", "dqn", {"hidden": (16, 16)}, steps=2000, seeds=2, chunk_size=250,
-                       learning_starts=500, epsilon_decay_steps=1000, progress=False)
+                       batch_size=32, learning_starts=500, epsilon_decay_steps=1000, progress=False)
     assert run.step == 2000 and len(run.metrics) == 2 * 8
     early, late = run.metrics[0], run.metrics[-1]
     assert "q_data" not in early and "q_data" in late  # no updates before learning_starts
@@ -20,7 +20,7 @@ def test_online_dqn_runs_and_logs_returns():
     assert np.isfinite(late["q_data"]) and np.isfinite(late["q_ood"])
     assert run.act(np.zeros((3, 4), np.float32)).shape == (2, 3)
     again = train_online("CartPole-v1", "dqn", {"hidden": (16, 16)}, steps=2000, seeds=2, chunk_size=250,
-                         learning_starts=500, epsilon_decay_steps=1000, progress=False)
+                         batch_size=32, learning_starts=500, epsilon_decay_steps=1000, progress=False)
     assert again.metrics == run.metrics  # seeded: the same run twice
 
 
@@ -39,7 +39,7 @@ def test_kind_mismatch_is_refused():
 
 def test_online_sac_on_pendulum():
     chunks = []
-    kw = dict(config={"hidden": (32, 32)}, steps=1500, chunk_size=250, learning_starts=500,
+    kw = dict(config={"hidden": (32, 32)}, steps=1500, chunk_size=250, learning_starts=500, batch_size=32,
               progress=False)
     run = train_online("Pendulum-v1", "sac", on_chunk=chunks.append, **kw)
     assert run.step == 1500 and [c.step for c in chunks] == list(range(250, 1501, 250))
@@ -252,7 +252,8 @@ def test_finetune_continues_a_run_folder_into_a_new_one(tmp_path):
     log = _pendulum_log(600)
     log.save(tmp_path / "log.parquet")
     trained = run_cli("train", "--algo", "iql", "--dataset", tmp_path / "log.parquet", "--steps", "100",
-                      "--chunk-size", "100", "--set", "hidden=16,16", "--out", tmp_path / "run", "--no-diagnostics")
+                      "--chunk-size", "100", "--batch-size", "32", "--set", "hidden=16,16", "--out", tmp_path / "run",
+                      "--no-diagnostics")
     assert trained.returncode == 0, trained.stderr
     proc = run_cli("finetune", tmp_path / "run", "--env", "Pendulum-v1", "--budget", "500", "--out", tmp_path / "tuned",
                    "--eval-episodes", "3", "--scratch")
@@ -328,7 +329,8 @@ def test_a_staged_finetune_of_a_run_rolls_a_falling_seed_back_and_keeps_a_holdin
     log = _pendulum_log(600)
     log.save(tmp_path / "log.parquet")
     trained = run_cli("train", "--algo", "iql", "--dataset", tmp_path / "log.parquet", "--steps", "100", "--seeds", "2",
-                      "--chunk-size", "100", "--set", "hidden=16,16", "--out", tmp_path / "run", "--no-diagnostics")
+                      "--chunk-size", "100", "--batch-size", "32", "--set", "hidden=16,16", "--out", tmp_path / "run",
+                      "--no-diagnostics")
     assert trained.returncode == 0, trained.stderr
     offline = tether.load_run(tmp_path / "run")
     for reward, falls in ((0.0, True), (-100.0, False)):

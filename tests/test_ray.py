@@ -63,8 +63,8 @@ def trial(data_file, folder, name="cql", steps=400, **kw):
 
 
 def test_a_killed_worker_is_retried_from_its_checkpoint(cluster, data_file, tmp_path):
-    steps = 3000
-    t = trial(data_file, tmp_path / "runs" / "cql", steps=steps, chunk_size=100, checkpoint_every=500)
+    steps = 1200  # about 4 s of updates after the first checkpoint: the window to kill in
+    t = trial(data_file, tmp_path / "runs" / "cql", steps=steps, chunk_size=100, checkpoint_every=300)
     killed = {}
 
     def kill_after_the_first_checkpoint():

@@ -34,11 +34,14 @@ def cli_docs():
 @pytest.fixture(scope="module")
 def shared_compilation_cache(tmp_path_factory):
     """Both quickstarts compile the same programs (same data, networks and sizes). A persistent
-    compilation cache, for this module only, lets the second reuse what the first compiled;
-    the settings are restored afterwards."""
+    compilation cache lets the second reuse what the first compiled: the test tier's own
+    (conftest.py), or, where that is off, one for this module only, the settings restored afterwards."""
     import jax
     from jax.experimental.compilation_cache import compilation_cache
 
+    if jax.config.jax_compilation_cache_dir:
+        yield
+        return
     keys = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
             "jax_persistent_cache_min_entry_size_bytes")
     old = {k: getattr(jax.config, k) for k in keys}

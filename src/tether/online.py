@@ -682,7 +682,7 @@ def _from_scratch(run: Run, env_id: str, steps: int, batch_size: int, chunk_size
 
 
 def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_share: float = 0.5,
-                 batch_size: int = 256, chunk_size: int = 500, stages: int = 1, margin: float | None = None,
+                 batch_size: int | None = None, chunk_size: int = 500, stages: int = 1, margin: float | None = None,
                  resume: bool = False, gate: Callable | None = None, eval_episodes: int = 10,
                  scratch: bool = False, epsilon: float = 0.0, progress: bool = True,
                  on_stage: Callable[[StageDone], None] | None = None,
@@ -711,7 +711,8 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
     `summary` (run_summary) then gives each seed's start and result, the dip, and the regrets
     against the start and against scratch. `eval_episodes` 0 scores nothing (no dip, no regret
     against the start). An unstaged fine-tune's online data are kept as stage 1's. A discrete run
-    acts ε-greedily online with `epsilon` (0: greedily)."""
+    acts ε-greedily online with `epsilon` (0: greedily). Its updates draw batches of the run's own
+    batch size unless `batch_size` says otherwise."""
     from tether.data.dataset import fingerprint, load_file
     from tether.data.registry import load_any
     from tether.engine import DatasetRef, RunFolder, load_run
@@ -744,6 +745,7 @@ def finetune_run(run_dir, env_id: str, steps: int, out, *, data=None, offline_sh
     epsilon = argument("epsilon", epsilon)
     if epsilon and not isinstance(run.spec.action_space, Discrete):
         raise ConfigError(f"epsilon applies to a run with discrete actions; {run_dir}'s are continuous")
+    batch_size = run.settings.batch_size if batch_size is None else argument("batch_size", batch_size)
     settings = Settings(int(steps), len(run.seeds), run.settings.seed, int(batch_size), int(chunk_size))
     record = RunConfig(run.algo, run.config, settings, run.spec,
                        DatasetRef.of(log, None if isinstance(source, Dataset) else str(source)))
