@@ -5,6 +5,7 @@ statistics, and (slow) learning on a small Pendulum-v1 set."""
 import dataclasses
 import json
 import re
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -53,29 +54,51 @@ def tiny_config(name: str, **extra) -> dict:
     return cfg
 
 
+# The tests below run each algorithm's pieces as one compiled program per (algorithm, config):
+# op by op, flax's init and apply compile every operation anew (seconds per algorithm, and none of
+# it kept in the compilation cache), and 60 updates from Python are 60 calls.
+UPDATES = 60
+
+
+@partial(jax.jit, static_argnums=(0, 1))
+def fit_fixed_batch(algo, cfg, key, batch, far):
+    """A fresh state trained UPDATES updates on one batch: every update's metrics, the greedy
+    actions at `far`, and (value-based algorithms) Q at the batch's own actions."""
+    state = algo.init(key, SPEC, cfg)
+    state, metrics = jax.lax.scan(lambda s, _: algo.step(s, batch, cfg, SPEC), state, None, length=UPDATES)
+    q = algo.q(state, batch.observations, batch.actions, cfg, SPEC) if algo.q_at is not None else None
+    return metrics, algo.greedy(state, far, cfg, SPEC), q
+
+
+@partial(jax.jit, static_argnums=(0, 1))
+def actor_outputs(algo, cfg, key, obs, sample_keys):
+    """A fresh state's (loc, scale) and greedy actions at obs, and its online sampler's draws at
+    obs[0], one per key (None where it has no sampler)."""
+    state = algo.init(key, SPEC, cfg)
+    loc, scale = algo.distribution(state, obs, cfg, SPEC)
+    draws = (jax.vmap(lambda k: algo.sample(state, obs[:1], k, cfg, SPEC))(sample_keys)
+             if algo.explores else None)
+    return loc, scale, algo.greedy(state, obs, cfg, SPEC), draws
+
+
 @pytest.mark.parametrize("name", CONTINUOUS)
 def test_update_metrics_finite_and_actions_inside_the_bounds(name):
     algo = algos.get(name, "continuous")
     assert algo.action_kind == "continuous" and algo.name == name
     cfg = algo.make_config(tiny_config(name))
-    state = algo.init(jax.random.PRNGKey(0), SPEC, cfg)
     batch = fixed_batch()
-    update = jax.jit(lambda s: algo.step(s, batch, cfg, SPEC))
-    first = None
-    for _ in range(60):
-        state, m = update(state)
-        first = first or {k: float(v) for k, v in m.items()}
-        assert all(np.isfinite(float(v)) for v in m.values()), m
-    assert float(m["loss"]) < first["loss"]  # 60 steps on one batch: the fitted loss falls
+    far = jnp.concatenate([batch.observations, 1e3 * batch.observations])  # far outside the data
+    ms, a, q = jax.device_get(fit_fixed_batch(algo, cfg, jax.random.PRNGKey(0), batch, far))
+    for key, values in ms.items():  # every update's metrics, in order
+        assert values.shape == (UPDATES,) and np.all(np.isfinite(values)), (key, values)
+    m = {k: v[-1] for k, v in ms.items()}  # the last update's
+    assert m["loss"] < ms["loss"][0]  # 60 steps on one batch: the fitted loss falls
     if name in VALUE_BASED:
         assert {"q_data", "q_ood", "q_random", "q_policy", "td_error"} <= set(m)
-        assert float(m["q_ood"]) == max(float(m["q_random"]), float(m["q_policy"]))
-        q = algo.q(state, batch.observations, batch.actions, cfg, SPEC)
+        np.testing.assert_array_equal(ms["q_ood"], np.maximum(ms["q_random"], ms["q_policy"]))  # every update's
         assert q.shape == (32,)
     if name in ("iql", "awac"):  # advantage-weighted actors say how many rows their weights keep
         assert 1.0 / 32 <= float(m["weight_ess"]) <= 1.0 and 0.0 <= float(m["weight_clipped"]) <= 1.0
-    far = jnp.concatenate([batch.observations, 1e3 * batch.observations])  # far outside the data
-    a = np.asarray(algo.greedy(state, far, cfg, SPEC))
     assert a.shape == (64, 2) and np.all(np.isfinite(a))
     assert np.all(a >= np.asarray(BOX.low)) and np.all(a <= np.asarray(BOX.high))
 
@@ -83,7 +106,7 @@ def test_update_metrics_finite_and_actions_inside_the_bounds(name):
 def test_bc_gaussian_switch_and_bad_policy_name():
     algo = algos.get("bc", "continuous")
     cfg = algo.make_config({"policy": "gaussian", "hidden": (16, 16)})
-    state = algo.init(jax.random.PRNGKey(0), SPEC, cfg)
+    state = jax.eval_shape(lambda k: algo.init(k, SPEC, cfg), jax.random.PRNGKey(0))  # the tree, not its values
     assert "log_std" in state.params["params"]  # the learned std of the Gaussian head
     with pytest.raises(ConfigError, match="deterministic, gaussian"):
         algo.make_config({"policy": "laplace"})
@@ -102,12 +125,17 @@ def test_log_probs_exact():
     x = jnp.asarray([[0.1, 0.4]])
     std = np.exp(np.asarray(log_std))
     expected = np.sum(-0.5 * ((np.asarray(x) - np.asarray(mean)) / std) ** 2 - np.log(std * np.sqrt(2 * np.pi)))
-    np.testing.assert_allclose(gaussian_log_prob(mean, log_std, x), [expected], rtol=1e-5)
+    np.testing.assert_allclose(jax.jit(gaussian_log_prob)(mean, log_std, x), [expected], rtol=1e-5)
+
     # the stable log-Jacobian of the sampler agrees with the density at the sampled action
-    a, logp = sample_tanh_gaussian(jax.random.PRNGKey(0), jnp.tile(mean, (500, 1)), jnp.tile(log_std, (500, 1)))
+    @jax.jit  # one program: op by op, each operation compiles anew
+    def sampled(key, mean, log_std):
+        a, logp = sample_tanh_gaussian(key, mean, log_std)
+        return a, logp, tanh_log_prob(mean, log_std, a)
+
+    a, logp, density = sampled(jax.random.PRNGKey(0), jnp.tile(mean, (500, 1)), jnp.tile(log_std, (500, 1)))
     assert np.all(np.abs(np.asarray(a)) < 1)
-    np.testing.assert_allclose(logp, tanh_log_prob(jnp.tile(mean, (500, 1)), jnp.tile(log_std, (500, 1)), a),
-                               rtol=1e-3, atol=1e-3)
+    np.testing.assert_allclose(logp, density, rtol=1e-3, atol=1e-3)
 
 
 STOCHASTIC = {"iql": "clip", "awac": "clip", "bc": "clip", "sac": "tanh", "cql": "tanh", "calql": "tanh",
@@ -122,15 +150,14 @@ def test_action_dist_is_the_actor_that_act_takes_the_mode_of(name):
         return
     assert algo.squash == STOCHASTIC[name]
     cfg = algo.make_config(tiny_config(name, **({"policy": "gaussian"} if name == "bc" else {})))
-    state = algo.init(jax.random.PRNGKey(1), SPEC, cfg)
     obs = fixed_batch(8).observations
-    loc, scale = algo.distribution(state, obs, cfg, SPEC)
+    keys = jax.random.split(jax.random.PRNGKey(2), 4000)
+    loc, scale, greedy, sampled = actor_outputs(algo, cfg, jax.random.PRNGKey(1), obs, keys)
     assert loc.shape == scale.shape == (8, 2) and np.all(np.asarray(scale) > 0)
     mode = np.tanh(loc) if algo.squash == "tanh" else np.clip(loc, -1.0, 1.0)
-    np.testing.assert_allclose(to_unit(algo.greedy(state, obs, cfg, SPEC), BOX), mode, atol=1e-5)
+    np.testing.assert_allclose(to_unit(greedy, BOX), mode, atol=1e-5)
     if algo.explores:  # the online sampler (SAC, IQL) draws from exactly this distribution
-        keys = jax.random.split(jax.random.PRNGKey(2), 4000)
-        draws = np.asarray(to_unit(jax.vmap(lambda k: algo.sample(state, obs[:1], k, cfg, SPEC))(keys)[:, 0], BOX))
+        draws = np.asarray(to_unit(sampled[:, 0], BOX))
         if algo.squash == "tanh":
             u = np.arctanh(np.clip(draws, -1 + 1e-6, 1 - 1e-6))
             np.testing.assert_allclose(u.mean(0), loc[0], atol=4 * float(scale[0].max()) / np.sqrt(4000))
@@ -143,14 +170,15 @@ def test_action_dist_is_the_actor_that_act_takes_the_mode_of(name):
             assert np.all(np.abs(draws) <= 1.0)
     if name == "bc":  # the deterministic choice has scale 0: no density to weigh by
         det = algo.make_config(tiny_config(name))
-        _, zero = algo.distribution(algo.init(jax.random.PRNGKey(1), SPEC, det), obs, det, SPEC)
+        _, zero, _, _ = actor_outputs(algo, det, jax.random.PRNGKey(1), obs, keys)
         assert np.all(np.asarray(zero) == 0)
 
 
 def test_torch_init_draws_kernels_and_biases_within_one_over_root_fan_in():
     algo = algos.get("iql", "continuous")
     spec = Spec(obs_dim=17, action_space=Box(low=(-1.0,) * 6, high=(1.0,) * 6))
-    params = algo.init(jax.random.PRNGKey(0), spec, algo.make_config({"weight_init": "torch"})).params
+    cfg = algo.make_config({"weight_init": "torch"})
+    params = jax.jit(lambda k: algo.init(k, spec, cfg))(jax.random.PRNGKey(0)).params  # op by op: seconds
     for net, fan_ins in (("v", (17, 256, 256)), ("pi", (17, 256, 256))):
         tree = params[net]["params"] if net == "v" else params[net]["params"]["MLP_0"]
         for i, fan_in in enumerate(fan_ins):
@@ -167,9 +195,12 @@ def test_orthogonal_init_is_orthonormal_and_runs_batched_under_jit():
     from tether.algos.nets import orthogonal
 
     # 11 → 256 is the shape whose LAPACK QR, batched over seeds inside jit, hung here
-    for shape in [(11, 256), (256, 256), (256, 3)]:
-        keys = jax.random.split(jax.random.PRNGKey(0), 2)
-        w = np.asarray(jax.jit(jax.vmap(lambda k, shape=shape: orthogonal(2.0**0.5)(k, shape)))(keys))
+    shapes = [(11, 256), (256, 256), (256, 3)]
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    drawn = jax.jit(lambda keys: [jax.vmap(lambda k, shape=shape: orthogonal(2.0**0.5)(k, shape))(keys)
+                                  for shape in shapes])(keys)  # each shape batched over the seeds, one program
+    for shape, w in zip(shapes, drawn, strict=True):
+        w = np.asarray(w)
         assert w.shape == (2, *shape)
         for m in w:
             gram = m.T @ m if shape[0] >= shape[1] else m @ m.T
@@ -186,10 +217,15 @@ def test_orthogonal_init_is_orthonormal_and_runs_batched_under_jit():
 
 def test_critic_is_one_stacked_network():
     critic = Critic((8, 8), size=5)
-    params = jax.jit(critic.init)(jax.random.PRNGKey(0), jnp.zeros((1, 3)), jnp.zeros((1, 2)))
+
+    @jax.jit
+    def init_and_apply(key):
+        params = critic.init(key, jnp.zeros((1, 3)), jnp.zeros((1, 2)))
+        return params, critic.apply(params, jnp.ones((4, 7, 3)), jnp.ones((4, 7, 2)))
+
+    params, out = init_and_apply(jax.random.PRNGKey(0))
     kernels = [x.shape for x in jax.tree.leaves(params) if x.ndim == 3]
     assert kernels[0][0] == 5 and len(kernels) == 3  # every layer's kernel stacked on one axis
-    out = jax.jit(critic.apply)(params, jnp.ones((4, 7, 3)), jnp.ones((4, 7, 2)))
     assert out.shape == (5, 4, 7)  # extra leading axes (sampled actions per state) are kept
     assert float(jnp.std(out[:, 0, 0])) > 0  # the members are initialised apart
 
@@ -202,7 +238,7 @@ def test_td3bc_lambda_and_cql_penalty_exact():
     pi = jnp.zeros((2, 2))
     b = fixed_batch(4)
     b = b._replace(observations=b.observations[:2], actions=jnp.asarray([[1.0, 0.0], [0.0, -1.0]]))
-    loss, m = td3bc.actor_objective(pi, q, b, cfg)
+    loss, m = jax.jit(td3bc.actor_objective, static_argnums=3)(pi, q, b, cfg)
     np.testing.assert_allclose(float(m["lambda"]), 2.5 / 3.0, rtol=1e-6)
     np.testing.assert_allclose(float(loss), -(2.5 / 3.0) * -1.0 + 0.5, rtol=1e-6)
 
@@ -267,17 +303,22 @@ def test_rebrac_penalties_exact():
     cfg = algos.get("rebrac", "continuous").make_config({"hidden": (8, 8)})
     q = jnp.asarray([[2.0, -4.0], [9.0, 9.0]])  # critics × batch; ReBRAC's λ and Q use their min
     b = fixed_batch(4)._replace(actions=jnp.asarray([[1.0, 0.0], [0.0, -1.0]]))
-    loss, m = rebrac.actor_objective(jnp.zeros((2, 2)), q, b, cfg)
+    loss, m = jax.jit(rebrac.actor_objective, static_argnums=3)(jnp.zeros((2, 2)), q, b, cfg)
     np.testing.assert_allclose(float(m["lambda"]), 1.0 / 3.0, rtol=1e-6)
     np.testing.assert_allclose(float(loss), 1.0 - (1.0 / 3.0) * -1.0, rtol=1e-6)  # ‖·‖² summed: 1 per row
 
     # the critic's penalty moves the target by −γ (1 − d) β₂ ‖ã' − a'‖², only where a' was logged
-    state = td3.init(jax.random.PRNGKey(0), SPEC, cfg)
     batch = fixed_batch(32)
     key = jax.random.PRNGKey(3)
-    free, _ = rebrac.penalised_target(state, batch, dataclasses.replace(cfg, critic_bc_coef=0.0), SPEC, key)
-    pen, pm = rebrac.penalised_target(state, batch, dataclasses.replace(cfg, critic_bc_coef=2.0), SPEC, key)
-    a_next = td3.smoothed_action(state, batch, cfg, SPEC, key)
+
+    @jax.jit  # one program: op by op, each operation compiles anew
+    def targets(init_key, batch, key):
+        state = td3.init(init_key, SPEC, cfg)
+        free, _ = rebrac.penalised_target(state, batch, dataclasses.replace(cfg, critic_bc_coef=0.0), SPEC, key)
+        pen, pm = rebrac.penalised_target(state, batch, dataclasses.replace(cfg, critic_bc_coef=2.0), SPEC, key)
+        return state, free, pen, pm, td3.smoothed_action(state, batch, cfg, SPEC, key)
+
+    state, free, pen, pm, a_next = targets(jax.random.PRNGKey(0), batch, key)
     dist = np.sum((np.asarray(a_next) - np.asarray(batch.next_actions)) ** 2, -1)
     live = np.asarray(batch.has_next_action) * (1.0 - np.asarray(batch.terminals))
     assert 0 < live.sum() < 32
@@ -286,7 +327,7 @@ def test_rebrac_penalties_exact():
 
     # LayerNorm in the critics only; three hidden layers each by default
     default = algos.get("rebrac", "continuous").make_config({})
-    full = td3.init(jax.random.PRNGKey(0), SPEC, default)
+    full = jax.eval_shape(lambda k: td3.init(k, SPEC, default), jax.random.PRNGKey(0))  # the tree, not its values
     critic_layers = full.critic["params"]["Ensemble_0"]["VmapMLP_0"]
     assert sorted(critic_layers) == ["Dense_0", "Dense_1", "Dense_2", "Dense_3", "LayerNorm_0", "LayerNorm_1", "LayerNorm_2"]
     assert sorted(full.actor["params"]["MLP_0"]) == ["Dense_0", "Dense_1", "Dense_2", "Dense_3"]
@@ -306,18 +347,23 @@ def test_iql_reward_normalisation_is_a_change_of_units(tiny_continuous, tmp_path
     cfg = iql.make_config({"hidden": (8, 8)})
     assert cfg.normalize_rewards  # the paper's locomotion setting is the default
     scaled_spec = dataclasses.replace(SPEC, reward_scale=4.0)
-    state = iql.init(jax.random.PRNGKey(0), SPEC, cfg)
     batch = fixed_batch(32)
-    update = jax.jit(iql.step, static_argnums=(2, 3))  # op by op it takes 20 times as long
-    by_spec, m_spec = update(state, batch, cfg, scaled_spec)
-    by_hand, m_hand = update(state, batch._replace(rewards=batch.rewards * 4.0), cfg, SPEC)
+    obs, act = batch.observations[:5], batch.actions[:5]
+
+    @jax.jit  # one program (op by op it takes 20 times as long); each update its own computation
+    def both(key, batch):
+        state = iql.init(key, SPEC, cfg)
+        by_spec, m_spec = iql.step(state, batch, cfg, scaled_spec)
+        by_hand, m_hand = iql.step(state, batch._replace(rewards=batch.rewards * 4.0), cfg, SPEC)
+        return (by_spec, m_spec, iql.q(by_spec, obs, act, cfg, scaled_spec),
+                by_hand, m_hand, iql.q(by_hand, obs, act, cfg, SPEC))
+
+    by_spec, m_spec, q_spec, by_hand, m_hand, q_hand = both(jax.random.PRNGKey(0), batch)
     for a, b in zip(jax.tree.leaves(by_spec.params), jax.tree.leaves(by_hand.params), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
     for key in ("q_data", "q_random", "q_policy", "td_error", "v", "advantage"):
         np.testing.assert_allclose(4.0 * float(m_spec[key]), float(m_hand[key]), rtol=1e-5, atol=1e-6)
-    obs, act = batch.observations[:5], batch.actions[:5]
-    np.testing.assert_allclose(4.0 * np.asarray(iql.q(by_spec, obs, act, cfg, scaled_spec)),
-                               np.asarray(iql.q(by_hand, obs, act, cfg, SPEC)), rtol=1e-5)
+    np.testing.assert_allclose(4.0 * np.asarray(q_spec), np.asarray(q_hand), rtol=1e-5)
 
     # the engine sets the factor from the episodes' returns (0.75 and 2.0 here) and keeps it in the run
     assert reward_scale(tiny_continuous) == pytest.approx(1000.0 / 1.25)
@@ -361,7 +407,7 @@ def test_rebrac_trains_on_a_small_pendulum_set():
 
     data = rollouts("Pendulum-v1", pendulum_controller(1.0), episodes=2, seed=0)
     run = train(data, "rebrac", {"hidden": (16, 16)}, steps=40, chunk_size=20, batch_size=64,
-                progress=False)
+                progress=False, diagnostics=False)  # the keys below are the update's own
     for line in run.metrics:
         for key in ("loss", "critic_loss", "actor_loss", "actor_bc", "critic_bc", "lambda",
                     "q_data", "q_random", "q_policy", "q_ood", "td_error"):

@@ -9,6 +9,7 @@ from tether import diagnostics as diag
 from tether.data.audit import value_range
 from tether.data.registry import load_any
 from tether.engine import Run, train
+from tether.envs import suite
 
 
 def test_value_range_is_the_set_of_possible_returns():
@@ -124,11 +125,22 @@ SHORT = {"hidden": (64, 64), "gamma": 0.9}
 # naive DQN that diverges within 2 000 updates (its alarm fired at 1 500 in both seeds): small
 # networks and a target copied every 100 updates
 DIVERGING = {"hidden": (32, 32), "gamma": 0.9, "target_update_period": 100}
+# The divergence runs below train it at batch 32 on the first 20 000 steps of the same set: its
+# alarm fires at 1 500 in both seeds there too (as at batch 256, and on the whole set), and the
+# monitor's neighbour search over the data, once per run, costs a fifth.
+FAST = {"batch_size": 32}
 
 
 @pytest.fixture(scope="module")
 def narrow():
     return load_any("cartpole-narrow-v0")
+
+
+@pytest.fixture(scope="module")
+def small_narrow():
+    """cartpole-narrow-v0's generation cut at 20 000 steps (40 whole episodes): a fifth of the
+    whole set's generation time."""
+    return suite.generate("cartpole-narrow-v0", steps=20_000)
 
 
 @pytest.mark.slow  # learning quality: four algorithms, 3 000 updates, two seeds each (about a minute)
@@ -147,10 +159,10 @@ def test_alarm_fires_for_naive_dqn_and_not_for_the_fixes(narrow):
         assert max(m["policy_unsupported"] for m in last[name]) < 0.05, name
 
 
-def test_stop_on_divergence_keeps_the_last_healthy_state(narrow, tmp_path):
-    cfg = DIVERGING
+def test_stop_on_divergence_keeps_the_last_healthy_state(small_narrow, tmp_path):
+    narrow, cfg = small_narrow, DIVERGING
     run = train(narrow, "dqn", cfg, steps=6000, seeds=2, chunk_size=500, checkpoint_every=500,
-                out=tmp_path / "run", stop_on_divergence=True, progress=False)
+                out=tmp_path / "run", stop_on_divergence=True, progress=False, **FAST)
     stopped = run.diagnostics["stopped"]
     first = min(a["step"] for a in run.diagnostics["alarm"].values() if a)
     assert stopped["step"] == first and stopped["kept_step"] == first - 500 and run.step == first - 500
@@ -161,7 +173,7 @@ def test_stop_on_divergence_keeps_the_last_healthy_state(narrow, tmp_path):
     ckpts = sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir())
     assert ckpts[-1] == f"step_{first - 500:010d}.msgpack"
     # the kept parameters are the ones an uninterrupted run had at that step
-    plain = train(narrow, "dqn", cfg, steps=first - 500, seeds=2, chunk_size=500, progress=False)
+    plain = train(narrow, "dqn", cfg, steps=first - 500, seeds=2, chunk_size=500, progress=False, **FAST)
     for a, b in zip(jax_leaves(loaded.state), jax_leaves(plain.state), strict=True):
         np.testing.assert_array_equal(a, b)
     # the metrics keep the chunk that fired: it is the evidence
@@ -174,12 +186,12 @@ def jax_leaves(tree):
     return [np.asarray(x) for x in jax.tree.leaves(tree)]
 
 
-def test_resumed_run_rebuilds_the_same_alarm(narrow, tmp_path):
-    cfg = DIVERGING
-    whole = train(narrow, "dqn", cfg, steps=2000, seeds=1, chunk_size=500, progress=False)
-    train(narrow, "dqn", cfg, steps=1000, seeds=1, chunk_size=500, out=tmp_path / "r", progress=False)
+def test_resumed_run_rebuilds_the_same_alarm(small_narrow, tmp_path):
+    narrow, cfg = small_narrow, DIVERGING
+    whole = train(narrow, "dqn", cfg, steps=2000, seeds=1, chunk_size=500, progress=False, **FAST)
+    train(narrow, "dqn", cfg, steps=1000, seeds=1, chunk_size=500, out=tmp_path / "r", progress=False, **FAST)
     resumed = train(narrow, "dqn", cfg, steps=2000, seeds=1, chunk_size=500, out=tmp_path / "r",
-                    resume=True, progress=False)
+                    resume=True, progress=False, **FAST)
     assert resumed.diagnostics["alarm"] == whole.diagnostics["alarm"]
     assert whole.diagnostics["fired"] == [0]
 

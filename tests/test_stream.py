@@ -114,8 +114,9 @@ def test_the_window_samples_every_row_at_the_same_rate(tmp_path):
     block of the stream is resident for M periods, except the first M−1 blocks of a run (fewer). So
     after P passes a row's expected share is within (M−1)/(M·P) of uniform; the draws add their
     binomial noise (here about 0.5 % of 40 000 draws a row, four standard deviations 2 %). Stated
-    tolerance: 5 %."""
-    path = write_parts([_part(5, episodes=6), _part(6, episodes=4)], tmp_path / "log", row_group_rows=GROUP)
+    tolerance: 5 %. The rule and these numbers hold at any size of log: five episodes (346 rows in
+    eight pieces, two of them partial) take half the periods of ten."""
+    path = write_parts([_part(5, episodes=3), _part(6, episodes=2)], tmp_path / "log", row_group_rows=GROUP)
     streamed = open_stream(path, window=200, block=50)  # M = 4 slots of 50 rows
     feed = Feed(streamed, seed=3)
     n, draws = streamed.num_steps, 50_000
@@ -123,9 +124,17 @@ def test_the_window_samples_every_row_at_the_same_rate(tmp_path):
     counts = np.zeros(n)
     key = jax.random.PRNGKey(0)
     window, rows = feed.window_at(0), feed.rows_at(0)
+    # The window's own draws, its positions program compiled with XLA's optimisations (which
+    # tests/conftest.py turns off): the same bits, three times as fast, and they are most of this
+    # test's time.
+    positions = jax.jit(lambda w, k: w.positions(k, draws)).lower(window, key).compile(
+        compiler_options={"xla_backend_optimization_level": 2, "xla_llvm_disable_expensive_passes": False})
     for t in range(periods):
         key, sub = jax.random.split(key)
-        counts += np.bincount(rows[np.asarray(window.positions(sub, draws))], minlength=n)
+        drawn = np.asarray(positions(window, sub))
+        if t == 0:
+            np.testing.assert_array_equal(drawn, np.asarray(window.positions(sub, draws)))
+        counts += np.bincount(rows[drawn], minlength=n)
         if t < 8:  # the device window holds the blocks the schedule names, in their slots
             np.testing.assert_array_equal(rows, feed.rows_at(t))
             np.testing.assert_array_equal(np.asarray(window.observations), np.concatenate(
@@ -172,7 +181,8 @@ def test_the_commands_read_a_folder_as_a_stream(folder, tmp_path):
     report = run_cli("audit", path, "--json", "-")
     assert report.returncode == 0 and "coverage_sample" in json.loads(report.stdout)
     trained = run_cli("train", "--algo", "bc", "--dataset", path, "--steps", "200", "--chunk-size", "100",
-                      "--window", "400", "--block", "100", "--out", tmp_path / "run", "--no-diagnostics")
+                      "--batch-size", "32", "--window", "400", "--block", "100", "--out", tmp_path / "run",
+                      "--no-diagnostics")
     assert trained.returncode == 0, trained.stderr
     again = run_cli("train", "--config", tmp_path / "run" / "config.json", "--out", tmp_path / "again")
     assert again.returncode == 0, again.stderr

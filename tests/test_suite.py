@@ -27,6 +27,7 @@ SMALL = 1_500  # steps of the small sets that check determinism
 FAST_FULL = ["cartpole-narrow-v0"]
 
 _full: dict[str, Dataset] = {}
+_small: dict[str, Dataset] = {}
 _generate = suite.generate  # tests below replace suite.generate to count calls
 
 
@@ -35,6 +36,13 @@ def full(name: str) -> Dataset:
     if name not in _full:
         _full[name] = _generate(name)
     return _full[name]
+
+
+def small(name: str) -> Dataset:
+    """A set at SMALL steps, generated once per test session (the tests that read one)."""
+    if name not in _small:
+        _small[name] = _generate(name, steps=SMALL)
+    return _small[name]
 
 
 @pytest.fixture
@@ -66,7 +74,7 @@ def test_every_name_is_registered_with_what_list_shows():
 
 @pytest.mark.parametrize("name", NAMES)
 def test_regeneration_is_bit_identical(name):
-    a, b = suite.generate(name, steps=SMALL), suite.generate(name, steps=SMALL)
+    a, b = small(name), suite.generate(name, steps=SMALL)  # two generations (the first kept for the tests below)
     assert_identical(a, b)
     assert fingerprint(a) == fingerprint(b)
     assert a.num_steps >= SMALL and a.metadata["source"] == "tether.envs.suite"
@@ -76,7 +84,7 @@ def test_regeneration_is_bit_identical(name):
 def test_names_do_not_share_episodes():
     # each set's seeds come from its own name: no two sets start an episode from the same state
     for env in ("cartpole", "acrobot"):
-        sets = [suite.generate(n, steps=SMALL) for n in NAMES if n.startswith(env)]
+        sets = [small(n) for n in NAMES if n.startswith(env)]
         firsts = np.concatenate([ds.observations[ds.episode_starts] for ds in sets])
         assert len(np.unique(firsts, axis=0)) == len(firsts), env
 
@@ -134,11 +142,11 @@ def test_behavior_probs_are_exactly_those_of_epsilon_greedy():
     assert abs(off - ds.num_steps * eps / n) < 5 * np.sqrt(ds.num_steps * eps / n)
 
     for name in (n for n in NAMES if not n.endswith("mixed-v0")):  # mixed: see the next test
-        small = suite.generate(name, steps=SMALL)
+        ds = small(name)
         env = suite.get(name).env
-        expected = env.policy(suite.get(name).epsilon).probs(small.observations, small.actions)
-        assert np.array_equal(small.behavior_probs, expected), name
-    assert np.all(suite.generate("acrobot-random-v0", steps=SMALL).behavior_probs == np.float32(1 / 3))
+        expected = env.policy(suite.get(name).epsilon).probs(ds.observations, ds.actions)
+        assert np.array_equal(ds.behavior_probs, expected), name
+    assert np.all(small("acrobot-random-v0").behavior_probs == np.float32(1 / 3))
 
 
 def test_mixed_sets_hold_each_part_with_its_own_probabilities():
@@ -166,13 +174,13 @@ def test_time_limits_are_timeouts_and_failures_terminals():
     assert np.all(ds.timeouts[last]) and not ds.terminals.any()
     assert ds.timeouts.sum() == ds.num_episodes
     for name in ("cartpole-random-v0", "acrobot-random-v0", "acrobot-expert-v0"):
-        small = suite.generate(name, steps=SMALL)
-        last = small.episode_ends - 1
-        cut = small.episode_lengths == 500
-        assert np.all(small.timeouts[last] == cut) and np.all(small.terminals[last] == ~cut), name
-        assert small.terminals.sum() + small.timeouts.sum() == small.num_episodes
+        ds = small(name)
+        last = ds.episode_ends - 1
+        cut = ds.episode_lengths == 500
+        assert np.all(ds.timeouts[last] == cut) and np.all(ds.terminals[last] == ~cut), name
+        assert ds.terminals.sum() + ds.timeouts.sum() == ds.num_episodes
     # Acrobot's reward is -1 per step until the swing-up, which ends the episode with 0
-    expert = suite.generate("acrobot-expert-v0", steps=SMALL)
+    expert = small("acrobot-expert-v0")
     assert np.all(expert.rewards[expert.terminals] == 0)
 
 
@@ -227,16 +235,21 @@ def test_load_by_name_generates_once_then_reads_the_cache(data_dir, monkeypatch)
 
 
 @pytest.mark.parametrize("damage", ["other data", "not parquet"])
-def test_a_damaged_cache_is_regenerated(data_dir, caplog, damage):
+def test_a_damaged_cache_is_regenerated(data_dir, caplog, monkeypatch, damage):
     name = "cartpole-narrow-v0"
     path = suite.cache_path(name)
     path.parent.mkdir(parents=True)
     if damage == "other data":
-        suite.generate("cartpole-expert-v0", steps=SMALL).save(path)
+        small("cartpole-expert-v0").save(path)
     else:
         path.write_bytes(b"PAR1 garbage")
+    # the regeneration is the session's own generation of the full set (test_full_size_set_matches_
+    # the_registry checks it), not a third one of 100 000 steps: load must ask for it, at full size
+    calls = []
+    monkeypatch.setattr(suite, "generate", lambda n, steps=None: calls.append((n, steps)) or full(n))
     with caplog.at_level(logging.WARNING, logger="tether.envs.suite"):
         ds = tether.load(name)
+    assert calls == [(name, None)]
     assert "regenerating" in caplog.text and "nothing is lost" in caplog.text
     assert fingerprint(ds) == suite.get(name).digest
     assert fingerprint(tether.load(path)) == suite.get(name).digest  # the file was overwritten
@@ -329,5 +342,5 @@ def test_dataset_info_and_validate_take_names(data_dir):
 
 def test_a_discrete_space_for_every_set():
     for name in NAMES:
-        ds = suite.generate(name, steps=50)
+        ds = small(name)  # generated once per session at SMALL steps, the space as at any size
         assert ds.action_space == Discrete(suite.get(name).env.n_actions)

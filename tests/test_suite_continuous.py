@@ -12,7 +12,10 @@ from tether.envs.continuous import CONTROL, LEVELS, ActorPolicy, load_layers, re
 
 PENDULUM = [f"pendulum-{level}-v0" for level in LEVELS]
 MUJOCO = [f"{key}-{level}-v0" for key in ("hopper", "halfcheetah", "walker2d") for level in LEVELS]
-SMALL = 1_200
+# Steps of the sets that check determinism, in whole episodes: at least two episodes in every set
+# (three of Pendulum's 200 steps; two of Walker2d's expert) but HalfCheetah's random, medium and
+# expert, whose one episode is 1 000 steps. 1 200 generated about twice the steps in all.
+SMALL = 600
 
 
 @pytest.fixture
@@ -100,6 +103,7 @@ def test_reference_returns_are_what_the_policies_score():
 
 def test_numpy_actor_is_the_sac_actor():
     """The committed arrays run with NumPy give the JAX actor's mode exactly (to float32)."""
+    import jax
     import jax.numpy as jnp
 
     from tether.algos.nets import TanhGaussianActor
@@ -109,7 +113,7 @@ def test_numpy_actor_is_the_sac_actor():
     params = {"params": {"MLP_0": {f"Dense_{i}": {"kernel": jnp.asarray(w), "bias": jnp.asarray(b)}
                                    for i, (w, b) in enumerate(layers)}}}
     obs = np.random.default_rng(0).normal(size=(64, 3)).astype(np.float32)
-    mean, log_std = TanhGaussianActor((256, 256), 1).apply(params, obs)
+    mean, log_std = jax.jit(TanhGaussianActor((256, 256), 1).apply)(params, obs)  # op by op: a second
     np_mean, np_log_std = ActorPolicy(layers, [-2.0], [2.0]).mean_log_std(obs)
     np.testing.assert_allclose(np_mean, mean, atol=1e-5)
     np.testing.assert_allclose(np_log_std, log_std, atol=1e-5)

@@ -1,6 +1,7 @@
 """`tether ope` and `tether recommend` on a continuous run (a few Pendulum episodes): every
 estimator answers or refuses in words, never NaN; misuse is one line and exit code 2."""
 
+import hashlib
 import json
 import sys
 from pathlib import Path
@@ -12,11 +13,12 @@ from tether.cli import main
 from tether.engine import train
 from tether.envs.collect import rollouts
 from tether.ope import calibration
+from tether.ope import continuous as c
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from test_algos_continuous import pendulum_controller  # noqa: E402
 
-FAST = ["--fqe-steps", "300", "--fqe-bootstrap", "2", "--bootstrap", "20"]
+FAST = ["--fqe-steps", "100", "--fqe-bootstrap", "2", "--bootstrap", "20"]
 # a coverage table of our own, not the benchmark's latest: fqe calibrated for continuous actions, pdis unmeasured
 KNOWN = {"tabular": {}, "features": {}, "continuous": {"fqe": (0.95, 50)}}
 
@@ -26,16 +28,38 @@ def known_coverage(monkeypatch):
     monkeypatch.setattr(calibration, "COVERAGE", KNOWN)
 
 
+@pytest.fixture(scope="module", autouse=True)
+def behaviour_fitted_once():
+    """Every command below fits the same Gaussian BC behaviour model (3 000 updates, seeded) on the
+    same Pendulum data: the first fit is kept and handed out again, a copy each time. The fit is
+    deterministic, so each command sees the numbers it would have fitted itself."""
+    fit, kept = c.behavior_model, {}
+
+    def once(dataset, steps=3000, seed=0, hidden=(64, 64)):
+        rows = (dataset.observations, dataset.actions, dataset.rewards, dataset.terminals, dataset.timeouts)
+        key = (hashlib.sha256(b"".join(np.ascontiguousarray(x).tobytes() for x in rows)).hexdigest(),
+               dataset.action_space, steps, seed, tuple(hidden))
+        if key not in kept:
+            kept[key] = fit(dataset, steps, seed, hidden)
+        return tuple(np.copy(x) for x in kept[key])
+
+    patch = pytest.MonkeyPatch()
+    patch.setattr(c, "behavior_model", once)
+    yield kept
+    patch.undo()
+
+
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
     root = tmp_path_factory.mktemp("cope")
     data = rollouts("Pendulum-v1", pendulum_controller(1.0), episodes=3, seed=0, metadata={"gamma": 0.97})
     data.save(root / "pendulum.parquet")
+    # batch 32 and no extrapolation monitors (which nothing here reads): the runs only have to be runs
     for algo in ("bc", "sac", "td3bc"):
-        train(data, algo, {"hidden": (16, 16)}, steps=200, batch_size=64, chunk_size=100, out=root / algo,
-              progress=False)
-    train(data, "bc", {"hidden": (16, 16), "policy": "gaussian"}, steps=1000, batch_size=64, chunk_size=500,
-          out=root / "gbc", progress=False)
+        train(data, algo, {"hidden": (16, 16)}, steps=200, batch_size=32, chunk_size=100, out=root / algo,
+              progress=False, diagnostics=False)
+    train(data, "bc", {"hidden": (16, 16), "policy": "gaussian"}, steps=1000, batch_size=32, chunk_size=500,
+          out=root / "gbc", progress=False, diagnostics=False)
     return root
 
 

@@ -139,7 +139,9 @@ def test_is_wis_and_fqe_evaluate_a_tanh_squashed_policy_on_the_bandit():
     inp = prepare(TANH_TARGET, d, behavior=logged(d))
     assert importance.from_inputs("wis", inp).value == pytest.approx(truth, abs=0.02)
     assert "squashed into the action bounds by tanh" in inp.policy_words
-    fitted = fqe_continuous.fit([TANH_TARGET], d, steps=2000, config=SMALL_FQE)
+    # the clip reading rides along: a two-policy fit on 5 000 rows at batch 32 is the program the
+    # deterministic test below runs, traced and compiled once for both (the members train apart)
+    fitted = fqe_continuous.fit([TANH_TARGET, clip_reading], d, steps=2000, batch_size=32, config=SMALL_FQE)
     assert fitted.values(0)[0] == pytest.approx(truth, abs=0.03)
 
 
@@ -183,7 +185,7 @@ def test_deterministic_policy_is_smoothed_for_is_and_exact_for_fqe():
     assert abs(wis.value - bandit_value(THETA, 0, 0)) > 0.05
     assert "smoothing" in wis.details["policy"] and "σ = 0.1 in unit actions (0.3 in action units)" in wis.details["policy"]
     # ... while FQE evaluates the policy itself, backing up its own action
-    fitted = fqe_continuous.fit([det, TARGET], d, steps=2000, config=SMALL_FQE)
+    fitted = fqe_continuous.fit([det, TARGET], d, steps=2000, batch_size=32, config=SMALL_FQE)
     assert fitted.values(0)[0] == pytest.approx(bandit_value(THETA, 0, 0), abs=0.03)
     assert fitted.values(1)[0] == pytest.approx(TRUTH, abs=0.03)
     # DR's V̂ is under the smoothing the weights are for: DR estimates the smoothed value too
@@ -253,7 +255,7 @@ def test_far_policy_warns_refuses_and_never_gives_nan():
 
 def test_heavy_tailed_behaviour_warns_of_near_zero_densities():
     rng = np.random.default_rng(2)
-    n = 3000
+    n = 4000  # as many rows as test_fitted_behaviour_recovers_the_logged_one: its fit's program, once
     s = rng.uniform(-1, 1, (n, 1)).astype(np.float32)
     # 4 % of the actions far out: a Gaussian fit leaves about 2 % beyond its 99.9 % band (20 times the 0.1 %)
     far = rng.random((n, 1)) < 0.04

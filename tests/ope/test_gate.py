@@ -26,7 +26,7 @@ from tether.ope.selection import compare, ranks, regret_at_k, spearman
 
 CONSERVATIVE = np.array([[1.0, 0.0], [1.0, 0.0]])
 NAIVE = np.array([[1.0, 0.0], [0.0, 1.0]])
-SMALL_FQE = {"fqe_steps": 1500, "fqe_config": {"hidden": (32, 32)}}
+SMALL_FQE = {"fqe_steps": 500, "fqe_config": {"hidden": (32, 32)}}  # 2-step episodes: converged to 1e-5
 # a coverage table of our own, so that these tests do not hang on what the benchmark last measured:
 # model and fqe calibrated for tabular data, wis measured to undercover, wdr on too few cases
 KNOWN = {"tabular": {"model": (0.97, 100), "fqe": (0.96, 60), "wis": (0.70, 100), "wdr": (0.95, 12)},
@@ -177,8 +177,10 @@ def test_model_refuses_non_tabular_data():
     uniform = FunctionPolicy(lambda o: np.full((len(o), 2), 0.5), 2)
     with pytest.raises(OPEError, match="tabular"):
         estimate(uniform, ds, "model")
-    ev = evaluate([uniform], ds, ["wis", "model"])
-    assert ev.data_kind == "features"
+    # the overlap check's BC model of π̂_b(·|s) (on these features; the weights use the logged 0.5):
+    # 300 updates instead of evaluate's 3 000, the rest as evaluate builds it
+    ev = evaluate([uniform], ds, ["wis", "model"], behavior=behavior_of(ds, "auto", bc_steps=300))
+    assert ev.data_kind == "features" and ev.behavior_model.startswith("logged")
     wis = ev.policies[0].estimates["wis"]
     assert wis.details["ess_basis"] == pytest.approx(40.0)
     assert wis.value == pytest.approx(ds.discounted_returns(0.9).mean())
@@ -215,7 +217,7 @@ def test_diverged_fqe_is_refused(data):
     from tether.ope import fqe as fqe_mod
 
     pol = TabularPolicy(CONSERVATIVE)
-    fitted = fqe_mod.fit([pol], data, steps=200, config={"hidden": (8,)})
+    fitted = fqe_mod.fit([pol], data, steps=200, batch_size=32, config={"hidden": (8,)})
     pi = pol.action_probs(data.observations)
     assert fqe_mod.divergence(fitted, 0, data, pi) is None
     assert fqe_mod.value_range(data, 0.9) == pytest.approx((0.0, 10.0))  # −10 is never logged
@@ -295,7 +297,8 @@ def run_files(tmp_path_factory, data):
 
     root = tmp_path_factory.mktemp("gate-cli")
     data.save(root / "two.parquet")
-    train(data, "bc", {"hidden": (8,)}, steps=100, batch_size=32, chunk_size=100, out=root / "bc", progress=False)
+    train(data, "bc", {"hidden": (8,)}, steps=100, batch_size=32, chunk_size=100, out=root / "bc", progress=False,
+          diagnostics=False)
     return root
 
 
@@ -303,7 +306,7 @@ def test_cli_recommend_refuses_an_uncalibrated_method_in_one_line(run_files, kno
     from tether.ope import gate
 
     base = ["recommend", run_files / "bc", "--dataset", run_files / "two.parquet", "--bootstrap", "20",
-            "--fqe-steps", "3000"]
+            "--fqe-steps", "500"]
     ok = run_cli(*base, "--method", "wdr", "--allow-unmeasured")
     assert ok.returncode == 0 and "RECOMMEND" in ok.stdout, ok.stderr
     default = run_cli(*base, "--json", "-")  # no --method: the first calibrated, wdr's 12 cases skipped

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from tether.data import Box, Dataset, Discrete
-from tether.ope import DeterministicPolicy, FunctionPolicy, evaluate, shift
+from tether.ope import DeterministicPolicy, FunctionPolicy, behavior_of, evaluate, shift
 from tether.ope.gate import decide
 
 GAMMA = 0.95  # horizon 1 / (1 − γ) = 20 steps
@@ -69,17 +69,27 @@ def true_off_share(check: shift.ShiftCheck, push_of) -> np.ndarray:
     return np.mean(off, axis=1)
 
 
+@pytest.fixture(scope="module")
+def continuous_line():
+    """The continuous line's data and the behaviour model evaluate would fit on it (no logged
+    densities: the clipped-Gaussian BC fit, seed 0), fitted once for the tests that evaluate there."""
+    data = line_data(False)
+    return data, behavior_of(data, "auto")
+
+
 # the discrete case is the slow tier's: it fits the default 20 000-update dynamics model
 @pytest.mark.parametrize("discrete", [False, pytest.param(True, marks=pytest.mark.slow)])
-def test_a_drifting_policy_is_flagged_and_a_holding_one_is_not(discrete):
-    data = line_data(discrete)
+def test_a_drifting_policy_is_flagged_and_a_holding_one_is_not(discrete, request):
+    data, behavior = request.getfixturevalue("continuous_line") if not discrete else (line_data(True), "auto")
     hold, drift = policies(discrete)
     # fitted once, for the evaluation and the truth below; the fast case with a smaller model
     # (3 000 updates of 32×32: the off-data shares below stay within 0.08 of the truth's)
     small = {} if discrete else {"steps": 3_000, "hidden": (32, 32)}
     check = shift.prepare_check(data, GAMMA, **small)
-    ev = evaluate([hold, drift], data, "fqe" if not discrete else "fqe,wis", fqe_steps=500, bootstrap=20,
-                  fqe_bootstrap=2, state_shift=check)
+    # FQE only has to give an estimate that the flag can travel with: a small, short fit in the fast case
+    fqe = {"fqe_steps": 200, "fqe_config": {"hidden": (32, 32)}} if not discrete else {"fqe_steps": 500}
+    ev = evaluate([hold, drift], data, "fqe" if not discrete else "fqe,wis", bootstrap=20, fqe_bootstrap=2,
+                  state_shift=check, behavior=behavior, **fqe)
     h, d = (p.state_shift for p in ev.policies)
     assert h["checked"] and d["checked"] and h["horizon"] == 20 and h["starts"] == EPISODES
     print(h["off_data"], h["off_data_control"], d["off_data"], d["off_data_control"])
@@ -107,9 +117,9 @@ def test_a_drifting_policy_is_flagged_and_a_holding_one_is_not(discrete):
     assert "lie off the data" not in rec.candidates[0]["why"]
 
 
-def test_without_the_option_nothing_is_checked():
-    data = line_data(False)
-    ev = evaluate(list(policies(False)), data, "wis", bootstrap=0)
+def test_without_the_option_nothing_is_checked(continuous_line):
+    data, behavior = continuous_line
+    ev = evaluate(list(policies(False)), data, "wis", bootstrap=0, behavior=behavior)
     assert all(p.state_shift == {"checked": False} for p in ev.policies)
     assert all(not any("state shift" in w for w in p.estimates["wis"].warnings) for p in ev.policies)
 
