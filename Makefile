@@ -6,21 +6,26 @@ STAMP := $(VENV)/.installed-dev
 
 .PHONY: demo lesson test test-slow lint bench clean system-deps
 
+# Packages go in with uv (pinned; from PyPI, like pip): it installs and byte-compiles them in
+# parallel, about a third faster than pip here from an empty cache.
+UV_VERSION := 0.13.15
+INSTALL := $(BIN)/uv pip install --quiet --python $(BIN)/python --compile-bytecode
+
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet uv==$(UV_VERSION)
 
 # icu-sepsis ships the ICU-Sepsis MDP (its dynamics.npz, read by tether.envs.sepsis). It is installed
 # without its declared dependencies (the old gym, pandas, scikit-learn, ...): tether reads only
 # that file and never imports the package, and old gym would sit beside gymnasium for nothing.
 $(VENV)/.installed: $(BIN)/python pyproject.toml
-	$(BIN)/pip install --quiet -e .
-	$(BIN)/pip install --quiet --no-deps icu-sepsis==2.0.1
+	$(INSTALL) -e .
+	$(INSTALL) --no-deps icu-sepsis==2.0.1
 	touch $@
 
 $(STAMP): $(BIN)/python pyproject.toml
-	$(BIN)/pip install --quiet -e '.[dev]'
-	$(BIN)/pip install --quiet --no-deps icu-sepsis==2.0.1
+	$(INSTALL) -e '.[dev]'
+	$(INSTALL) --no-deps icu-sepsis==2.0.1
 	touch $@ $(VENV)/.installed
 
 # tether fit on the clinicians' log of ICU-Sepsis at the standard budget (minutes); --resume reuses
