@@ -56,4 +56,9 @@ def test_the_command_keeps_its_compiled_programs_for_the_next_one(tmp_path):
     assert first  # the programs of a training run
     assert train("runs/b", str(tmp_path / "xla")).returncode == 0
     assert sorted(p.name for p in (tmp_path / "xla").iterdir()) == first  # loaded, none compiled anew
-    assert train("runs/c", "off").returncode == 0 and not (tmp_path / "off").exists()
+    # "off": the command's call leaves JAX's cache unset (a fresh interpreter, JAX not yet imported;
+    # a training run to show it would compile everything again for nothing)
+    off = subprocess.run([sys.executable, "-c", "import os, sys; from tether.xla import use_compilation_cache as use; "
+                          "print(use(), os.environ.get('JAX_COMPILATION_CACHE_DIR'), 'jax' in sys.modules)"],
+                         capture_output=True, text=True, cwd=tmp_path, timeout=300, env={**env, "TETHER_XLA_CACHE": "off"})
+    assert off.returncode == 0 and off.stdout.split() == ["None", "None", "False"], off.stderr
