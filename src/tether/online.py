@@ -555,7 +555,7 @@ def staged(run: Run, env_id: str, steps: int, log: Dataset, *, stages: int, marg
         for row, decision in zip(record["rows"][-n_seeds:], decisions, strict=True):
             row["gate"] = decision
         record["rollbacks"] = sum(r["rolled_back"] for r in record["rows"])
-        record["gate_keeps"] = sum(r["gate"] is not None and not r["gate"]["deploy"] for r in record["rows"])
+        record["gate_keeps"] = sum(_gate_kept(r) for r in record["rows"])
         if on_stage is not None:
             on_stage(StageDone(k, state, done, record, lines, collected, gathered))
     settings = dataclasses.replace(run.settings, steps=int(done), chunk_size=chunk_size, batch_size=batch_size)
@@ -573,6 +573,11 @@ def _per_seed(take: list[bool], new, old):
     return jax.tree.map(lambda a, b: jnp.where(take.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), new, old)
 
 
+def _gate_kept(row: dict) -> bool:
+    """A stage's row whose gate sent the seed back to the stage's start (the policy deployed before)."""
+    return row.get("gate") is not None and not row["gate"]["deploy"]
+
+
 def _floors(rows: list[dict], behaviour_lower: float, seeds: list[int]) -> list[float | None]:
     """Each seed's floor before the next stage, from the stages' rows so far: the behaviour's lower
     bound, replaced by the seed's realised lower bound after each stage whose policy it went on
@@ -580,8 +585,7 @@ def _floors(rows: list[dict], behaviour_lower: float, seeds: list[int]) -> list[
     floor is the deployed policy's)."""
     floors = {s: behaviour_lower if np.isfinite(behaviour_lower) else None for s in seeds}
     for row in rows:
-        kept_start = row.get("gate") is not None and not row["gate"]["deploy"]
-        if not row["rolled_back"] and not kept_start and row["episodes"] >= MIN_EPISODES:
+        if not row["rolled_back"] and not _gate_kept(row) and row["episodes"] >= MIN_EPISODES:
             floors[row["seed"]] = row["realised_lower"]
     return [floors[s] for s in seeds]
 
